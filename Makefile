@@ -1,0 +1,44 @@
+# Set-up is part of every target: a fresh machine needs only `make demo` or `make test`.
+VENV     := .venv
+PY       := $(VENV)/bin/python
+STAMP    := $(VENV)/.installed
+APT_PKGS := libegl1 libgl1 libglx0 libx11-6 libudev1 libusb-1.0-0 libvulkan1 \
+            mesa-vulkan-drivers xvfb xauth xdotool imagemagick
+DEMO_DIR ?= demo
+
+.PHONY: all setup system test demo bench clean
+
+all: test
+
+# Debian packages Open3D's renderer and the GUI tests link against (skipped when present).
+system:
+	@missing=""; for p in $(APT_PKGS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing Debian packages:$$missing"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing >/dev/null; \
+	fi
+
+# torch==2.13.0 first: that pin is the CPU build here; a looser spec pulls a multi-GB CUDA build.
+$(STAMP): pyproject.toml
+	test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+setup: system $(STAMP)
+
+test: setup
+	$(PY) -m pytest -q -p no:cacheprovider tests
+
+demo: setup
+	$(VENV)/bin/liquidctl simulate dam3d --resolution 32 --frames 48 --out $(DEMO_DIR)/dam3d
+	$(VENV)/bin/liquidctl render $(DEMO_DIR)/dam3d --out $(DEMO_DIR)/dam3d.mp4
+	$(VENV)/bin/liquidctl render $(DEMO_DIR)/dam3d --out $(DEMO_DIR)/frames --frames 0:48:12
+
+bench: setup
+	$(PY) bench/sim_bench.py
+
+clean:
+	rm -rf $(VENV) $(DEMO_DIR) bench/results

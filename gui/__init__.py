@@ -1,0 +1,1 @@
+"""The Open3D editor (not built yet; see README "Status")."""

@@ -1,0 +1,166 @@
+"""The ``liquidctl`` command line (see README and docs/cli.md).
+
+Exit codes: 0 success, 2 bad input (one line naming the file and field),
+1 internal error.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from sim.scene import SceneError, builtin_description, builtin_names, load_scene
+from sim.sequence import Sequence, SequenceError
+
+
+class InputError(ValueError):
+    """Bad user input found by the CLI itself: ``where`` names the file/field."""
+
+
+def _progress_bar(total: int, initial: int, desc: str):
+    from tqdm import tqdm
+    return tqdm(total=total, initial=initial, desc=desc, unit="frame", disable=not sys.stderr.isatty(),
+                leave=False)
+
+
+def cmd_scenes(args) -> int:
+    for name in builtin_names():
+        print(f"{name:10s} {builtin_description(name)}")
+    return 0
+
+
+def cmd_simulate(args) -> int:
+    import time
+
+    import torch
+
+    from .simulate import simulate
+
+    scene = load_scene(args.scene)
+    if args.resolution is not None:
+        if args.resolution < 2:
+            raise InputError(f"--resolution: must be >= 2, got {args.resolution}")
+        scene = scene.with_resolution(args.resolution)
+    if args.frames is not None:
+        if args.frames < 1:
+            raise InputError(f"--frames: must be >= 1, got {args.frames}")
+        scene = scene.with_frames(args.frames)
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError(f"--device: {args.device} requested but CUDA is not available")
+    from sim.scene import seed_particles
+    n = seed_particles(scene).x.shape[0]
+    print(f"{scene.name}: {scene.dim}D grid {'x'.join(map(str, scene.shape))} "
+          f"({int(torch.tensor(scene.shape).prod())} cells, dx {scene.dx:g} m), "
+          f"{n} particles, {scene.frames} frames at {scene.fps:g} fps")
+    start = 0
+    if args.resume and (Path(args.out) / "manifest.json").exists():
+        start = Sequence.open(args.out).frames_written
+    bar = _progress_bar(scene.frames, start, scene.name)
+    t0 = time.perf_counter()
+    iters, secs = [], []
+
+    def progress(i, st):
+        bar.update(1)
+        iters.extend(st["pressure_iterations"])
+        if i > 0:
+            secs.append(st["seconds"])
+        bar.set_postfix(s_per_frame=f"{st['seconds']:.2f}", cg=max(st["pressure_iterations"], default=0))
+
+    simulate(scene, Path(args.out), args.device, args.resume, progress)
+    bar.close()
+    mean_it = sum(iters) / len(iters) if iters else 0
+    spf = sum(secs) / len(secs) if secs else 0
+    print(f"wrote {args.out}: {scene.frames} frames in {time.perf_counter() - t0:.1f} s, "
+          f"{spf:.2f} s/frame, {len(iters)} sub-steps, pressure CG iterations mean {mean_it:.1f} max {max(iters, default=0)}")
+    return 0
+
+
+def cmd_info(args) -> int:
+    seq = Sequence.open(args.seq)
+    m = seq.manifest
+    print(f"{args.seq}: {m['dim']}D {m.get('scene_name', '?')}, grid {'x'.join(map(str, m['grid_shape']))}, "
+          f"dx {m['dx']:g} m, {m['frames_written']}/{m['frames']} frames at {m['fps']:g} fps"
+          f"{'' if m['complete'] else ' (incomplete)'}")
+    if m.get("parent"):
+        print(f"parent: {m['parent']}")
+    if seq.frames_written:
+        f = seq.read_frame(seq.frames_written - 1)
+        print(f"particles (last frame): {f['x'].shape[0]}")
+    stats = [s for s in m.get("stats", [])[1:] if s]
+    if stats:
+        spf = sum(s["seconds"] for s in stats) / len(stats)
+        its = [i for s in stats for i in s["pressure_iterations"]]
+        print(f"simulation: {spf:.2f} s/frame, pressure iterations mean {sum(its) / max(len(its), 1):.1f}")
+    return 0
+
+
+def parse_range(text: str, n: int) -> range:
+    """'A:B[:S]' (python slice of frame indices) or 'K' → range, validated against n frames."""
+    try:
+        parts = [int(p) if p else None for p in text.split(":")]
+    except ValueError:
+        raise InputError(f"--frames: expected A:B[:STEP] or K, got {text!r}") from None
+    if len(parts) == 1:
+        parts = [parts[0], parts[0] + 1]
+    if len(parts) > 3:
+        raise InputError(f"--frames: expected A:B[:STEP] or K, got {text!r}")
+    r = range(n)[slice(*parts)]
+    if len(r) == 0:
+        raise InputError(f"--frames: {text!r} selects no frame of 0..{n - 1}")
+    return r
+
+
+def cmd_render(args) -> int:
+    from .render_sequence import render_sequence
+
+    seq = Sequence.open(args.seq)
+    frames = parse_range(args.frames, seq.frames_written) if args.frames else range(seq.frames_written)
+    if seq.frames_written == 0:
+        raise InputError(f"{args.seq}: frames: the sequence has no frames")
+    out = render_sequence(seq, Path(args.out), frames, mode=args.mode, width=args.width, height=args.height)
+    print(f"wrote {out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="liquidctl", description="Simulate and edit liquid animations.")
+    sub = p.add_subparsers(dest="command", required=True)
+    s = sub.add_parser("scenes", help="list the built-in scenes")
+    s.set_defaults(func=cmd_scenes)
+    s = sub.add_parser("simulate", help="simulate a scene into a sequence directory")
+    s.add_argument("scene", help="built-in scene name or scene .toml file")
+    s.add_argument("--out", required=True, help="output sequence directory")
+    s.add_argument("--frames", type=int, help="number of frames (default: the scene's)")
+    s.add_argument("--resolution", type=int, help="cells along the longest axis (overrides dx)")
+    s.add_argument("--device", default="cpu", help="torch device: cpu (default) or cuda")
+    s.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
+    s.set_defaults(func=cmd_simulate)
+    s = sub.add_parser("info", help="describe a sequence")
+    s.add_argument("seq")
+    s.set_defaults(func=cmd_info)
+    s = sub.add_parser("render", help="render a sequence to PNG frames or an mp4")
+    s.add_argument("seq")
+    s.add_argument("--out", required=True, help="a directory for PNGs, or FILE.mp4 / FILE.png")
+    s.add_argument("--frames", help="frame range A:B[:STEP] (default: all)")
+    s.add_argument("--mode", choices=("surface", "particles"), default="surface")
+    s.add_argument("--width", type=int, default=960)
+    s.add_argument("--height", type=int, default=540)
+    s.set_defaults(func=cmd_render)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (SceneError, SequenceError, InputError) as e:
+        print(f"liquidctl: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("liquidctl: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,798 @@
+"""Offscreen rendering of liquid frames to images and video.
+
+Plain numpy in, files out: nothing here knows about the simulator.  Frames are
+drawn with Open3D's Filament-based ``OffscreenRenderer`` (headless; on a
+machine without a GPU it runs on Mesa's lavapipe Vulkan driver), encoded to
+PNG with a small built-in encoder and to H.264 mp4 with the ffmpeg binary that
+ships with the ``imageio-ffmpeg`` package.
+
+Conventions
+-----------
+* World coordinates are metres.  The simulation domain is the box
+  ``[0, size[0]] x [0, size[1]] (x [0, size[2]])``; ``+y`` is up (gravity is
+  ``-y`` in the bundled scenes).  2D frames live in the plane ``z = 0``.
+* Images are ``(H, W, 3) uint8`` RGB arrays, row 0 at the top.
+* Pixel coordinates ``(u, v)`` are measured from the top-left corner, ``u``
+  to the right and ``v`` down, in units of pixels, with the *centre* of the
+  pixel in column ``j`` / row ``i`` at ``(u, v) = (j, i)`` -- i.e. they index
+  the image array directly: ``image[round(v), round(u)]``.
+
+Open3D pitfalls handled here
+----------------------------
+* Destroying an ``OffscreenRenderer`` that still holds geometry aborts the
+  process (Filament ``PreconditionPanic``), and creating many renderers leaks
+  memory.  Renderers are therefore pooled per image size for the whole
+  process and never destroyed; a :class:`FrameRenderer` borrows one and
+  rebuilds the scene when another :class:`FrameRenderer` used it last.  The
+  pool is not thread safe: render from one thread.
+* ``OffscreenRenderer.setup_camera(fov, center, eye, up)`` derives the far
+  plane from the scene bounding box *and the previous camera position*, which
+  can clip everything on the first frame.  The projection is set explicitly
+  instead (``scene.camera.set_projection`` with a vertical field of view and
+  near/far planes computed from the scene, then ``look_at``).
+* ``open3d.visualization.gui`` is never imported.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import subprocess
+import tempfile
+import zlib
+from dataclasses import dataclass
+from typing import Iterable, Sequence
+
+import numpy as np
+
+__all__ = [
+    "Camera",
+    "default_camera",
+    "project",
+    "FrameRenderer",
+    "write_png",
+    "write_mp4",
+    "WATER_RGB",
+    "SOLID_RGB",
+]
+
+#: Base colour of the liquid surface (linear-ish RGB in [0, 1]).
+WATER_RGB = (0.10, 0.42, 0.85)
+#: Base colour of solid obstacles.
+SOLID_RGB = (0.62, 0.62, 0.60)
+#: Colour of the domain wireframe.
+BOX_RGB = (0.25, 0.27, 0.30)
+#: Default background (light, so blue liquid and the dark box both read well).
+BACKGROUND_RGB = (0.96, 0.965, 0.97)
+
+# Speed colour map for particle mode: slow = deep blue, fast = near white.
+_SPEED_STOPS = np.array([0.0, 0.45, 1.0])
+_SPEED_COLORS = np.array(
+    [[0.04, 0.20, 0.60], [0.15, 0.55, 0.95], [0.90, 0.97, 1.00]]
+)
+
+
+# --------------------------------------------------------------------------
+# Camera
+# --------------------------------------------------------------------------
+
+
+@dataclass
+class Camera:
+    """Pinhole camera.
+
+    Attributes
+    ----------
+    eye, target, up : 3-tuples of float, metres (``up`` is a direction and
+        need not be orthogonal to the view direction; it is re-orthogonalised).
+    fov_deg : vertical field of view in degrees (full angle, top to bottom).
+    width, height : image size in pixels.  Pixels are square, so the
+        horizontal field of view follows from the aspect ratio.
+    """
+
+    eye: tuple
+    target: tuple
+    up: tuple
+    fov_deg: float = 45.0
+    width: int = 960
+    height: int = 540
+
+    def basis(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Orthonormal camera frame ``(right, true_up, forward)``, each (3,)."""
+        eye = np.asarray(self.eye, dtype=np.float64)
+        fwd = np.asarray(self.target, dtype=np.float64) - eye
+        n = np.linalg.norm(fwd)
+        if n == 0:
+            raise ValueError("camera eye and target coincide")
+        fwd /= n
+        right = np.cross(fwd, np.asarray(self.up, dtype=np.float64))
+        n = np.linalg.norm(right)
+        if n < 1e-12:
+            raise ValueError("camera up is parallel to the view direction")
+        right /= n
+        true_up = np.cross(right, fwd)
+        return right, true_up, fwd
+
+    @property
+    def focal_px(self) -> float:
+        """Focal length in pixels (same horizontally and vertically)."""
+        return 0.5 * self.height / np.tan(np.radians(self.fov_deg) / 2.0)
+
+
+def project(camera: Camera, points: np.ndarray) -> np.ndarray:
+    """Project world points to pixel coordinates.
+
+    Parameters
+    ----------
+    camera : the :class:`Camera`.
+    points : (N, 3) float array of world positions in metres (a single (3,)
+        point is accepted and gives a (2,) result).
+
+    Returns
+    -------
+    (N, 2) float64 array of ``(u, v)`` pixel coordinates: ``u`` right, ``v``
+    down from the top-left, pixel centres at integer values (see the module
+    docstring).  Points on or behind the camera's image plane give NaN.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    single = p.ndim == 1
+    p = np.atleast_2d(p)
+    if p.shape[-1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {p.shape}")
+    right, up, fwd = camera.basis()
+    d = p - np.asarray(camera.eye, dtype=np.float64)
+    xc, yc, zc = d @ right, d @ up, d @ fwd
+    f = camera.focal_px
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = 0.5 * camera.width + f * xc / zc - 0.5
+        v = 0.5 * camera.height - f * yc / zc - 0.5
+    bad = zc <= 0
+    u[bad] = np.nan
+    v[bad] = np.nan
+    out = np.stack([u, v], axis=-1)
+    return out[0] if single else out
+
+
+def _box_corners(size: np.ndarray) -> np.ndarray:
+    """(8, 3) corners of the box [0, size] (size of length 3)."""
+    idx = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], float)
+    return idx * size[None, :]
+
+
+def default_camera(
+    dim: int, size: Sequence[float], width: int = 960, height: int = 540
+) -> Camera:
+    """A camera that frames the whole domain ``[0, size]``.
+
+    Parameters
+    ----------
+    dim : 2 or 3.
+    size : domain extent in metres, length ``dim``.
+    width, height : image size in pixels.
+
+    Returns
+    -------
+    3D: a three-quarter view from the front-right, above the box (``+y`` up),
+    looking at the box centre, with the 8 corners filling ~90 % of the frame.
+    2D: a straight-on view of the ``z = 0`` plane from ``+z`` (``x`` right,
+    ``y`` up) with the rectangle filling ~92 % of the frame.
+    """
+    size = np.asarray(size, dtype=np.float64).reshape(-1)
+    if size.shape[0] != dim or dim not in (2, 3):
+        raise ValueError(f"size must have length dim (2 or 3), got dim={dim}, size={size}")
+    fov = 45.0
+    t = np.tan(np.radians(fov) / 2.0)
+    aspect = width / height
+    if dim == 2:
+        cx, cy = size / 2.0
+        fill = 0.92
+        dist = max(size[1] / 2.0 / t, size[0] / 2.0 / (t * aspect)) / fill
+        return Camera(
+            eye=(float(cx), float(cy), float(dist)),
+            target=(float(cx), float(cy), 0.0),
+            up=(0.0, 1.0, 0.0),
+            fov_deg=fov,
+            width=width,
+            height=height,
+        )
+    center = size / 2.0
+    direction = np.array([0.55, 0.45, 1.0])  # front-right, above
+    direction /= np.linalg.norm(direction)
+    corners = _box_corners(size)
+
+    def extent(dist: float) -> float:
+        cam = Camera(tuple(center + dist * direction), tuple(center), (0.0, 1.0, 0.0),
+                     fov, width, height)
+        uv = project(cam, corners)
+        if not np.all(np.isfinite(uv)):
+            return np.inf
+        du = np.abs(uv[:, 0] + 0.5 - width / 2.0) / (width / 2.0)
+        dv = np.abs(uv[:, 1] + 0.5 - height / 2.0) / (height / 2.0)
+        return float(max(du.max(), dv.max()))
+
+    radius = 0.5 * float(np.linalg.norm(size))
+    lo, hi = radius * 1.01, radius / np.sin(np.radians(fov) / 2.0 * min(1.0, aspect)) * 4
+    for _ in range(60):  # extent() decreases with distance; bisect to 0.9
+        mid = 0.5 * (lo + hi)
+        if extent(mid) > 0.9:
+            lo = mid
+        else:
+            hi = mid
+    eye = center + hi * direction
+    return Camera(tuple(map(float, eye)), tuple(map(float, center)), (0.0, 1.0, 0.0),
+                  fov, width, height)
+
+
+# --------------------------------------------------------------------------
+# Geometry helpers (numpy only)
+# --------------------------------------------------------------------------
+
+
+def _pad_closed(phi: np.ndarray) -> np.ndarray:
+    """Pad a level set by one cell on every side so that its zero set closes.
+
+    The pad value mirrors the adjacent cell's magnitude (``|phi|``, always
+    positive = outside), so where liquid touches a wall the interpolated
+    surface lands exactly on the wall, half a cell beyond the last centre.
+    """
+    p = np.abs(np.pad(phi, 1, mode="edge")) + 1e-12
+    inner = tuple(slice(1, -1) for _ in range(phi.ndim))
+    p[inner] = phi
+    return p
+
+
+def _surface_mesh_3d(phi: np.ndarray, dx: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """Marching-cubes the zero set of a cell-centred level set.
+
+    phi : (nx, ny, nz), negative inside the liquid, metres.
+    dx : cell size in metres; cell (i, j, k) has centre ((i, j, k) + 0.5) * dx.
+
+    Returns (vertices (V, 3) float64 metres, triangles (T, 3) int32) with
+    counter-clockwise winding seen from outside, or None when phi has no
+    zero crossing.
+    """
+    from skimage.measure import marching_cubes
+
+    phi = np.asarray(phi, dtype=np.float64)
+    if not np.any(phi < 0.0):
+        return None
+    padded = _pad_closed(phi)
+    try:
+        verts, faces, _, _ = marching_cubes(
+            padded, level=0.0, spacing=(dx, dx, dx), gradient_direction="ascent"
+        )
+    except (ValueError, RuntimeError):
+        return None
+    verts = verts - 0.5 * dx  # padded index 1 is cell 0 whose centre is 0.5 dx
+    return verts, faces.astype(np.int32)
+
+
+def _surface_mesh_2d(phi: np.ndarray, dx: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """Triangulated region ``phi < 0`` of a cell-centred 2D level set.
+
+    phi : (nx, ny), negative inside, metres; dx : cell size, metres.
+
+    Marching triangles: each square between four cell centres is split into
+    two triangles, phi is linear on each, and each triangle is clipped to its
+    negative part (0, 1 or 2 output triangles).  Returns (vertices (V, 3)
+    metres at z = 0, triangles (T, 3) int32, counter-clockwise seen from +z),
+    or None when nothing is inside.
+    """
+    phi = _pad_closed(np.asarray(phi, dtype=np.float64))
+    nx, ny = phi.shape
+    if not np.any(phi < 0):
+        return None
+    ii, jj = np.meshgrid(np.arange(nx - 1), np.arange(ny - 1), indexing="ij")
+    ii, jj = ii.ravel(), jj.ravel()
+    # corner offsets of the two CCW triangles of each square (x right, y up)
+    tris = [((0, 0), (1, 0), (1, 1)), ((0, 0), (1, 1), (0, 1))]
+    out_pts: list[np.ndarray] = []
+    for tri in tris:
+        P = np.stack([np.stack([ii + a, jj + b], -1) for a, b in tri], 1).astype(np.float64)
+        F = np.stack([phi[ii + a, jj + b] for a, b in tri], 1)  # (M, 3)
+        neg = F < 0
+        cnt = neg.sum(1)
+        keep = cnt > 0
+        P, F, neg, cnt = P[keep], F[keep], neg[keep], cnt[keep]
+
+        def edge(pa, pb, fa, fb):
+            t = fa / (fa - fb)
+            return pa + t[:, None] * (pb - pa)
+
+        # all three inside: the whole triangle
+        m = cnt == 3
+        out_pts.append(P[m])
+        # rotate each remaining triangle so vertex 0 is the odd one out
+        for c in (1, 2):
+            m = cnt == c
+            if not np.any(m):
+                continue
+            Pm, Fm, Nm = P[m], F[m], neg[m]
+            odd = Nm if c == 1 else ~Nm
+            r = np.argmax(odd, axis=1)  # index of the odd vertex
+            order = (r[:, None] + np.arange(3)[None, :]) % 3  # keeps CCW order
+            Pm = np.take_along_axis(Pm, order[:, :, None], 1)
+            Fm = np.take_along_axis(Fm, order, 1)
+            a, b, cc = Pm[:, 0], Pm[:, 1], Pm[:, 2]
+            fa, fb, fc = Fm[:, 0], Fm[:, 1], Fm[:, 2]
+            pab = edge(a, b, fa, fb)
+            pac = edge(a, cc, fa, fc)
+            if c == 1:  # only a inside: small triangle a, pab, pac
+                out_pts.append(np.stack([a, pab, pac], 1))
+            else:  # a outside: quad pab, b, c, pac
+                out_pts.append(np.stack([pab, b, cc], 1))
+                out_pts.append(np.stack([pab, cc, pac], 1))
+    pts = np.concatenate([p for p in out_pts if len(p)], 0) if out_pts else np.zeros((0, 3, 2))
+    if len(pts) == 0:
+        return None
+    # padded index 1 is cell 0 whose centre is 0.5 dx
+    xy = (pts.reshape(-1, 2) - 0.5) * dx
+    verts = np.concatenate([xy, np.zeros((len(xy), 1))], 1)
+    tris_idx = np.arange(len(verts), dtype=np.int32).reshape(-1, 3)
+    return verts, tris_idx
+
+
+def _speed_colors(v: np.ndarray, vmax: float | None) -> np.ndarray:
+    """(N, dim) velocities (m/s) -> (N, 3) float RGB in [0, 1]."""
+    s = np.linalg.norm(np.asarray(v, dtype=np.float64), axis=1)
+    if vmax is None:
+        vmax = float(np.percentile(s, 98)) if len(s) else 1.0
+    vmax = max(vmax, 1e-9)
+    t = np.clip(s / vmax, 0.0, 1.0)
+    return np.stack([np.interp(t, _SPEED_STOPS, _SPEED_COLORS[:, c]) for c in range(3)], 1)
+
+
+def _as3(x: np.ndarray, z: float = 0.0) -> np.ndarray:
+    """(N, 2) or (N, 3) positions -> (N, 3) float64 (2D gets z = ``z``)."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] not in (2, 3):
+        raise ValueError(f"positions must have shape (N, 2) or (N, 3), got {x.shape}")
+    if x.shape[1] == 2:
+        x = np.concatenate([x, np.full((len(x), 1), z)], 1)
+    return x
+
+
+# --------------------------------------------------------------------------
+# Open3D plumbing
+# --------------------------------------------------------------------------
+
+_POOL: dict[tuple[int, int], dict] = {}
+
+
+def _offscreen(width: int, height: int) -> dict:
+    """The process-wide pooled renderer for one image size.
+
+    Returns a dict ``{"renderer": OffscreenRenderer, "owner": object|None}``.
+    Renderers are never destroyed (see the module docstring).
+    """
+    key = (int(width), int(height))
+    slot = _POOL.get(key)
+    if slot is None:
+        from open3d.visualization import rendering
+
+        r = rendering.OffscreenRenderer(key[0], key[1])
+        slot = {"renderer": r, "owner": None}
+        _POOL[key] = slot
+    return slot
+
+
+def _scratch(width: int, height: int):
+    """A pooled renderer with an empty scene and no owner (used by tests)."""
+    slot = _offscreen(width, height)
+    slot["renderer"].scene.clear_geometry()
+    slot["owner"] = None
+    return slot["renderer"]
+
+
+def _apply_camera(renderer, camera: Camera, near: float, far: float) -> None:
+    """Point an OffscreenRenderer's scene camera like ``camera``.
+
+    near, far : clip distances in metres along the view direction.
+    """
+    from open3d.visualization import rendering
+
+    if (camera.width, camera.height) != (renderer_size := _renderer_size(renderer)):
+        raise ValueError(f"camera is {camera.width}x{camera.height}, renderer {renderer_size}")
+    cam = renderer.scene.camera
+    cam.set_projection(
+        float(camera.fov_deg),
+        camera.width / camera.height,
+        float(near),
+        float(far),
+        rendering.Camera.FovType.Vertical,
+    )
+    cam.look_at(
+        np.asarray(camera.target, np.float32),
+        np.asarray(camera.eye, np.float32),
+        np.asarray(camera.up, np.float32),
+    )
+
+
+def _renderer_size(renderer) -> tuple[int, int]:
+    for (w, h), slot in _POOL.items():
+        if slot["renderer"] is renderer:
+            return (w, h)
+    raise ValueError("not a pooled renderer")
+
+
+def _near_far(camera: Camera, pts: np.ndarray) -> tuple[float, float]:
+    """Clip planes (metres) that bracket ``pts`` (M, 3) as seen by ``camera``."""
+    _, _, fwd = camera.basis()
+    depth = (pts - np.asarray(camera.eye, dtype=np.float64)) @ fwd
+    dmax = float(depth.max()) if len(depth) else 1.0
+    dmin = float(depth.min()) if len(depth) else 0.1
+    far = max(dmax, 1e-3) * 1.5 + 1e-3
+    near = max(dmin * 0.5, far * 1e-4)
+    return near, far
+
+
+def _render_image(renderer) -> np.ndarray:
+    img = np.array(renderer.render_to_image(), copy=True)
+    if img.ndim == 3 and img.shape[2] == 4:
+        img = img[..., :3]
+    return np.ascontiguousarray(img, dtype=np.uint8)
+
+
+# --------------------------------------------------------------------------
+# FrameRenderer
+# --------------------------------------------------------------------------
+
+
+class FrameRenderer:
+    """Renders liquid frames of one scene to RGB images.
+
+    Parameters
+    ----------
+    dim : 2 or 3.
+    size : domain extent in metres, length ``dim``; the domain is [0, size].
+    camera : :class:`Camera`, or None for :func:`default_camera`.  When given,
+        its ``width``/``height`` define the image size (``width``/``height``
+        arguments are then ignored).
+    mode : ``"surface"`` -- the zero set of ``phi`` as a lit water-blue mesh
+        (3D: marching cubes; 2D: the filled region ``phi < 0``); falls back to
+        particles when ``phi`` is not given.  ``"particles"`` -- one point per
+        particle, coloured by speed when ``v`` is given.
+    solid_mesh : None, or ``(vertices (V, 3) float metres, triangles (T, 3)
+        int)`` drawn in neutral grey (2D: (V, 2) vertices are accepted, drawn
+        at z = 0).  Static for the renderer's lifetime.
+    width, height : image size in pixels (when ``camera`` is None).
+    point_size : particle size in pixels (default ``3 * height / 540``).
+    background : RGB in [0, 1].
+    show_box : draw the domain boundary as a thin wireframe.
+    speed_max : speed (m/s) mapped to the top of the colour map in particle
+        mode; None = 98th percentile of each frame's speeds.
+
+    Notes
+    -----
+    One Open3D renderer per image size is shared by the whole process (see
+    the module docstring); use from a single thread.
+    """
+
+    def __init__(
+        self,
+        dim: int,
+        size: Sequence[float],
+        camera: Camera | None = None,
+        mode: str = "surface",
+        solid_mesh: tuple[np.ndarray, np.ndarray] | None = None,
+        width: int = 960,
+        height: int = 540,
+        *,
+        point_size: float | None = None,
+        background: Sequence[float] = BACKGROUND_RGB,
+        show_box: bool = True,
+        speed_max: float | None = None,
+    ):
+        if dim not in (2, 3):
+            raise ValueError(f"dim must be 2 or 3, got {dim}")
+        if mode not in ("surface", "particles"):
+            raise ValueError(f"mode must be 'surface' or 'particles', got {mode!r}")
+        self.dim = dim
+        self.size = np.asarray(size, dtype=np.float64).reshape(-1)
+        if self.size.shape[0] != dim:
+            raise ValueError(f"size must have length {dim}, got {self.size}")
+        self.camera = camera if camera is not None else default_camera(dim, self.size, width, height)
+        self.width, self.height = int(self.camera.width), int(self.camera.height)
+        self.mode = mode
+        self.point_size = float(point_size) if point_size is not None else 3.0 * self.height / 540.0
+        self.background = tuple(float(c) for c in background)
+        self.show_box = show_box
+        self.speed_max = speed_max
+        self._solid = None
+        if solid_mesh is not None:
+            sv, st = solid_mesh
+            sv = _as3(np.asarray(sv, dtype=np.float64))
+            st = np.asarray(st, dtype=np.int32).reshape(-1, 3)
+            if len(st) and (st.min() < 0 or st.max() >= len(sv)):
+                raise ValueError("solid_mesh triangle index out of range")
+            self._solid = (sv, st)
+        self._slot = _offscreen(self.width, self.height)
+        pts = [_box_corners(np.append(self.size, 0.0) if dim == 2 else self.size)]
+        if self._solid is not None and len(self._solid[0]):
+            pts.append(self._solid[0])
+        self._near, self._far = _near_far(self.camera, np.concatenate(pts, 0))
+
+    # -- scene set-up -----------------------------------------------------
+
+    def _materials(self):
+        from open3d.visualization import rendering
+
+        water = rendering.MaterialRecord()
+        solid = rendering.MaterialRecord()
+        if self.dim == 3:
+            water.shader = "defaultLit"
+            water.base_color = (*WATER_RGB, 1.0)
+            water.base_roughness = 0.25
+            water.base_reflectance = 0.6
+            solid.shader = "defaultLit"
+            solid.base_color = (*SOLID_RGB, 1.0)
+            solid.base_roughness = 0.8
+        else:
+            water.shader = "defaultUnlit"
+            water.base_color = (*WATER_RGB, 1.0)
+            solid.shader = "defaultUnlit"
+            solid.base_color = (*SOLID_RGB, 1.0)
+        points = rendering.MaterialRecord()
+        points.shader = "defaultUnlit"
+        points.point_size = self.point_size
+        points.base_color = (1.0, 1.0, 1.0, 1.0)
+        line = rendering.MaterialRecord()
+        line.shader = "unlitLine"
+        line.line_width = max(1.0, 1.5 * self.height / 540.0)
+        line.base_color = (*BOX_RGB, 1.0)
+        return water, solid, points, line
+
+    def _setup_static(self) -> None:
+        """(Re)build background, lights, box and solids in the pooled scene."""
+        import open3d as o3d
+        from open3d.visualization import rendering
+
+        r = self._slot["renderer"]
+        sc = r.scene
+        sc.clear_geometry()
+        sc.set_background([*self.background, 1.0])
+        sc.show_axes(False)
+        self._mats = self._materials()
+        _, solid_mat, _, line_mat = self._mats
+        if self.dim == 3:
+            sc.set_lighting(rendering.Open3DScene.LightingProfile.SOFT_SHADOWS,
+                            np.array([-0.35, -1.0, -0.55], np.float32))
+        else:
+            sc.set_lighting(rendering.Open3DScene.LightingProfile.NO_SHADOWS,
+                            np.array([0.0, 0.0, -1.0], np.float32))
+        if self.show_box:
+            ls = o3d.geometry.LineSet()
+            if self.dim == 3:
+                corners = _box_corners(self.size)
+                edges = [(a, b) for a in range(8) for b in range(a + 1, 8)
+                         if bin(a ^ b).count("1") == 1]
+            else:
+                sx, sy = self.size
+                corners = np.array([[0, 0, 0], [sx, 0, 0], [sx, sy, 0], [0, sy, 0]], float)
+                edges = [(0, 1), (1, 2), (2, 3), (3, 0)]
+            ls.points = o3d.utility.Vector3dVector(corners)
+            ls.lines = o3d.utility.Vector2iVector(np.array(edges, np.int32))
+            ls.colors = o3d.utility.Vector3dVector(np.tile(BOX_RGB, (len(edges), 1)))
+            sc.add_geometry("box", ls, line_mat)
+        if self._solid is not None and len(self._solid[1]):
+            sv, st = self._solid
+            if self.dim == 2:  # just in front of the liquid to avoid z-fighting
+                sv = sv.copy()
+                sv[:, 2] += 1e-4 * float(self.size.max())
+            m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(sv),
+                                          o3d.utility.Vector3iVector(st))
+            m.compute_vertex_normals()
+            sc.add_geometry("solid", m, solid_mat)
+        self._slot["owner"] = self
+
+    # -- per frame ----------------------------------------------------------
+
+    def render(
+        self,
+        x: np.ndarray,
+        phi: np.ndarray | None = None,
+        dx: float | None = None,
+        v: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Render one frame.
+
+        Parameters
+        ----------
+        x : (N, dim) float particle positions, metres.
+        phi : level set for ``mode="surface"``: (nx, ny, nz) in 3D, (nx, ny)
+            in 2D, sampled at cell centres ((index + 0.5) * dx), negative
+            inside the liquid, metres.  Ignored in particle mode; without it
+            surface mode draws particles.
+        dx : cell size in metres; default ``size[0] / phi.shape[0]``.
+        v : optional (N, dim) particle velocities, m/s, for speed colouring
+            in particle mode (and in the particle fallback).
+
+        Returns
+        -------
+        (height, width, 3) uint8 RGB image.
+        """
+        import open3d as o3d
+
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != self.dim:
+            raise ValueError(f"x must have shape (N, {self.dim}), got {x.shape}")
+        if v is not None:
+            v = np.asarray(v, dtype=np.float64)
+            if v.shape != x.shape:
+                raise ValueError(f"v must have shape {x.shape}, got {v.shape}")
+        if self._slot["owner"] is not self:
+            self._setup_static()
+        r = self._slot["renderer"]
+        sc = r.scene
+        if sc.has_geometry("liquid"):
+            sc.remove_geometry("liquid")
+        water_mat, _, point_mat, _ = self._mats
+
+        mesh = None
+        if self.mode == "surface" and phi is not None:
+            phi = np.asarray(phi, dtype=np.float64)
+            if self.dim == 3 and phi.ndim != 3:
+                raise ValueError(f"3D phi must have shape (nx, ny, nz), got {phi.shape}")
+            if self.dim == 2:
+                if phi.ndim == 3 and phi.shape[2] == 1:
+                    phi = phi[:, :, 0]
+                if phi.ndim != 2:
+                    raise ValueError(f"2D phi must have shape (nx, ny), got {phi.shape}")
+            h = float(dx) if dx is not None else float(self.size[0]) / phi.shape[0]
+            mesh = (_surface_mesh_3d if self.dim == 3 else _surface_mesh_2d)(phi, h)
+            if mesh is not None:
+                mv, mt = mesh
+                m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mv),
+                                              o3d.utility.Vector3iVector(mt))
+                m.compute_vertex_normals()
+                sc.add_geometry("liquid", m, water_mat)
+        elif len(x):
+            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(_as3(x)))
+            if v is not None:
+                cols = _speed_colors(v, self.speed_max)
+            else:
+                cols = np.tile(np.asarray(WATER_RGB), (len(x), 1))
+            pc.colors = o3d.utility.Vector3dVector(cols)
+            sc.add_geometry("liquid", pc, point_mat)
+
+        _apply_camera(r, self.camera, self._near, self._far)
+        return _render_image(r)
+
+    def close(self) -> None:
+        """Empty the shared scene if this renderer owns it (optional)."""
+        if self._slot["owner"] is self:
+            self._slot["renderer"].scene.clear_geometry()
+            self._slot["owner"] = None
+
+    def __enter__(self) -> "FrameRenderer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# --------------------------------------------------------------------------
+# Files
+# --------------------------------------------------------------------------
+
+
+def _check_image(image: np.ndarray) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+        raise ValueError(f"image must be (H, W, 3) uint8, got {img.shape} {img.dtype}")
+    return np.ascontiguousarray(img)
+
+
+def _atomic_target(path: str | os.PathLike, suffix: str) -> tuple[str, str]:
+    path = os.fspath(path)
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=suffix, dir=d)
+    os.close(fd)
+    return path, tmp
+
+
+def _png_bytes(img: np.ndarray) -> bytes:
+    h, w, _ = img.shape
+
+    def chunk(tag: bytes, data: bytes) -> bytes:
+        return (struct.pack(">I", len(data)) + tag + data
+                + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF))
+
+    raw = np.concatenate([np.zeros((h, 1), np.uint8), img.reshape(h, w * 3)], 1)
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)  # 8-bit RGB
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr)
+            + chunk(b"IDAT", zlib.compress(raw.tobytes(), 6)) + chunk(b"IEND", b""))
+
+
+def write_png(path: str | os.PathLike, image: np.ndarray) -> None:
+    """Write an (H, W, 3) uint8 RGB image as PNG, atomically.
+
+    The data goes to a temporary file in the target directory which then
+    replaces ``path`` (``os.replace``), so readers never see a partial file.
+    """
+    img = _check_image(image)
+    path, tmp = _atomic_target(path, ".tmp")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(_png_bytes(img))
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_mp4(
+    path: str | os.PathLike, images: Iterable[np.ndarray], fps: float = 30.0, crf: int = 18
+) -> int:
+    """Encode frames to an H.264 (libx264, yuv420p) mp4, atomically.
+
+    Parameters
+    ----------
+    path : output file.
+    images : iterable (may be a generator) of (H, W, 3) uint8 RGB frames, all
+        the same size.  Odd widths/heights are padded by one replicated
+        pixel column/row (yuv420p needs even dimensions).
+    fps : frames per second.
+    crf : x264 quality (lower = better; 18 is visually lossless).
+
+    Returns the number of frames written.  Uses the ffmpeg binary from
+    ``imageio_ffmpeg.get_ffmpeg_exe()``; the file appears at ``path`` only
+    when encoding succeeded.
+    """
+    import imageio_ffmpeg
+
+    it = iter(images)
+    try:
+        first = _check_image(next(it))
+    except StopIteration:
+        raise ValueError("write_mp4 needs at least one frame") from None
+    h, w, _ = first.shape
+    ph, pw = h % 2, w % 2
+    path, tmp = _atomic_target(path, ".mp4")
+    cmd = [
+        imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-hide_banner", "-loglevel", "error",
+        "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{w + pw}x{h + ph}",
+        "-framerate", repr(float(fps)), "-i", "-",
+        "-an", "-c:v", "libx264", "-pix_fmt", "yuv420p", "-crf", str(int(crf)),
+        "-preset", "medium", "-movflags", "+faststart", "-f", "mp4", tmp,
+    ]
+    n = 0
+    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    try:
+        try:
+            frame = first
+            while True:
+                if frame.shape != first.shape:
+                    raise ValueError(f"frame {n} has shape {frame.shape}, expected {first.shape}")
+                if ph or pw:
+                    frame = np.pad(frame, ((0, ph), (0, pw), (0, 0)), mode="edge")
+                proc.stdin.write(frame.tobytes())
+                n += 1
+                try:
+                    frame = _check_image(next(it))
+                except StopIteration:
+                    break
+        finally:
+            try:
+                proc.stdin.close()
+            except BrokenPipeError:
+                pass
+        err = proc.stderr.read().decode(errors="replace")
+        rc = proc.wait()
+        if rc != 0:
+            raise RuntimeError(f"ffmpeg failed (exit {rc}): {err.strip()}")
+        os.replace(tmp, path)
+    except BaseException:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    finally:
+        if proc.stderr is not None:
+            proc.stderr.close()
+    return n

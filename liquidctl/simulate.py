@@ -1,0 +1,64 @@
+"""Running a scene into a sequence on disk, resumable frame by frame."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sim.flip import State, advance_to
+from sim.scene import Scene, seed_particles
+from sim.sequence import Sequence, SequenceError
+
+
+def scene_manifest(scene: Scene, device: str) -> dict:
+    return {"dim": scene.dim, "grid_shape": list(scene.shape), "dx": scene.dx, "origin": [0.0] * scene.dim,
+            "fps": scene.fps, "frames": scene.frames, "scene": scene.raw, "scene_name": scene.name,
+            "device": device}
+
+
+def simulate(scene: Scene, out: Path, device: str = "cpu", resume: bool = False, progress=None) -> Sequence:
+    """Simulate ``scene.frames`` frames (frame 0 is the seeded initial state) into ``out``.
+
+    With ``resume`` an existing, incomplete sequence of the same scene
+    continues from its last written frame; the frames are identical to those
+    of an uninterrupted run. ``progress(i, stats)`` is called per frame.
+    """
+    out = Path(out)
+    model = scene.model(device)
+    if resume and (out / "manifest.json").exists():
+        seq = Sequence.open(out)
+        m = seq.manifest
+        if m["scene"] != scene.raw or m["grid_shape"] != list(scene.shape):
+            raise SequenceError(out, "scene", "the sequence was made from a different scene; cannot resume it")
+        start = seq.frames_written
+        if start == 0:
+            state = seed_particles(scene, device)
+        else:
+            f = seq.read_frame(start - 1)
+            state = State(torch.from_numpy(f["x"]).to(device), torch.from_numpy(f["v"]).to(device),
+                          (start - 1) / scene.fps)
+    else:
+        seq = Sequence.create(out, scene_manifest(scene, device))
+        start = 0
+        state = seed_particles(scene, device)
+    for i in range(start, scene.frames):
+        t0 = time.perf_counter()
+        infos = []
+        if i > 0:
+            state, infos = advance_to(state, model, i / scene.fps)
+        seq.write_frame(i, state.x.cpu().numpy(), state.v.cpu().numpy())
+        stats = {"seconds": time.perf_counter() - t0, "substeps": len(infos),
+                 "pressure_iterations": [s.projection.iterations for s in infos],
+                 "particles": int(state.x.shape[0])}
+        seq.finish_frame(i, stats)
+        if progress is not None:
+            progress(i, stats)
+    return seq
+
+
+def frame_state(seq: Sequence, i: int, device="cpu") -> State:
+    f = seq.read_frame(i)
+    return State(torch.from_numpy(np.ascontiguousarray(f["x"])).to(device),
+                 torch.from_numpy(np.ascontiguousarray(f["v"])).to(device), i / float(seq.manifest["fps"]))

@@ -1,0 +1,38 @@
+"""Velocity extrapolation from the cells that carry liquid into the air around them."""
+from __future__ import annotations
+
+import torch
+
+from .grid import shifted
+
+
+def extrapolate(field: torch.Tensor, valid: torch.Tensor, layers: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Fill invalid samples with the mean of their valid axis neighbours, layer by layer.
+
+    ``field`` and ``valid`` share one shape (any lattice). Each layer extends the
+    valid region by one sample; ``layers`` None extends until everything
+    reachable is filled. Returns the new field and validity mask.
+    """
+    field = torch.where(valid, field, torch.zeros_like(field))
+    valid = valid.clone()
+    n = max(field.shape) * 2 if layers is None else layers
+    for _ in range(n):
+        if bool(valid.all()):
+            break
+        vf = valid.to(field.dtype)
+        total = torch.zeros_like(field)
+        count = torch.zeros_like(field)
+        for a in range(field.dim()):
+            for k in (-1, 1):
+                total += shifted(field * vf, a, k)
+                count += shifted(vf, a, k)
+        new = (~valid) & (count > 0)
+        if not bool(new.any()):
+            break
+        field = torch.where(new, total / count.clamp_min(1), field)
+        valid = valid | new
+    return field, valid
+
+
+def extrapolate_faces(u: list[torch.Tensor], valid: list[torch.Tensor], layers: int | None = None) -> list[torch.Tensor]:
+    return [extrapolate(ua, va, layers)[0] for ua, va in zip(u, valid)]

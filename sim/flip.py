@@ -1,0 +1,195 @@
+"""The FLIP/PIC step (Zhu & Bridson 2005), as a composition of named operators:
+
+    p2g → extrapolate → forces → boundaries → project → g2p → advect
+
+A :class:`Model` is static (grid, solids, parameters); a :class:`State` is
+what changes (particles). ``step`` maps a state to the next one.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+from typing import Callable, Sequence
+
+import torch
+
+from .extrapolate import extrapolate_faces
+from .grid import Grid
+from .levelset import particle_levelset
+from .pressure import Projection, project
+from .solids import Solids
+from .transfer import g2p, p2g
+
+#: A force hook: ``(state, model, u, dt) -> face velocity increment`` (list of face tensors, m/s).
+Force = Callable[["State", "Model", list, float], list]
+
+
+@dataclass
+class Params:
+    """Numerical parameters of the simulation."""
+
+    gravity: tuple[float, ...] = (0.0, -9.81)
+    flip_ratio: float = 0.97
+    cfl: float = 1.0              # max cells a particle may travel in one sub-step
+    pressure_tol: float = 1e-5    # relative max-norm residual of the Poisson solve
+    pressure_max_iter: int = 500
+    preconditioner: str = "mg"
+    extrapolate_layers: int = 4
+
+
+@dataclass
+class Model:
+    """Static simulation model: grid, solid geometry and parameters."""
+
+    grid: Grid
+    solids: Solids
+    params: Params
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+    dtype: torch.dtype = torch.float32
+
+    def __post_init__(self):
+        centers = self.grid.cell_centers(self.device, self.dtype).reshape(-1, self.grid.dim)
+        self.solid_cells = (self.solids.obstacles_sdf(centers) < 0).view(self.grid.shape)
+        self.closed_faces = self._closed_faces()
+
+    def _closed_faces(self) -> list[torch.Tensor]:
+        """Faces whose normal velocity is the solid's (zero): walls and faces touching solid cells."""
+        out = []
+        for a in range(self.grid.dim):
+            n = self.grid.shape[a]
+            closed = torch.ones(self.grid.face_shape(a), dtype=torch.bool, device=self.device)
+            inner = self.solid_cells.narrow(a, 0, n - 1) | self.solid_cells.narrow(a, 1, n - 1)
+            closed.narrow(a, 1, n - 1).copy_(inner)
+            out.append(closed)
+        return out
+
+    @property
+    def margin(self) -> float:
+        """How far particles are kept from solid surfaces (m)."""
+        return 0.05 * self.grid.dx
+
+
+@dataclass
+class State:
+    """Particles of the liquid: positions x (N, d) m, velocities v (N, d) m/s, time t (s)."""
+
+    x: torch.Tensor
+    v: torch.Tensor
+    t: float = 0.0
+
+
+@dataclass
+class StepInfo:
+    """Timings (s) and solver figures of one sub-step."""
+
+    dt: float
+    projection: Projection
+    transfer_s: float = 0.0
+    pressure_s: float = 0.0
+    advect_s: float = 0.0
+
+
+def _sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def apply_boundaries(model: Model, u: list[torch.Tensor]) -> list[torch.Tensor]:
+    """Free slip: zero normal velocity on closed faces (solids are at rest)."""
+    return [torch.where(c, torch.zeros_like(ua), ua) for ua, c in zip(u, model.closed_faces)]
+
+
+def gravity_force(state: State, model: Model, u, dt: float) -> list[torch.Tensor]:
+    return [torch.full_like(ua, model.params.gravity[a] * dt) for a, ua in enumerate(u)]
+
+
+def advect(model: Model, u: list[torch.Tensor], x: torch.Tensor, v: torch.Tensor, dt: float):
+    """Move particles through the grid velocity (midpoint rule), keeping them out of solids."""
+    grid = model.grid
+    mid = x + 0.5 * dt * g2p(grid, u, x)
+    x_new = x + dt * g2p(grid, u, mid)
+    lo = model.margin
+    hi = torch.tensor(grid.size, dtype=x.dtype, device=x.device) - model.margin
+    x_new = torch.maximum(torch.minimum(x_new, hi), torch.full_like(x_new, lo))
+    return model.solids.push_out(x_new, v, x, model.margin, 0.5 * grid.dx)
+
+
+def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) -> tuple[State, StepInfo]:
+    """Advance the liquid by one sub-step of ``dt`` seconds.
+
+    ``forces`` are hooks added to gravity (guidance plugs in here); each
+    returns a face velocity increment for this sub-step.
+    """
+    p = model.params
+    grid = model.grid
+    dev = state.x.device
+    t0 = time.perf_counter()
+    u, wsum = p2g(grid, state.x, state.v)
+    u = extrapolate_faces(u, [w > 0 for w in wsum], p.extrapolate_layers)
+    u_old = [ua.clone() for ua in u]
+    for force in (gravity_force, *forces):
+        du = force(state, model, u, dt)
+        u = [ua + da for ua, da in zip(u, du)]
+    u = apply_boundaries(model, u)
+    phi = particle_levelset(grid, state.x)
+    _sync(dev)
+    t1 = time.perf_counter()
+    u, fluid, proj = project(grid, u, phi, model.solid_cells, p.pressure_tol, p.pressure_max_iter, p.preconditioner)
+    _sync(dev)
+    t2 = time.perf_counter()
+    near_fluid = _faces_touching(fluid)
+    u = apply_boundaries(model, extrapolate_faces(u, near_fluid, p.extrapolate_layers))
+    u_old = extrapolate_faces(u_old, near_fluid, p.extrapolate_layers)
+    pic = g2p(grid, u, state.x)
+    flip = state.v + (pic - g2p(grid, u_old, state.x))
+    v = p.flip_ratio * flip + (1 - p.flip_ratio) * pic
+    _sync(dev)
+    t3 = time.perf_counter()
+    x, v = advect(model, u, state.x, v, dt)
+    _sync(dev)
+    t4 = time.perf_counter()
+    info = StepInfo(dt, proj, transfer_s=(t1 - t0) + (t3 - t2), pressure_s=t2 - t1, advect_s=t4 - t3)
+    return State(x, v, state.t + dt), info
+
+
+def _faces_touching(fluid: torch.Tensor) -> list[torch.Tensor]:
+    out = []
+    for a in range(fluid.dim()):
+        s = list(fluid.shape)
+        s[a] += 1
+        m = torch.zeros(s, dtype=torch.bool, device=fluid.device)
+        n = fluid.shape[a]
+        m.narrow(a, 0, n).logical_or_(fluid)
+        m.narrow(a, 1, n).logical_or_(fluid)
+        out.append(m)
+    return out
+
+
+def cfl_dt(model: Model, state: State, remaining: float) -> float:
+    """Largest sub-step that keeps particles within ``cfl`` cells, not past ``remaining``."""
+    vmax = float(state.v.abs().max()) if state.v.numel() else 0.0
+    g = math.sqrt(sum(c * c for c in model.params.gravity))
+    # gravity can accelerate a resting particle within the step: bound that too
+    speed = vmax + math.sqrt(g * model.grid.dx)
+    dt = model.params.cfl * model.grid.dx / max(speed, 1e-9)
+    if dt >= remaining:
+        return remaining
+    # split the rest evenly so the last sub-step is not a sliver
+    n = math.ceil(remaining / dt)
+    return remaining / n
+
+
+def advance_to(state: State, model: Model, t_end: float, forces: Sequence[Force] = ()):
+    """Sub-step until time ``t_end`` (s). Returns the state and the list of StepInfo.
+
+    The returned state's time is exactly ``t_end``, so a run resumed from a
+    saved frame takes the same sub-steps as an uninterrupted one.
+    """
+    infos = []
+    span = max(t_end - state.t, 1e-12)
+    while state.t < t_end - 1e-9 * span:
+        dt = cfl_dt(model, state, t_end - state.t)
+        state, info = step(state, model, dt, forces)
+        infos.append(info)
+    return replace(state, t=t_end), infos

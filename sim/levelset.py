@@ -1,0 +1,110 @@
+"""Liquid level sets: particles → signed distance, redistancing, morphology, volume.
+
+Fields are cell-centred, shape ``grid.shape``, metres, negative inside the liquid.
+"""
+from __future__ import annotations
+
+import torch
+
+from .grid import Grid, shifted
+from .transfer import splat, stencil
+
+FAR = 1e3  # "no information" distance, in cells
+
+
+def particle_levelset(grid: Grid, x: torch.Tensor, radius: float = 0.38) -> torch.Tensor:
+    """Zhu & Bridson (2005) particle level set with a tent kernel of one cell.
+
+    φ(c) = |c − x̄(c)| − r, x̄ the kernel-weighted mean of the particles near
+    cell centre c and r = ``radius`` · dx (0.38 puts the zero crossing of a
+    flat, uniformly seeded surface within a few hundredths of a cell of the
+    particles' boundary). Cells no particle reaches get +FAR·dx. Only the sign
+    and the values next to the interface are meaningful; call
+    :func:`redistance` for a distance field.
+    """
+    idx, w = stencil(x, grid.dx, grid.shape, [0.5] * grid.dim)
+    wsum = splat(idx, w, None, grid.shape)
+    mean = torch.stack([splat(idx, w, x[:, a], grid.shape) for a in range(grid.dim)], dim=-1)
+    centers = grid.cell_centers(x.device, x.dtype)
+    has = wsum > 0
+    mean = mean / wsum.clamp_min(1e-12)[..., None]
+    phi = (centers - mean).norm(dim=-1) - radius * grid.dx
+    return torch.where(has, phi, torch.full_like(phi, FAR * grid.dx))
+
+
+def _interface_distance(phi: torch.Tensor, dx: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Distance estimate in cells next to a sign change, by linear interpolation per axis."""
+    inv2 = torch.zeros_like(phi)
+    for a in range(phi.dim()):
+        best = torch.full_like(phi, float("inf"))
+        for k in (-1, 1):
+            nb = shifted(phi, a, k, fill=float("nan"))
+            cross = (nb * phi < 0) | ((nb == 0) & (phi != 0))
+            theta = phi / (phi - nb)
+            best = torch.where(cross, torch.minimum(best, theta.abs() * dx), best)
+        inv2 = inv2 + torch.where(torch.isfinite(best), 1.0 / best.clamp_min(1e-6 * dx) ** 2, torch.zeros_like(best))
+    at = inv2 > 0
+    return at, torch.where(at, inv2.clamp_min(1e-30).rsqrt(), torch.zeros_like(phi))
+
+
+def redistance(phi: torch.Tensor, dx: float, iterations: int | None = None) -> torch.Tensor:
+    """Signed distance with the sign of ``phi`` (|∇φ| = 1), by Jacobi sweeps of Godunov's scheme.
+
+    Cells next to the interface keep their linearly interpolated distance;
+    each iteration propagates distance by about one cell, so ``iterations``
+    bounds the band that is exact (default: the whole grid). Cells beyond it
+    hold FAR·dx with their sign.
+    """
+    if iterations is None:
+        iterations = max(phi.shape) + 2
+    sign = torch.where(phi < 0, -1.0, 1.0).to(phi.dtype)
+    at, d0 = _interface_distance(phi, dx)
+    big = FAR * dx
+    d = torch.where(at, d0, torch.full_like(phi, big))
+    dim = phi.dim()
+    for _ in range(iterations):
+        a_list = []
+        for a in range(dim):
+            lo = shifted(d, a, -1, fill=big)
+            hi = shifted(d, a, 1, fill=big)
+            # only neighbours on the same side of the interface carry distance
+            lo = torch.where(shifted(sign, a, -1, fill=0) == sign, lo, torch.full_like(lo, big))
+            hi = torch.where(shifted(sign, a, 1, fill=0) == sign, hi, torch.full_like(hi, big))
+            a_list.append(torch.minimum(lo, hi))
+        s, _ = torch.sort(torch.stack(a_list, dim=0), dim=0)
+        u = s[0] + dx
+        if dim >= 2:
+            disc = 2 * dx * dx - (s[0] - s[1]) ** 2
+            u2 = (s[0] + s[1] + torch.sqrt(disc.clamp_min(0))) / 2
+            u = torch.where(u > s[1], u2, u)
+        if dim >= 3:
+            t = s[0] + s[1] + s[2]
+            disc = t * t - 3 * (s[0] ** 2 + s[1] ** 2 + s[2] ** 2 - dx * dx)
+            u3 = (t + torch.sqrt(disc.clamp_min(0))) / 3
+            u = torch.where(u > s[2], u3, u)
+        new = torch.where(at, d, torch.minimum(d, u.clamp_max(big)))
+        if torch.equal(new, d):
+            break
+        d = new
+    return sign * d
+
+
+def erode(phi: torch.Tensor, dx: float, cells: float) -> torch.Tensor:
+    """Shrink the liquid of a distance field by ``cells`` cells (re-distanced)."""
+    return redistance(phi + cells * dx, dx, iterations=int(cells) + 4 + max(phi.shape) // 4)
+
+
+def dilate(phi: torch.Tensor, dx: float, cells: float) -> torch.Tensor:
+    """Grow the liquid of a distance field by ``cells`` cells (re-distanced)."""
+    return redistance(phi - cells * dx, dx, iterations=int(cells) + 4 + max(phi.shape) // 4)
+
+
+def opening(phi: torch.Tensor, dx: float, cells: float = 3) -> torch.Tensor:
+    """Morphological opening (erode then dilate): removes features thinner than ~2·cells."""
+    return dilate(erode(phi, dx, cells), dx, cells)
+
+
+def volume(phi: torch.Tensor, dx: float) -> float:
+    """Liquid volume (m^d) of a level set, with a one-cell smoothed Heaviside."""
+    frac = (0.5 - phi / dx).clamp(0.0, 1.0)
+    return float(frac.sum()) * dx ** phi.dim()

@@ -1,0 +1,285 @@
+"""Pressure projection: matrix-free Poisson with a ghost-fluid free surface.
+
+Unknowns are scaled pressures p̃ = p·dt/(ρ·dx) (m/s) at fluid cells. A face
+between cells i and j carries a weight w: 1 between two fluid cells,
+1/θ between a fluid cell and an air cell (Gibou et al. 2002; θ the fraction
+of the face-to-face distance that lies in the liquid, from the level set),
+0 where a solid or the domain wall closes it. The system is
+
+    (A p̃)_i = Σ_faces w (p̃_i − p̃_j) = −Σ_faces ±u*     (air p̃_j = 0)
+
+and the projected velocity is u = u* − w (p̃_j − p̃_i) on each open face.
+A is symmetric positive definite; it is solved by conjugate gradients
+preconditioned with an aggregation multigrid V-cycle (``"mg"``) or with its
+diagonal (``"jacobi"``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .grid import Grid, shifted
+
+THETA_MIN = 0.05
+
+
+@dataclass
+class Operator:
+    """One level of the Poisson matrix: ``diag`` (cells) and ``up[a]``, the coupling
+    between cell i and its +a neighbour (cells; 0 where that face is not fluid–fluid)."""
+
+    diag: torch.Tensor
+    up: list[torch.Tensor]
+
+    def __post_init__(self):
+        self.down = [shifted(c, a, -1) for a, c in enumerate(self.up)]
+        self.inv_diag = torch.where(self.diag > 0, 1.0 / self.diag.clamp_min(1e-30), torch.zeros_like(self.diag))
+
+    def neighbours(self, p: torch.Tensor) -> torch.Tensor:
+        """Σ_j c_ij p_j over the axis neighbours (one zero-padded copy, then views)."""
+        d = p.dim()
+        P = torch.nn.functional.pad(p[None, None] if d == 3 else p[None], (1, 1) * d)[(0,) * (1 if d == 2 else 2)]
+        s = None
+        for a in range(d):
+            hi = tuple(slice(2, None) if k == a else slice(1, -1) for k in range(d))
+            lo = tuple(slice(0, -2) if k == a else slice(1, -1) for k in range(d))
+            t = self.up[a] * P[hi] + self.down[a] * P[lo]
+            s = t if s is None else s + t
+        return s
+
+    def apply(self, p: torch.Tensor) -> torch.Tensor:
+        return self.diag * p - self.neighbours(p)
+
+
+def face_weights(grid: Grid, phi: torch.Tensor, solid: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """Fluid cells and the ghost-fluid face weights.
+
+    phi: (*shape) liquid level set (m); solid: (*shape) bool, cells inside solids.
+    Returns ``fluid`` (*shape) bool and ``w[a]`` of face shape (a), zero on
+    closed faces (solid neighbour or domain wall).
+    """
+    fluid = (phi < 0) & ~solid
+    w = []
+    for a in range(grid.dim):
+        n = grid.shape[a]
+        wa = torch.zeros(grid.face_shape(a), dtype=phi.dtype, device=phi.device)
+        lo_phi, hi_phi = phi.narrow(a, 0, n - 1), phi.narrow(a, 1, n - 1)
+        lo_f, hi_f = fluid.narrow(a, 0, n - 1), fluid.narrow(a, 1, n - 1)
+        open_ = ~(solid.narrow(a, 0, n - 1) | solid.narrow(a, 1, n - 1))
+        both = lo_f & hi_f
+        one = (lo_f ^ hi_f) & open_
+        phi_in = torch.where(lo_f, lo_phi, hi_phi)
+        phi_out = torch.where(lo_f, hi_phi, lo_phi)
+        theta = (phi_in / (phi_in - phi_out).clamp_max(-1e-30)).clamp(THETA_MIN, 1.0)
+        inner = torch.where(both & open_, torch.ones_like(theta), torch.where(one, 1.0 / theta, torch.zeros_like(theta)))
+        wa.narrow(a, 1, n - 1).copy_(inner)
+        w.append(wa)
+    return fluid, w
+
+
+def build_operator(fluid: torch.Tensor, w: list[torch.Tensor]) -> Operator:
+    diag = torch.zeros(fluid.shape, dtype=w[0].dtype, device=w[0].device)
+    up = []
+    ff = fluid.to(diag.dtype)
+    for a, wa in enumerate(w):
+        n = fluid.shape[a]
+        diag += wa.narrow(a, 1, n) + wa.narrow(a, 0, n)
+        up.append(wa.narrow(a, 1, n) * ff * shifted(ff, a, 1))
+    return Operator(diag * ff, up)
+
+
+# ----------------------------------------------------------------- multigrid
+def _pad_even(t: torch.Tensor) -> torch.Tensor:
+    pad = []
+    for a in reversed(range(t.dim())):
+        pad += [0, t.shape[a] % 2]
+    return torch.nn.functional.pad(t, pad) if any(pad) else t
+
+
+def _blocks(t: torch.Tensor) -> torch.Tensor:
+    """(n0, n1, ...) → (n0/2, 2, n1/2, 2, ...) after padding to even sizes."""
+    t = _pad_even(t)
+    s = []
+    for n in t.shape:
+        s += [n // 2, 2]
+    return t.reshape(s)
+
+
+def restrict(r: torch.Tensor) -> torch.Tensor:
+    """Sum over 2^d children (the transpose of piecewise-constant prolongation)."""
+    b = _blocks(r)
+    return b.sum(dim=tuple(range(1, b.dim(), 2)))
+
+
+def prolong(xc: torch.Tensor, shape) -> torch.Tensor:
+    x = xc
+    for a in range(xc.dim()):
+        x = x.repeat_interleave(2, dim=a)
+    return x[tuple(slice(0, n) for n in shape)]
+
+
+def coarsen(op: Operator) -> Operator:
+    """Galerkin coarse operator Pᵀ A P for aggregation of 2^d cells (stays SPD)."""
+    d = op.diag.dim()
+    diag = restrict(op.diag)
+    up = []
+    for a in range(d):
+        b = _blocks(op.up[a])
+        inner = b.select(2 * a + 1, 0)          # couplings between the two children along a
+        outer = b.select(2 * a + 1, 1)          # couplings to the next block along a
+        other = tuple(2 * k + 1 - (1 if k > a else 0) for k in range(d) if k != a)
+        diag = diag - 2 * inner.sum(dim=other)
+        up.append(outer.sum(dim=other))
+    return Operator(diag, up)
+
+
+class Multigrid:
+    """Symmetric aggregation V-cycle, used as the CG preconditioner.
+
+    Levels coarsen 2^d cells into one with the Galerkin operator; smoothing
+    is red–black Gauss–Seidel (red then black going down, black then red
+    coming up, so the cycle is a symmetric operator) and the coarsest level
+    is solved densely. Piecewise-constant prolongation under-corrects, so the
+    coarse correction is scaled by ``omega`` (1.8: measured fewest CG
+    iterations, nearly flat in resolution; it must stay below 2 to keep
+    the preconditioner positive definite).
+    """
+
+    def __init__(self, op: Operator, coarse_cells: int = 256, sweeps: int = 1, omega: float = 1.8):
+        self.levels = [op]
+        while self.levels[-1].diag.numel() > coarse_cells and min(self.levels[-1].diag.shape) > 2:
+            self.levels.append(coarsen(self.levels[-1]))
+        self.sweeps = sweeps
+        self.omega = omega
+        self.colors = []
+        for lv in self.levels[:-1]:
+            idx = torch.zeros(lv.diag.shape, dtype=torch.long, device=lv.diag.device)
+            for a, n in enumerate(lv.diag.shape):
+                shape = [1] * lv.diag.dim()
+                shape[a] = n
+                idx = idx + torch.arange(n, device=idx.device).view(shape)
+            red = (idx % 2 == 0).to(lv.diag.dtype)
+            self.colors.append((red, 1 - red))
+        self.coarse_inverse = _dense_inverse(self.levels[-1])
+
+    def _gs(self, k: int, x: torch.Tensor, b: torch.Tensor, order) -> torch.Tensor:
+        op = self.levels[k]
+        for c in order:
+            mask = self.colors[k][c]
+            x = x + mask * ((b + op.neighbours(x)) * op.inv_diag - x)
+        return x
+
+    def vcycle(self, b: torch.Tensor, k: int = 0) -> torch.Tensor:
+        if k == len(self.levels) - 1:
+            return (self.coarse_inverse @ b.reshape(-1)).view(b.shape)
+        op = self.levels[k]
+        x = b * op.inv_diag * self.colors[k][0]          # first red half-sweep from x = 0
+        x = self._gs(k, x, b, (1,))
+        for _ in range(self.sweeps - 1):
+            x = self._gs(k, x, b, (0, 1))
+        r = b - op.apply(x)
+        x = x + self.omega * prolong(self.vcycle(restrict(r), k + 1), b.shape)
+        for _ in range(self.sweeps):
+            x = self._gs(k, x, b, (1, 0))
+        return x
+
+
+def _dense_inverse(op: Operator) -> torch.Tensor:
+    """Pseudo-inverse of a small level as a dense matrix (rows of non-fluid cells are empty)."""
+    n = op.diag.numel()
+    shape = op.diag.shape
+    A = torch.diag(op.diag.reshape(-1).to(torch.float64))
+    idx = torch.arange(n, device=op.diag.device).view(shape)
+    for a in range(op.diag.dim()):
+        m = shape[a] - 1
+        i = idx.narrow(a, 0, m).reshape(-1)
+        j = idx.narrow(a, 1, m).reshape(-1)
+        c = op.up[a].narrow(a, 0, m).reshape(-1).to(torch.float64)
+        A[i, j] -= c
+        A[j, i] -= c
+    return torch.linalg.pinv(A, hermitian=True).to(op.diag.dtype)
+
+
+def _dot(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float(torch.sum(a * b, dtype=torch.float64))
+
+
+def pcg(op: Operator, b: torch.Tensor, tol: float, max_iter: int, precond: str = "mg"):
+    """Preconditioned CG for A x = b. Stops when max|r| ≤ tol · max|b|.
+
+    Returns ``(x, iterations, relative residual)``.
+    """
+    if precond == "mg":
+        mg = Multigrid(op)
+        M = mg.vcycle
+    elif precond == "jacobi":
+        M = lambda r: r * op.inv_diag  # noqa: E731
+    elif precond == "none":
+        M = lambda r: r  # noqa: E731
+    else:
+        raise ValueError(f"unknown preconditioner {precond!r}")
+    x = torch.zeros_like(b)
+    bnorm = float(b.abs().max())
+    if bnorm == 0:
+        return x, 0, 0.0
+    r = b.clone()
+    z = M(r)
+    p = z.clone()
+    rz = _dot(r, z)
+    it = 0
+    res = 1.0
+    while it < max_iter:
+        res = float(r.abs().max()) / bnorm
+        if res <= tol:
+            break
+        Ap = op.apply(p)
+        pAp = _dot(p, Ap)
+        if pAp <= 0:
+            break
+        alpha = rz / pAp
+        x += alpha * p
+        r -= alpha * Ap
+        z = M(r)
+        rz_new = _dot(r, z)
+        p = z + (rz_new / rz) * p
+        rz = rz_new
+        it += 1
+    res = float(r.abs().max()) / bnorm
+    return x, it, res
+
+
+@dataclass
+class Projection:
+    """What one projection did: iterations, final relative residual, fluid cells."""
+
+    iterations: int
+    residual: float
+    fluid_cells: int
+
+
+def project(grid: Grid, u: list[torch.Tensor], phi: torch.Tensor, solid: torch.Tensor,
+            tol: float = 1e-5, max_iter: int = 500, precond: str = "mg"):
+    """Make ``u`` divergence-free in the liquid (free surface p = 0 at φ = 0).
+
+    u: face field (m/s), already zero on closed faces; phi: (*shape) m;
+    solid: (*shape) bool. Returns ``(u_new, fluid, Projection)``; faces
+    adjacent to no fluid cell are left as they were (extrapolate them after).
+    """
+    fluid, w = face_weights(grid, phi, solid)
+    op = build_operator(fluid, w)
+    flux = None
+    for a, ua in enumerate(u):
+        n = grid.shape[a]
+        t = ua.narrow(a, 1, n) - ua.narrow(a, 0, n)
+        flux = t if flux is None else flux + t
+    b = torch.where(fluid, -flux, torch.zeros_like(flux))
+    pt, iters, res = pcg(op, b, tol, max_iter, precond)
+    pt = torch.where(fluid, pt, torch.zeros_like(pt))
+    out = []
+    for a, ua in enumerate(u):
+        n = grid.shape[a]
+        g = torch.zeros_like(ua)
+        g.narrow(a, 1, n - 1).copy_(pt.narrow(a, 1, n - 1) - pt.narrow(a, 0, n - 1))
+        out.append(ua - w[a] * g)
+    return out, fluid, Projection(iters, res, int(fluid.sum()))

@@ -1,0 +1,267 @@
+"""Scene files (TOML, see docs/formats.md) and the built-in scenes.
+
+A scene is validated completely on load: any problem raises
+:class:`SceneError` naming the file and the field, so the CLI can answer
+with one line and exit code 2.
+"""
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+import torch
+
+from .flip import Model, Params, State
+from .grid import Grid
+from .solids import Shape, Solids
+
+PRIMITIVES = ("box", "sphere", "cylinder", "halfspace")
+OPERATORS = ("union", "intersection", "difference")
+
+
+class SceneError(ValueError):
+    """Bad scene input: ``source`` (file or scene name), ``fieldname`` and what is wrong."""
+
+    def __init__(self, source: str, fieldname: str, message: str):
+        self.source, self.fieldname, self.message = source, fieldname, message
+        super().__init__(f"{source}: {fieldname}: {message}")
+
+
+@dataclass
+class Scene:
+    """A validated scene: everything needed to build a :class:`Model` and seed particles."""
+
+    name: str
+    dim: int
+    size: tuple[float, ...]
+    dx: float
+    shape: tuple[int, ...]
+    fps: float
+    frames: int
+    params: Params
+    particles_per_cell: int
+    liquids: list[Shape]
+    solids: list[Shape]
+    alpha: float = 0.6
+    seed: int = 0
+    raw: dict = field(default_factory=dict)
+
+    @property
+    def grid(self) -> Grid:
+        return Grid(self.shape, self.dx)
+
+    def model(self, device="cpu", dtype=torch.float32) -> Model:
+        return Model(self.grid, Solids(self.solids, self.grid.size, self.alpha), self.params,
+                     torch.device(device), dtype)
+
+    def with_resolution(self, resolution: int) -> "Scene":
+        raw = dict(self.raw)
+        raw.pop("dx", None)
+        raw["resolution"] = resolution
+        return parse_scene(raw, self.name)
+
+    def with_frames(self, frames: int) -> "Scene":
+        raw = dict(self.raw)
+        raw["frames"] = frames
+        return parse_scene(raw, self.name)
+
+
+def builtin_names() -> list[str]:
+    return sorted(p.name[:-5] for p in resources.files("sim.scenes").iterdir() if p.name.endswith(".toml"))
+
+
+def builtin_description(name: str) -> str:
+    text = resources.files("sim.scenes").joinpath(f"{name}.toml").read_text()
+    first = text.splitlines()[0] if text else ""
+    return first.lstrip("# ").strip()
+
+
+def load_scene(spec: str) -> Scene:
+    """A built-in scene by name, or a TOML file by path."""
+    path = Path(spec)
+    if spec in builtin_names() and not path.exists():
+        text = resources.files("sim.scenes").joinpath(f"{spec}.toml").read_text()
+        source = spec
+    elif path.suffix == ".toml" or path.exists():
+        if not path.is_file():
+            raise SceneError(spec, "file", "no such scene file")
+        try:
+            text = path.read_text()
+        except (OSError, UnicodeDecodeError) as e:
+            raise SceneError(spec, "file", f"cannot read: {e}") from None
+        source = str(path)
+    else:
+        raise SceneError(spec, "scene", f"unknown scene; built-ins are {', '.join(builtin_names())}")
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise SceneError(source, "toml", f"malformed TOML: {e}") from None
+    return parse_scene(raw, source)
+
+
+def _num(src, name, value, positive=False, integer=False):
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise SceneError(src, name, f"must be a finite number, got {value!r}")
+    if integer and int(value) != value:
+        raise SceneError(src, name, f"must be an integer, got {value!r}")
+    if positive and value <= 0:
+        raise SceneError(src, name, f"must be positive, got {value!r}")
+    return int(value) if integer else float(value)
+
+
+def _vec(src, name, value, dim, positive=False):
+    if not isinstance(value, list) or len(value) != dim:
+        raise SceneError(src, name, f"must be a list of {dim} numbers, got {value!r}")
+    return [_num(src, f"{name}[{i}]", v, positive) for i, v in enumerate(value)]
+
+
+def parse_shape(src: str, name: str, node, dim: int) -> Shape:
+    """One CSG node: an inline table with exactly one key, a primitive or an operator."""
+    if not isinstance(node, dict) or len(node) != 1:
+        raise SceneError(src, name, f"a shape is a table with one key of {PRIMITIVES + OPERATORS}")
+    kind, body = next(iter(node.items()))
+    where = f"{name}.{kind}"
+    if kind in OPERATORS:
+        if not isinstance(body, list) or len(body) < 2:
+            raise SceneError(src, where, "needs a list of at least two shapes")
+        return Shape(kind, {}, [parse_shape(src, f"{where}[{i}]", c, dim) for i, c in enumerate(body)])
+    if kind not in PRIMITIVES:
+        raise SceneError(src, name, f"unknown shape {kind!r}; use one of {PRIMITIVES + OPERATORS}")
+    if not isinstance(body, dict):
+        raise SceneError(src, where, "must be a table")
+
+    def need(key):
+        if key not in body:
+            raise SceneError(src, f"{where}.{key}", "missing")
+        return body[key]
+
+    if kind == "box":
+        lo, hi = _vec(src, f"{where}.min", need("min"), dim), _vec(src, f"{where}.max", need("max"), dim)
+        if any(h <= l for l, h in zip(lo, hi)):
+            raise SceneError(src, where, "max must exceed min on every axis")
+        return Shape("box", {"min": lo, "max": hi})
+    if kind == "sphere":
+        return Shape("sphere", {"center": _vec(src, f"{where}.center", need("center"), dim),
+                                "radius": _num(src, f"{where}.radius", need("radius"), positive=True)})
+    if kind == "cylinder":
+        if dim != 3:
+            raise SceneError(src, where, "cylinder is 3D only (use sphere for a disc in 2D)")
+        axis = _num(src, f"{where}.axis", need("axis"), integer=True)
+        if axis not in (0, 1, 2):
+            raise SceneError(src, f"{where}.axis", "must be 0, 1 or 2")
+        height = body.get("height")
+        return Shape("cylinder", {"center": _vec(src, f"{where}.center", need("center"), dim),
+                                  "radius": _num(src, f"{where}.radius", need("radius"), positive=True),
+                                  "axis": axis,
+                                  "height": None if height is None else _num(src, f"{where}.height", height, positive=True)})
+    normal = _vec(src, f"{where}.normal", need("normal"), dim)
+    if all(c == 0 for c in normal):
+        raise SceneError(src, f"{where}.normal", "must not be zero")
+    return Shape("halfspace", {"normal": normal, "point": _vec(src, f"{where}.point", need("point"), dim)})
+
+
+KNOWN_KEYS = {"dim", "size", "dx", "resolution", "fps", "frames", "gravity", "flip_ratio", "particles_per_cell",
+              "liquid", "solid", "cfl", "pressure_tol", "alpha", "seed", "name", "preconditioner"}
+
+
+def parse_scene(raw: dict, source: str) -> Scene:
+    """Validate a scene table (parsed TOML) into a :class:`Scene`."""
+    src = source
+    unknown = sorted(set(raw) - KNOWN_KEYS)
+    if unknown:
+        raise SceneError(src, unknown[0], f"unknown key; known keys are {', '.join(sorted(KNOWN_KEYS))}")
+    if "dim" not in raw:
+        raise SceneError(src, "dim", "missing")
+    dim = _num(src, "dim", raw["dim"], integer=True)
+    if dim not in (2, 3):
+        raise SceneError(src, "dim", f"must be 2 or 3, got {dim}")
+    if "size" not in raw:
+        raise SceneError(src, "size", "missing")
+    size = _vec(src, "size", raw["size"], dim, positive=True)
+    if ("dx" in raw) == ("resolution" in raw):
+        raise SceneError(src, "dx", "give exactly one of dx or resolution")
+    if "dx" in raw:
+        dx = _num(src, "dx", raw["dx"], positive=True)
+    else:
+        res = _num(src, "resolution", raw["resolution"], positive=True, integer=True)
+        dx = max(size) / res
+    shape = tuple(max(2, round(s / dx)) for s in size)
+    if math.prod(shape) > 512 ** 3:
+        raise SceneError(src, "dx", f"grid {shape} is too large")
+    for key in ("fps", "frames"):
+        if key not in raw:
+            raise SceneError(src, key, "missing")
+    fps = _num(src, "fps", raw["fps"], positive=True)
+    frames = _num(src, "frames", raw["frames"], positive=True, integer=True)
+    gravity = _vec(src, "gravity", raw.get("gravity", [0.0, -9.81] if dim == 2 else [0.0, -9.81, 0.0]), dim)
+    flip = _num(src, "flip_ratio", raw.get("flip_ratio", 0.97))
+    if not 0 <= flip <= 1:
+        raise SceneError(src, "flip_ratio", f"must be in [0, 1], got {flip}")
+    ppc = _num(src, "particles_per_cell", raw.get("particles_per_cell", 4 if dim == 2 else 8), positive=True, integer=True)
+    precond = raw.get("preconditioner", "mg")
+    if precond not in ("mg", "jacobi"):
+        raise SceneError(src, "preconditioner", "must be 'mg' or 'jacobi'")
+    params = Params(gravity=tuple(gravity), flip_ratio=flip,
+                    cfl=_num(src, "cfl", raw.get("cfl", 1.0), positive=True),
+                    pressure_tol=_num(src, "pressure_tol", raw.get("pressure_tol", 1e-5), positive=True),
+                    preconditioner=precond)
+    alpha = _num(src, "alpha", raw.get("alpha", 0.6), positive=True)
+    if alpha > 1:
+        raise SceneError(src, "alpha", "must be in (0, 1]")
+
+    def shapes(key):
+        items = raw.get(key, [])
+        if not isinstance(items, list):
+            raise SceneError(src, key, f"use [[{key}]] tables")
+        return [parse_shape(src, f"{key}[{i}]", node, dim) for i, node in enumerate(items)]
+
+    liquids, solids = shapes("liquid"), shapes("solid")
+    if not liquids:
+        raise SceneError(src, "liquid", "a scene needs at least one [[liquid]] region")
+    scene = Scene(name=str(raw.get("name", Path(source).stem)), dim=dim, size=tuple(size), dx=dx, shape=shape,
+                  fps=fps, frames=frames, params=params, particles_per_cell=ppc, liquids=liquids,
+                  solids=solids, alpha=alpha, seed=_num(src, "seed", raw.get("seed", 0), integer=True),
+                  raw=dict(raw))
+    for i, liq in enumerate(liquids):
+        if _count_inside(scene, liq) == 0:
+            raise SceneError(src, f"liquid[{i}]", "lies outside the domain or inside solids (no liquid cell)")
+    return scene
+
+
+def _count_inside(scene: Scene, shape: Shape) -> int:
+    grid = scene.grid
+    c = grid.cell_centers().reshape(-1, scene.dim)
+    solids = Solids(scene.solids, grid.size, scene.alpha)
+    return int(((shape.sdf(c, scene.alpha) < 0) & (solids.sdf(c) > 0)).sum())
+
+
+def seed_particles(scene: Scene, device="cpu", dtype=torch.float32) -> State:
+    """Jittered samples in the liquid regions, outside solids; deterministic for ``scene.seed``.
+
+    With ``particles_per_cell`` = 2^d the samples are stratified (one per
+    sub-cell), otherwise uniform in each cell. Samples are tested
+    individually against the liquid and solid shapes.
+    """
+    grid = scene.grid
+    d, ppc = scene.dim, scene.particles_per_cell
+    gen = torch.Generator().manual_seed(scene.seed)
+    cells = grid.cell_centers(dtype=torch.float64).reshape(-1, d) - 0.5 * grid.dx
+    sub = round(ppc ** (1 / d))
+    if sub ** d == ppc:
+        import itertools
+        offs = torch.tensor(list(itertools.product(range(sub), repeat=d)), dtype=torch.float64)
+        jitter = torch.rand((cells.shape[0], ppc, d), generator=gen, dtype=torch.float64)
+        local = (offs[None] + jitter) / sub
+    else:
+        local = torch.rand((cells.shape[0], ppc, d), generator=gen, dtype=torch.float64)
+    pts = (cells[:, None, :] + local * grid.dx).reshape(-1, d)
+    inside = torch.zeros(pts.shape[0], dtype=torch.bool)
+    for liq in scene.liquids:
+        inside |= liq.sdf(pts, scene.alpha) < 0
+    solids = Solids(scene.solids, grid.size, scene.alpha)
+    inside &= solids.sdf(pts) > 0.05 * grid.dx
+    x = pts[inside].to(device=device, dtype=dtype)
+    return State(x, torch.zeros_like(x), 0.0)

@@ -1,0 +1,148 @@
+"""Solid obstacles as CSG trees with the smooth R-function signed distance (§6).
+
+A shape is a tree of primitives (``box``, ``sphere``, ``cylinder``,
+``halfspace``) combined by ``union``, ``intersection`` and ``difference``.
+Each node maps points (N, d) in metres to a signed distance (N,) in metres,
+negative inside. Unions and intersections use Pasko et al.'s R-functions as in
+the paper's §6 with smoothing ``alpha`` (0.6 by default; 1 gives min/max, the
+exact distance outside a union of convex primitives).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+
+def r_union(a: torch.Tensor, b: torch.Tensor, alpha: float) -> torch.Tensor:
+    """φ_{A∪B} of §6."""
+    return (a + b - torch.sqrt((a * a + b * b - 2 * alpha * a * b).clamp_min(0))) / (1 + alpha)
+
+
+def r_intersection(a: torch.Tensor, b: torch.Tensor, alpha: float) -> torch.Tensor:
+    """φ_{A∩B} of §6."""
+    return (a + b + torch.sqrt((a * a + b * b - 2 * alpha * a * b).clamp_min(0))) / (1 + alpha)
+
+
+@dataclass
+class Shape:
+    """A CSG node: ``kind`` is a primitive or an operator, ``params`` its data."""
+
+    kind: str
+    params: dict = field(default_factory=dict)
+    children: list["Shape"] = field(default_factory=list)
+
+    def sdf(self, x: torch.Tensor, alpha: float = 0.6) -> torch.Tensor:
+        """Signed distance (N,) metres at points x (N, d) metres."""
+        p = self.params
+        if self.kind == "box":
+            lo = torch.as_tensor(p["min"], dtype=x.dtype, device=x.device)
+            hi = torch.as_tensor(p["max"], dtype=x.dtype, device=x.device)
+            q = (x - (lo + hi) / 2).abs() - (hi - lo) / 2
+            return q.clamp_min(0).norm(dim=-1) + q.max(dim=-1).values.clamp_max(0)
+        if self.kind == "sphere":
+            c = torch.as_tensor(p["center"], dtype=x.dtype, device=x.device)
+            return (x - c).norm(dim=-1) - p["radius"]
+        if self.kind == "cylinder":
+            c = torch.as_tensor(p["center"], dtype=x.dtype, device=x.device)
+            a = p["axis"]
+            rel = x - c
+            radial = torch.cat([rel[:, :a], rel[:, a + 1:]], dim=1).norm(dim=-1) - p["radius"]
+            if p.get("height") is None:
+                return radial
+            along = rel[:, a].abs() - p["height"] / 2
+            q = torch.stack([radial, along], dim=-1)
+            return q.clamp_min(0).norm(dim=-1) + q.max(dim=-1).values.clamp_max(0)
+        if self.kind == "halfspace":
+            n = torch.as_tensor(p["normal"], dtype=x.dtype, device=x.device)
+            n = n / n.norm()
+            pt = torch.as_tensor(p["point"], dtype=x.dtype, device=x.device)
+            return (x - pt) @ n
+        vals = [c.sdf(x, alpha) for c in self.children]
+        if self.kind == "union":
+            out = vals[0]
+            for v in vals[1:]:
+                out = r_union(out, v, alpha)
+            return out
+        if self.kind == "intersection":
+            out = vals[0]
+            for v in vals[1:]:
+                out = r_intersection(out, v, alpha)
+            return out
+        if self.kind == "difference":
+            out = vals[0]
+            for v in vals[1:]:
+                out = r_intersection(out, -v, alpha)
+            return out
+        raise ValueError(f"unknown shape kind {self.kind!r}")
+
+
+class Solids:
+    """The static solid geometry of a scene: the user's obstacles and the domain walls.
+
+    ``sdf(x)`` is the R-function union of every obstacle and the walls (the
+    walls' distance is the distance to the nearest domain face, positive
+    inside the domain), so a free-slip ramp near it covers both.
+    """
+
+    def __init__(self, shapes: list[Shape], size, alpha: float = 0.6):
+        self.shapes = list(shapes)
+        self.size = tuple(float(s) for s in size)
+        self.alpha = alpha
+
+    def obstacles_sdf(self, x: torch.Tensor) -> torch.Tensor:
+        """Distance to the user's obstacles only (+inf where there are none)."""
+        if not self.shapes:
+            return torch.full(x.shape[:1], float("inf"), dtype=x.dtype, device=x.device)
+        out = self.shapes[0].sdf(x, self.alpha)
+        for s in self.shapes[1:]:
+            out = r_union(out, s.sdf(x, self.alpha), self.alpha)
+        return out
+
+    def walls_sdf(self, x: torch.Tensor) -> torch.Tensor:
+        hi = torch.as_tensor(self.size, dtype=x.dtype, device=x.device)
+        return torch.minimum(x, hi - x).min(dim=-1).values
+
+    def sdf(self, x: torch.Tensor) -> torch.Tensor:
+        """Signed distance (N,) to all solids, walls included, negative inside."""
+        walls = self.walls_sdf(x)
+        if not self.shapes:
+            return walls
+        return r_union(self.obstacles_sdf(x), walls, self.alpha)
+
+    def normal(self, x: torch.Tensor, h: float) -> torch.Tensor:
+        """Unit outward normal (N, d) of the solid field by central differences at spacing h."""
+        d = x.shape[1]
+        eye = torch.eye(d, dtype=x.dtype, device=x.device) * h
+        pts = torch.cat([x[None] + eye[:, None], x[None] - eye[:, None]], dim=0).reshape(-1, d)
+        vals = self.sdf(pts).view(2, d, -1)
+        g = ((vals[0] - vals[1]) / (2 * h)).T
+        return g / g.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+    def push_out(self, x: torch.Tensor, v: torch.Tensor, x_safe: torch.Tensor, margin: float, h: float):
+        """Move particles that ended inside a solid back out; remove their inward velocity.
+
+        Newton steps on the solid field take each offending particle to
+        ``sdf = margin``; one still inside after that returns to ``x_safe``
+        (its last position, known to be outside), so no particle is ever left
+        inside a solid. Returns new ``(x, v)``.
+        """
+        x = x.clone()
+        v = v.clone()
+        inside = self.sdf(x) < margin
+        if not bool(inside.any()):
+            return x, v
+        idx = inside.nonzero().squeeze(1)
+        xi = x[idx]
+        for _ in range(4):
+            phi = self.sdf(xi)
+            n = self.normal(xi, h)
+            xi = xi + (margin - phi).clamp_min(0)[:, None] * n
+        n = self.normal(xi, h)
+        still = self.sdf(xi) < 0.5 * margin
+        xi = torch.where(still[:, None], x_safe[idx], xi)
+        vi = v[idx]
+        vn = (vi * n).sum(-1, keepdim=True)
+        v[idx] = vi - vn.clamp_max(0) * n
+        x[idx] = xi
+        return x, v

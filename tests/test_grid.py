@@ -1,0 +1,45 @@
+import torch
+
+from sim.grid import Grid, curl_to_faces, divergence, gradient, shifted
+
+
+def test_shifted_fills_outside():
+    t = torch.arange(4.0)
+    assert shifted(t, 0, 1).tolist() == [1, 2, 3, 0]
+    assert shifted(t, 0, -1, fill=9).tolist() == [9, 0, 1, 2]
+
+
+def test_divergence_of_linear_field_is_exact():
+    g = Grid((4, 3), 0.5)
+    fx, fy = g.face_centers(0), g.face_centers(1)
+    u = [2.0 * fx[..., 0], -3.0 * fy[..., 1]]          # div = 2 - 3 = -1 everywhere
+    assert torch.allclose(divergence(u, g.dx), torch.full(g.shape, -1.0))
+
+
+def test_div_grad_is_the_five_point_laplacian():
+    g = Grid((5, 5), 1.0)
+    p = torch.zeros(g.shape)
+    p[2, 2] = 1.0
+    lap = divergence(gradient(p, g.dx), g.dx)
+    assert lap[2, 2] == -4 and lap[1, 2] == 1 and lap[2, 3] == 1 and lap[0, 0] == 0
+    assert abs(float(lap.sum())) < 1e-6                  # closed boundary: no net flux
+
+
+def test_curl_is_discretely_divergence_free_2d_and_3d():
+    torch.manual_seed(0)
+    psi = torch.randn(7, 6, dtype=torch.float64)
+    assert divergence(curl_to_faces(psi, 0.1), 0.1).abs().max() < 1e-12
+    n = (4, 5, 6)
+    h = [torch.randn(n[0], n[1] + 1, n[2] + 1, dtype=torch.float64),
+         torch.randn(n[0] + 1, n[1], n[2] + 1, dtype=torch.float64),
+         torch.randn(n[0] + 1, n[1] + 1, n[2], dtype=torch.float64)]
+    u = curl_to_faces(h, 0.2)
+    assert [tuple(x.shape) for x in u] == [(5, 5, 6), (4, 6, 6), (4, 5, 7)]
+    assert divergence(u, 0.2).abs().max() < 1e-12
+
+
+def test_curl_of_linear_stream_function_is_uniform_flow():
+    g = Grid((3, 3), 0.25)
+    nodes = torch.stack(torch.meshgrid(torch.arange(4.0), torch.arange(4.0), indexing="ij"), -1) * g.dx
+    u, v = curl_to_faces(2.0 * nodes[..., 1] - 5.0 * nodes[..., 0], g.dx)   # ψ = 2y − 5x → (2, 5)
+    assert torch.allclose(u, torch.full_like(u, 2.0)) and torch.allclose(v, torch.full_like(v, 5.0))

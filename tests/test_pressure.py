@@ -1,0 +1,81 @@
+import pytest
+import torch
+
+from sim.grid import Grid, divergence
+from sim.pressure import Multigrid, build_operator, face_weights, pcg, project
+
+
+def column(theta):
+    """Two identical columns of 3 fluid cells under 1 air cell; surface θ·dx above the top fluid centre."""
+    g = Grid((2, 4), 1.0)
+    phi = torch.tensor([-2.5, -1.5, -0.5, 0.5]) + (0.5 - theta)
+    phi = phi.repeat(2, 1)
+    return g, phi
+
+
+@pytest.mark.parametrize("theta", [0.25, 0.5, 1.0])
+@pytest.mark.parametrize("precond", ["mg", "jacobi"])
+def test_hydrostatic_column_exact_pressure(theta, precond):
+    g, phi = column(theta)
+    assert torch.allclose(phi[0, 2] / (phi[0, 2] - phi[0, 3]), torch.tensor(theta))
+    c = 0.7                                              # g·dt, m/s
+    u = [torch.zeros(g.face_shape(0)), torch.full(g.face_shape(1), -c)]
+    u[1][:, 0] = 0                                       # closed floor
+    solid = torch.zeros(g.shape, dtype=torch.bool)
+    fluid, w = face_weights(g, phi, solid)
+    assert fluid[:, :3].all() and not fluid[:, 3].any()
+    assert torch.allclose(w[1][0], torch.tensor([0.0, 1.0, 1.0, 1 / theta, 0.0]))
+    op = build_operator(fluid, [x.double() for x in w])
+    b = torch.where(fluid, -divergence(u, 1.0), torch.zeros(g.shape)).double()
+    p, it, res = pcg(op, b, 1e-12, 50, precond)
+    expect = torch.tensor([2 + theta, 1 + theta, theta, 0.0], dtype=torch.float64) * c
+    assert torch.allclose(p[0], expect, atol=1e-9) and torch.allclose(p[1], expect, atol=1e-9)
+    un, _, info = project(g, u, phi, solid, tol=1e-7)
+    assert un[1][:, :4].abs().max() < 1e-5               # water at rest: every face velocity vanishes
+
+
+@pytest.mark.parametrize("shape", [(24, 17), (12, 9, 10)])
+def test_projection_leaves_no_divergence_in_fluid(shape, device):
+    torch.manual_seed(0)
+    g = Grid(shape, 0.1)
+    c = g.cell_centers(device)
+    phi = c[..., 1] - 0.55 + 0.15 * torch.sin(7 * c[..., 0])
+    solid = (c - 0.5).norm(dim=-1) < 0.22
+    u = [torch.randn(g.face_shape(a), device=device) for a in range(g.dim)]
+    for a in range(g.dim):
+        n = g.shape[a]
+        u[a].narrow(a, 0, 1).zero_()
+        u[a].narrow(a, n, 1).zero_()
+        closed = solid.narrow(a, 0, n - 1) | solid.narrow(a, 1, n - 1)
+        u[a].narrow(a, 1, n - 1)[closed] = 0
+    un, fluid, info = project(g, u, phi, solid, tol=1e-6)
+    assert info.iterations < 60 and info.residual <= 1e-6
+    div = divergence(un, g.dx) * g.dx
+    before = divergence(u, g.dx) * g.dx
+    assert div[fluid].abs().max() < 1e-5 * before[fluid].abs().max() * 10
+
+
+def test_multigrid_preconditioner_is_symmetric_positive():
+    torch.manual_seed(2)
+    g = Grid((9, 7), 1.0)
+    phi = g.cell_centers()[..., 1] - 5.3
+    fluid, w = face_weights(g, phi.double(), torch.zeros(g.shape, dtype=torch.bool))
+    mg = Multigrid(build_operator(fluid, w), coarse_cells=4)
+    f = fluid.double()
+    a, b = torch.randn(g.shape, dtype=torch.float64) * f, torch.randn(g.shape, dtype=torch.float64) * f
+    assert abs(float((mg.vcycle(a) * b).sum() - (a * mg.vcycle(b)).sum())) < 1e-9
+    assert float((mg.vcycle(a) * a).sum()) > 0
+
+
+def test_multigrid_iterations_grow_slowly_with_resolution():
+    its = []
+    for n in (32, 64, 128):
+        g = Grid((n, n), 1.0 / n)
+        c = g.cell_centers()
+        phi = c[..., 1] - 0.7
+        u = [torch.zeros(g.face_shape(0)), torch.full(g.face_shape(1), -0.1)]
+        u[1][:, 0] = 0
+        u[1][:, -1] = 0
+        _, _, info = project(g, u, phi, torch.zeros(g.shape, dtype=torch.bool), tol=1e-5)
+        its.append(info.iterations)
+    assert its[-1] <= its[0] + 6, its

@@ -1,0 +1,50 @@
+import math
+
+import torch
+
+from sim.solids import Shape, Solids, r_intersection, r_union
+
+
+def pts(*p):
+    return torch.tensor(p, dtype=torch.float64)
+
+
+def test_primitives_exact_distance():
+    box = Shape("box", {"min": [0.0, 0.0], "max": [1.0, 2.0]})
+    assert torch.allclose(box.sdf(pts([0.5, 1.0], [2.0, 1.0], [2.0, 3.0])), pts(-0.5, 1.0, math.sqrt(2)))
+    sph = Shape("sphere", {"center": [0.0, 0.0, 0.0], "radius": 1.0})
+    assert torch.allclose(sph.sdf(pts([0.0, 0.0, 3.0], [0.0, 0.5, 0.0])), pts(2.0, -0.5))
+    cyl = Shape("cylinder", {"center": [0.0, 0.0, 0.0], "radius": 1.0, "axis": 1, "height": 2.0})
+    assert torch.allclose(cyl.sdf(pts([3.0, 0.0, 0.0], [0.0, 5.0, 0.0], [0.0, 0.0, 0.0])), pts(2.0, 4.0, -1.0))
+    hs = Shape("halfspace", {"normal": [0.0, 2.0], "point": [0.0, 1.0]})
+    assert torch.allclose(hs.sdf(pts([5.0, 3.0], [0.0, 0.0])), pts(2.0, -1.0))
+
+
+def test_r_functions_match_paper_formula_and_alpha_one_is_min_max():
+    a, b = pts(0.3, -0.2, 1.0), pts(-0.1, 0.4, 2.0)
+    alpha = 0.6
+    expect = (a + b - torch.sqrt(a * a + b * b - 2 * alpha * a * b)) / (1 + alpha)
+    assert torch.allclose(r_union(a, b, alpha), expect)
+    assert torch.allclose(r_union(a, b, 1.0), torch.minimum(a, b))
+    assert torch.allclose(r_intersection(a, b, 1.0), torch.maximum(a, b))
+    # the zero set is that of the exact union/intersection for any alpha
+    assert float(r_union(pts(0.0), pts(0.7), alpha)) == 0.0
+
+
+def test_csg_difference_and_sign():
+    notch = Shape("difference", {}, [Shape("box", {"min": [0.0, 0.0], "max": [2.0, 1.0]}),
+                                     Shape("sphere", {"center": [1.0, 1.0], "radius": 0.5})])
+    s = notch.sdf(pts([0.2, 0.2], [1.0, 0.9], [3.0, 0.5]))
+    assert s[0] < 0 and s[1] > 0 and s[2] > 0
+
+
+def test_walls_are_solids_and_push_out_never_leaves_particles_inside():
+    torch.manual_seed(1)
+    solids = Solids([Shape("sphere", {"center": [0.5, 0.5], "radius": 0.2})], [1.0, 1.0])
+    x_safe = torch.tensor([[0.5, 0.9]]).repeat(500, 1)
+    x = torch.rand(500, 2) * 1.2 - 0.1
+    v = torch.randn(500, 2)
+    x2, _ = solids.push_out(x, v, x_safe, margin=1e-3, h=1e-3)
+    assert bool((solids.sdf(x2) >= 0).all())
+    moved = (x2 - x).norm(dim=1) > 0
+    assert bool((solids.sdf(x[~moved]) >= 1e-3).all())

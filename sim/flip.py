@@ -132,7 +132,7 @@ def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) ->
         du = force(state, model, u, dt)
         u = [ua + da for ua, da in zip(u, du)]
     u = apply_boundaries(model, u)
-    phi = particle_levelset(grid, state.x)
+    phi = particle_levelset(grid, state.x, kernel="linear")
     _sync(dev)
     t1 = time.perf_counter()
     u, fluid, proj = project(grid, u, phi, model.solid_cells, p.pressure_tol, p.pressure_max_iter, p.preconditioner)

@@ -7,22 +7,36 @@ from __future__ import annotations
 import torch
 
 from .grid import Grid, shifted
-from .transfer import splat, stencil
+from .transfer import quadratic_stencil, splat, stencil
 
 FAR = 1e3  # "no information" distance, in cells
 
 
-def particle_levelset(grid: Grid, x: torch.Tensor, radius: float = 0.38) -> torch.Tensor:
-    """Zhu & Bridson (2005) particle level set with a tent kernel of one cell.
+def particle_levelset(grid: Grid, x: torch.Tensor, kernel: str = "quadratic") -> torch.Tensor:
+    """Zhu & Bridson (2005) particle level set.
 
     φ(c) = |c − x̄(c)| − r, x̄ the kernel-weighted mean of the particles near
-    cell centre c and r = ``radius`` · dx (0.38 puts the zero crossing of a
-    flat, uniformly seeded surface within a few hundredths of a cell of the
-    particles' boundary). Cells no particle reaches get +FAR·dx. Only the sign
-    and the values next to the interface are meaningful; call
-    :func:`redistance` for a distance field.
+    cell centre c. Two kernels:
+
+    - ``"quadratic"`` (B-spline, support 1.5 cells, r = 0.5·dx): the liquid's
+      shape for measuring, editing and rendering. The level-set volume of a
+      dam break stays within about 1 % as its particles disorder.
+    - ``"linear"`` (tent, support 1 cell, r = 0.38·dx): the simulator's free
+      surface for the pressure solve. It hugs the particles; the wider kernel
+      there let the liquid spread (+5 % volume over a 2 s dam break), while
+      as a measure the tent loses 6 % (holes open between scattered particles).
+
+    Cells no particle reaches get +FAR·dx. Only the sign and the values next
+    to the interface are meaningful; call :func:`redistance` for a distance field.
     """
-    idx, w = stencil(x, grid.dx, grid.shape, [0.5] * grid.dim)
+    if kernel == "quadratic":
+        idx, w = quadratic_stencil(x, grid.dx, grid.shape, [0.5] * grid.dim)
+        radius = 0.5
+    elif kernel == "linear":
+        idx, w = stencil(x, grid.dx, grid.shape, [0.5] * grid.dim)
+        radius = 0.38
+    else:
+        raise ValueError(f"unknown kernel {kernel!r}")
     wsum = splat(idx, w, None, grid.shape)
     mean = torch.stack([splat(idx, w, x[:, a], grid.shape) for a in range(grid.dim)], dim=-1)
     centers = grid.cell_centers(x.device, x.dtype)

@@ -6,6 +6,8 @@ the samples sit at cell centres, 0 on the axis normal to a face grid).
 """
 from __future__ import annotations
 
+import itertools
+
 import torch
 
 from .grid import Grid, corner_offsets
@@ -27,11 +29,35 @@ def stencil(x: torch.Tensor, dx: float, shape: tuple[int, ...], offset) -> tuple
     corners = corner_offsets(d, x.device)                       # (K, d)
     cidx = base[:, None, :] + corners[None]                     # (N, K, d)
     w = torch.where(corners[None].bool(), frac[:, None, :], 1.0 - frac[:, None, :]).prod(-1)
-    strides = torch.ones(d, dtype=torch.long, device=x.device)
+    return _flatten(cidx, shape), w
+
+
+def quadratic_stencil(x: torch.Tensor, dx: float, shape: tuple[int, ...], offset) -> tuple[torch.Tensor, torch.Tensor]:
+    """Quadratic B-spline stencil (3**d samples, support 1.5 cells) on a sample lattice.
+
+    Returns ``idx`` (N, 3**d) and ``w`` (N, 3**d); samples outside the lattice
+    get weight 0 (weights then sum to less than 1 near the boundary).
+    """
+    d = x.shape[1]
+    dims = torch.tensor(shape, device=x.device)
+    q = x / dx - torch.as_tensor(offset, dtype=x.dtype, device=x.device)
+    base = torch.floor(q + 0.5).long() - 1
+    offs = torch.tensor(list(itertools.product(range(3), repeat=d)), device=x.device)
+    cidx = base[:, None, :] + offs[None]                        # (N, K, d)
+    t = (q[:, None, :] - cidx.to(x.dtype)).abs()
+    w = torch.where(t < 0.5, 0.75 - t * t, 0.5 * (1.5 - t).clamp_min(0) ** 2).prod(-1)
+    inside = ((cidx >= 0) & (cidx < dims)).all(-1)
+    w = w * inside
+    cidx = torch.minimum(cidx.clamp_min(0), dims - 1)
+    return _flatten(cidx, shape), w
+
+
+def _flatten(cidx: torch.Tensor, shape) -> torch.Tensor:
+    d = cidx.shape[-1]
+    strides = torch.ones(d, dtype=torch.long, device=cidx.device)
     for a in range(d - 2, -1, -1):
         strides[a] = strides[a + 1] * shape[a + 1]
-    idx = (cidx * strides).sum(-1)
-    return idx, w
+    return (cidx * strides).sum(-1)
 
 
 def face_offset(dim: int, axis: int) -> list[float]:

@@ -1,0 +1,67 @@
+import math
+
+import torch
+
+from sim.grid import Grid
+from sim.levelset import erode, dilate, opening, particle_levelset, redistance, volume
+
+
+def test_redistance_restores_plane_distance_exactly():
+    g = Grid((16, 20), 0.1)
+    c = g.cell_centers(dtype=torch.float64)
+    exact = c[..., 1] - 0.93
+    d = redistance(7.0 * exact, g.dx)                    # same zero set, wrong slope
+    assert torch.allclose(d, exact, atol=1e-9)
+
+
+def test_redistance_of_circle_is_within_a_fraction_of_a_cell():
+    g = Grid((40, 40), 0.025)
+    c = g.cell_centers(dtype=torch.float64)
+    exact = (c - 0.5).norm(dim=-1) - 0.3
+    d = redistance(exact ** 3 + exact, g.dx)
+    band = exact.abs() < 4 * g.dx                        # first-order scheme: error grows with distance
+    assert (d - exact)[band].abs().max() < 0.25 * g.dx
+    assert (d - exact).abs().max() < 1.0 * g.dx
+
+
+def test_erode_dilate_shift_the_surface_by_whole_cells():
+    g = Grid((40, 40), 0.025)
+    c = g.cell_centers(dtype=torch.float64)
+    phi = (c - 0.5).norm(dim=-1) - 0.3
+    band = phi.abs() < 6 * g.dx
+    assert (erode(phi, g.dx, 3) - (phi + 3 * g.dx))[band].abs().max() < 0.3 * g.dx
+    assert (dilate(phi, g.dx, 2) - (phi - 2 * g.dx))[band].abs().max() < 0.3 * g.dx
+
+
+def test_opening_removes_splash_and_keeps_body():
+    g = Grid((48, 48), 1 / 48)
+    c = g.cell_centers(dtype=torch.float64)
+    body = c[..., 1] - 0.4
+    drop = (c - torch.tensor([0.5, 0.8], dtype=torch.float64)).norm(dim=-1) - 1.5 * g.dx
+    phi = redistance(torch.minimum(body, drop), g.dx)
+    o = opening(phi, g.dx, 3)
+    assert o[24, 38] > 0                                  # the small drop is gone
+    assert o[24, 10] < 0 and abs(volume(o, g.dx) - volume(redistance(body, g.dx), g.dx)) < 2 * g.dx
+
+
+def test_volume_of_box_level_set():
+    g = Grid((10, 10, 10), 0.1)
+    c = g.cell_centers(dtype=torch.float64)
+    phi = c[..., 1] - 0.37                                # liquid below y = 0.37
+    assert math.isclose(volume(phi, g.dx), 0.37, rel_tol=1e-9)
+
+
+def test_particle_levelset_zero_crossing_near_particle_boundary():
+    g = Grid((16, 16), 1 / 16)
+    n = 2 * 16
+    s = (torch.arange(n, dtype=torch.float64) + 0.5) / n
+    xs, ys = torch.meshgrid(s, s[: n // 2], indexing="ij")          # fills y < 0.5 at 4 per cell
+    x = torch.stack([xs.reshape(-1), ys.reshape(-1)], -1)
+    phi = particle_levelset(g, x)
+    col = phi[8]
+    k = int((col < 0).sum()) - 1                                    # last liquid cell
+    y0 = (k + 0.5) / 16
+    y1 = (k + 1.5) / 16
+    surface = y0 + (y1 - y0) * col[k] / (col[k] - col[k + 1])
+    assert abs(float(surface) - 0.5) < 0.15 / 16
+    assert math.isclose(volume(redistance(phi, g.dx), g.dx), 0.5, rel_tol=0.02)

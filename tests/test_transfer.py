@@ -1,0 +1,36 @@
+import torch
+
+from sim.grid import Grid
+from sim.transfer import g2p, p2g, sample_cells, splat, stencil
+
+
+def test_stencil_weights_sum_to_one_and_splat_conserves_mass():
+    torch.manual_seed(0)
+    x = torch.rand(1000, 3, dtype=torch.float64)
+    idx, w = stencil(x, 0.1, (10, 10, 10), [0.5, 0.5, 0.5])
+    assert torch.allclose(w.sum(1), torch.ones(1000, dtype=torch.float64))
+    assert abs(float(splat(idx, w, None, (10, 10, 10)).sum()) - 1000) < 1e-9
+
+
+def test_g2p_reproduces_linear_fields_exactly():
+    g = Grid((6, 5, 4), 0.2)
+    u = [g.face_centers(a, dtype=torch.float64) @ torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64) + a
+         for a in range(3)]
+    torch.manual_seed(1)
+    size = torch.tensor(g.size, dtype=torch.float64)
+    x = g.dx / 2 + torch.rand(200, 3, dtype=torch.float64) * (size - g.dx)   # inside every sample lattice
+    v = g2p(g, u, x)
+    expect = (x @ torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64))[:, None] + torch.arange(3.0, dtype=torch.float64)
+    assert torch.allclose(v, expect, atol=1e-12)
+    f = g.cell_centers(dtype=torch.float64)[..., 0] * 3
+    assert torch.allclose(sample_cells(g, f, x), 3 * x[:, 0], atol=1e-12)
+
+
+def test_p2g_of_uniform_velocity_is_uniform_where_particles_are():
+    torch.manual_seed(2)
+    g = Grid((8, 8), 0.125)
+    x = torch.rand(5000, 2)
+    v = torch.tensor([[0.3, -1.2]]).repeat(5000, 1)
+    u, w = p2g(g, x, v)
+    for a, val in enumerate((0.3, -1.2)):
+        assert torch.allclose(u[a][w[a] > 0], torch.tensor(val), atol=1e-6)

@@ -12,6 +12,8 @@ from pathlib import Path
 from sim.scene import SceneError, builtin_description, builtin_names, load_scene
 from sim.sequence import Sequence, SequenceError
 
+from .session import SessionError
+
 
 class InputError(ValueError):
     """Bad user input found by the CLI itself: ``where`` names the file/field."""
@@ -122,6 +124,29 @@ def cmd_render(args) -> int:
     return 0
 
 
+def cmd_edit(args) -> int:
+    from .edit import edit_sequence, sequence_model
+    from .session import load_session
+
+    seq = Sequence.open(args.seq, require_complete=True)
+    _, model = sequence_model(seq)
+    session = load_session(args.session, model, seq.frames_written)
+    bar = _progress_bar(len(session.edits), 0, "edits")
+
+    def progress(i, rep):
+        bar.update(1)
+        print(f"edit {i} (frame {rep['frame']}, {rep['kind']}): {rep.get('status')}, "
+              f"{rep.get('iterations', 0)} iterations, objective {rep.get('objective_before', 0):.4g} -> "
+              f"{rep.get('objective_after', 0):.4g}, solve {rep.get('solve_ms', 0):.0f} ms, "
+              f"warp {rep['warp_ms']:.0f} ms, volume change {100 * rep['volume_change']:+.2f}%")
+
+    report = edit_sequence(seq, session, Path(args.out), args.keyframe_only, progress)
+    bar.close()
+    failed = [r for r in report["edits"] if str(r.get("status", "")).startswith("failed")]
+    print(f"wrote {args.out} ({len(report['edits'])} edits, {len(failed)} failed)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="liquidctl", description="Simulate and edit liquid animations.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -146,6 +171,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--width", type=int, default=960)
     s.add_argument("--height", type=int, default=540)
     s.set_defaults(func=cmd_render)
+    s = sub.add_parser("edit", help="apply an edit session to a sequence, writing a new sequence")
+    s.add_argument("seq")
+    s.add_argument("session", help="edit session JSON (docs/session.md)")
+    s.add_argument("--out", required=True, help="new sequence directory (never the input)")
+    s.add_argument("--keyframe-only", action="store_true", help="edit the keyframes only (no propagation)")
+    s.set_defaults(func=cmd_edit)
     return p
 
 
@@ -154,7 +185,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except (SceneError, SequenceError, InputError) as e:
+    except (SceneError, SequenceError, SessionError, InputError) as e:
         print(f"liquidctl: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -101,7 +101,7 @@ class Solids:
 
     def walls_sdf(self, x: torch.Tensor) -> torch.Tensor:
         hi = torch.as_tensor(self.size, dtype=x.dtype, device=x.device)
-        return torch.minimum(x, hi - x).min(dim=-1).values
+        return torch.minimum(x, hi - x).amin(dim=-1)
 
     def sdf(self, x: torch.Tensor) -> torch.Tensor:
         """Signed distance (N,) to all solids, walls included, negative inside."""

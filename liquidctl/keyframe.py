@@ -1,0 +1,112 @@
+"""Keyframe design (Algorithm 1): controls on frame K → optimised V → post-warped frame."""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+
+from sim.flip import Model
+from sim.levelset import particle_levelset, redistance, volume
+
+from .basis import BasisField, n_params
+from .controls import Control, basis_centres
+from .deform import post_warp
+from .lm import levenberg_marquardt
+from .objective import make_residual
+from .preprocess import Frame, preprocess
+
+
+@dataclass
+class EditParams:
+    """User parameters of one edit (the session's ``params``; see docs/session.md)."""
+
+    f0: float = 0.5             # locality: minimum fade rate, 1/cells (Fig. 7)
+    width: float = 4.0          # 3D stroke patch width W, cells
+    depth_alpha: float = 1.0    # 3D depth fall-off α (Fig. 15)
+    w_r: float = 0.01           # eq. 8 weight
+    w_l: float = 0.1            # eq. 9 weight
+    w_a: float = 1e-3           # axis regularisation (not in the paper; keeps far liquid still)
+    n_a: int = 10               # Euler steps of D⁻¹
+    n_bases: int = 10           # cap on force bases
+    window: int = 50            # w of §5.1
+    ramp_slope: float = 1.0     # F'(1) of §5.1
+    warp_steps: int = 20        # RK4 steps of the post-warp
+    epsilon: float = 2.0        # solid ramp thickness, cells
+    max_iter: int = 100
+    gtol: float = 1e-3
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "EditParams":
+        return cls(**d)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def initial_theta(centres: torch.Tensor, dim: int) -> torch.Tensor:
+    """Bases at the centres with zero axes (V = 0, D = identity) and f² = 0.1."""
+    theta = torch.zeros(centres.shape[0], n_params(dim), dtype=centres.dtype, device=centres.device)
+    theta[:, :dim] = centres
+    theta[:, -1] = math.sqrt(0.1)
+    return theta
+
+
+@dataclass
+class KeyframeResult:
+    x: torch.Tensor            # (N, d) m, the post-warped frame
+    theta: torch.Tensor        # (N_bases, k) basis parameters (cells)
+    report: dict
+
+
+def solve_controls(model: Model, frame: Frame, controls: list[Control], params: EditParams):
+    """Optimise the bases for ``controls`` on a preprocessed frame: (θ, LMReport)."""
+    dt = torch.float64
+    field = BasisField(model.solids, model.grid.dx, model.grid.dim, params.f0, params.epsilon)
+    controls = [Control(c.kind, c.points.to(dt), c.target, None if c.source is None else c.source.to(dt),
+                        None if c.laplacian is None else c.laplacian.to(dt)) for c in controls]
+    distance = {k: v.to(dt) for k, v in frame.distance.items()}
+    theta0 = initial_theta(basis_centres(controls, params.n_bases), model.grid.dim)
+    fun = make_residual(field, distance, controls, params.n_a, params.w_r, params.w_l, params.w_a)
+    return levenberg_marquardt(fun, theta0, params.max_iter, params.gtol)
+
+
+def mean_spacing(x: torch.Tensor) -> float:
+    """Mean nearest-neighbour distance of a particle set (m)."""
+    from scipy.spatial import cKDTree
+
+    pts = x.detach().cpu().double().numpy()
+    d, _ = cKDTree(pts).query(pts, k=2)
+    return float(np.mean(d[:, 1]))
+
+
+def warp(model: Model, params: EditParams, theta: torch.Tensor, x: torch.Tensor, fraction: float = 1.0) -> torch.Tensor:
+    field = BasisField(model.solids, model.grid.dx, model.grid.dim, params.f0, params.epsilon)
+    return post_warp(field, theta, x, params.warp_steps, model.solids, fraction)
+
+
+def edit_keyframe(model: Model, x: torch.Tensor, controls: list[Control], params: EditParams,
+                  theta: torch.Tensor | None = None, frame: Frame | None = None) -> KeyframeResult:
+    """Algorithm 1 on frame particles x (N, d) m. With ``theta`` given the solve is skipped (replay)."""
+    t0 = time.perf_counter()
+    if theta is None:
+        frame = frame if frame is not None else preprocess(model, x)
+        t1 = time.perf_counter()
+        theta, rep = solve_controls(model, frame, controls, params)
+        solve = rep.as_dict()
+        solve["preprocess_ms"] = (t1 - t0) * 1e3
+    else:
+        solve = {"status": "replayed"}
+    t2 = time.perf_counter()
+    x_new = warp(model, params, theta, x)
+    warp_ms = (time.perf_counter() - t2) * 1e3
+    grid = model.grid
+    v0 = volume(redistance(particle_levelset(grid, x), grid.dx, 8), grid.dx)
+    v1 = volume(redistance(particle_levelset(grid, x_new), grid.dx, 8), grid.dx)
+    s0, s1 = mean_spacing(x), mean_spacing(x_new)
+    report = dict(solve, warp_ms=warp_ms,
+                  volume_change=(v1 - v0) / v0, spacing_change=(s1 - s0) / s0,
+                  max_displacement=float((x_new - x).norm(dim=1).max()) if x.shape[0] else 0.0)
+    return KeyframeResult(x_new, theta, report)

@@ -1,0 +1,87 @@
+"""Dense Levenberg–Marquardt (§4.2 "Interactive Numerical Solver").
+
+Minimises E(θ) = Σ r(θ)² for a residual function that also returns its
+Jacobian. Damping follows Nielsen's rule (gain-ratio driven, doubled on
+rejection); the damping matrix is diag(JᵀJ) floored so parameters that do
+not act yet (a basis axis of zero) stay solvable.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+
+@dataclass
+class LMReport:
+    iterations: int = 0
+    objective_before: float = 0.0
+    objective_after: float = 0.0
+    gradient_norm: float = 0.0
+    solve_ms: float = 0.0
+    status: str = ""
+    history: list = field(default_factory=list)
+
+    def as_dict(self) -> dict:
+        return {"iterations": self.iterations, "objective_before": self.objective_before,
+                "objective_after": self.objective_after, "gradient_norm": self.gradient_norm,
+                "solve_ms": self.solve_ms, "status": self.status}
+
+
+def levenberg_marquardt(fun, theta0: torch.Tensor, max_iter: int = 100, gtol: float = 1e-3,
+                        ftol: float = 1e-6, lam0: float = 1e-3) -> tuple[torch.Tensor, LMReport]:
+    """``fun(θ, jacobian: bool) -> (r (R,), J (R, n) or None)``; θ any shape (solved flat).
+
+    Stops at ``max_iter`` iterations, when ‖∇E‖₂ = ‖2 Jᵀr‖₂ < ``gtol``, or when
+    an accepted step lowers E by less than ``ftol`` relative.
+    """
+    t0 = time.perf_counter()
+    shape = theta0.shape
+    theta = theta0.reshape(-1).clone()
+    r, J = fun(theta.view(shape), True)
+    E = float(r @ r)
+    rep = LMReport(objective_before=E)
+    lam, nu = lam0, 2.0
+    status = "max_iter"
+    for it in range(max_iter):
+        g = J.T @ r
+        gnorm = 2 * float(g.norm())
+        rep.history.append((E, gnorm))
+        if gnorm < gtol:
+            status = "gradient"
+            break
+        A = J.T @ J
+        diag = torch.diagonal(A).clone()
+        diag = torch.maximum(diag, diag.max() * 1e-6 + 1e-12)
+        while True:
+            step = torch.linalg.solve(A + lam * torch.diag(diag), -g)
+            r_new, _ = fun((theta + step).view(shape), False)
+            E_new = float(r_new @ r_new)
+            predicted = float(-(2 * g @ step) - step @ A @ step)
+            if E_new < E and predicted > 0:
+                rho = (E - E_new) / predicted
+                lam *= max(1 / 3, 1 - (2 * rho - 1) ** 3)
+                nu = 2.0
+                break
+            lam *= nu
+            nu *= 2
+            if lam > 1e12:
+                break
+        rep.iterations = it + 1
+        if not (E_new < E):
+            status = "no_progress"
+            break
+        theta = theta + step
+        dE = E - E_new
+        r, J = fun(theta.view(shape), True)
+        E = float(r @ r)
+        if dE < ftol * max(E, 1e-30):
+            status = "converged"
+            break
+    g = J.T @ r
+    rep.gradient_norm = 2 * float(g.norm())
+    rep.objective_after = E
+    rep.status = status if status != "max_iter" or rep.gradient_norm >= gtol else "gradient"
+    rep.solve_ms = (time.perf_counter() - t0) * 1e3
+    return theta.view(shape), rep

@@ -1,0 +1,183 @@
+"""Edit sessions (JSON, docs/session.md): an ordered list of edits, validated on load.
+
+``{"version": 1, "edits": [{"frame": K, "kind": "stroke"|"drag"|"patch", ...}]}``.
+Validation raises :class:`SessionError` naming the file, the edit and the
+field, so the CLI can answer in one line with exit code 2.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import torch
+
+from sim.flip import Model
+
+from .keyframe import EditParams
+
+TARGETS = ("free_surface", "boundary", "medial")
+KINDS = ("stroke", "drag", "patch")
+POSITIVE = ("f0", "width", "depth_alpha", "epsilon", "gtol")
+NON_NEGATIVE = ("w_r", "w_l", "w_a", "ramp_slope")
+INTEGERS = ("n_a", "n_bases", "window", "warp_steps", "max_iter")
+
+
+class SessionError(ValueError):
+    def __init__(self, source, where: str, message: str):
+        self.source, self.where, self.message = str(source), where, message
+        super().__init__(f"{source}: {where}: {message}")
+
+
+@dataclass
+class Edit:
+    """One validated edit; positions are world coordinates (m)."""
+
+    frame: int
+    kind: str
+    params: EditParams
+    target: str | None = None
+    points: list | None = None
+    source: list | None = None          # drag "from"
+    dest: list | None = None            # drag "to"
+    solution: dict | None = None
+    raw: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        out = dict(self.raw)
+        out["params"] = self.params.as_dict()
+        if self.solution is not None:
+            out["solution"] = self.solution
+        return out
+
+
+@dataclass
+class Session:
+    edits: list[Edit]
+    source: str = "<session>"
+
+    def to_json(self) -> dict:
+        return {"version": 1, "edits": [e.to_json() for e in self.edits]}
+
+    def save(self, path) -> None:
+        from sim.sequence import atomic_write_json
+        atomic_write_json(Path(path), self.to_json())
+
+
+def _points(src, where, value, dim, model: Model | None, min_count: int):
+    if not isinstance(value, list) or len(value) < min_count:
+        raise SessionError(src, where, f"needs at least {min_count} point(s) of {dim} coordinates")
+    for i, p in enumerate(value):
+        if (not isinstance(p, list) or len(p) != dim or
+                not all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in p)):
+            raise SessionError(src, f"{where}[{i}]", f"must be {dim} finite numbers, got {p!r}")
+    if model is not None:
+        pts = torch.tensor(value, dtype=torch.float64)
+        size = torch.tensor(model.grid.size, dtype=torch.float64)
+        out = ((pts < 0) | (pts > size)).any(dim=1)
+        if bool(out.any()):
+            i = int(out.nonzero()[0])
+            raise SessionError(src, f"{where}[{i}]", f"{value[i]} is outside the domain [0, {list(model.grid.size)}]")
+        inside = model.solids.obstacles_sdf(pts) < 0
+        if bool(inside.any()):
+            i = int(inside.nonzero()[0])
+            raise SessionError(src, f"{where}[{i}]", f"{value[i]} is inside a solid")
+    return value
+
+
+def parse_params(src, where, raw) -> EditParams:
+    if raw is None:
+        return EditParams()
+    if not isinstance(raw, dict):
+        raise SessionError(src, where, "must be an object")
+    known = {f.name for f in fields(EditParams)}
+    values = {}
+    for k, v in raw.items():
+        if k not in known:
+            raise SessionError(src, f"{where}.{k}", f"unknown parameter; known: {', '.join(sorted(known))}")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise SessionError(src, f"{where}.{k}", f"must be a finite number, got {v!r}")
+        if k in INTEGERS:
+            if int(v) != v or v < 1:
+                raise SessionError(src, f"{where}.{k}", f"must be a positive integer, got {v!r}")
+            v = int(v)
+        elif k in POSITIVE and v <= 0:
+            raise SessionError(src, f"{where}.{k}", f"must be positive, got {v!r}")
+        elif k in NON_NEGATIVE and v < 0:
+            raise SessionError(src, f"{where}.{k}", f"must not be negative, got {v!r}")
+        values[k] = float(v) if k not in INTEGERS else v
+    return EditParams(**values)
+
+
+def parse_session(obj, source: str = "<session>", model: Model | None = None, n_frames: int | None = None) -> Session:
+    """Validate a parsed session. With ``model``/``n_frames``, positions and frames are checked too."""
+    src = source
+    if not isinstance(obj, dict):
+        raise SessionError(src, "session", "must be a JSON object")
+    if obj.get("version") != 1:
+        raise SessionError(src, "version", f"must be 1, got {obj.get('version')!r}")
+    edits_raw = obj.get("edits")
+    if not isinstance(edits_raw, list) or not edits_raw:
+        raise SessionError(src, "edits", "must be a non-empty list")
+    dim = model.grid.dim if model is not None else None
+    edits = []
+    for i, e in enumerate(edits_raw):
+        w = f"edits[{i}]"
+        if not isinstance(e, dict):
+            raise SessionError(src, w, "must be an object")
+        frame = e.get("frame")
+        if isinstance(frame, bool) or not isinstance(frame, int):
+            raise SessionError(src, f"{w}.frame", f"must be an integer, got {frame!r}")
+        if frame < 0 or (n_frames is not None and frame >= n_frames):
+            raise SessionError(src, f"{w}.frame", f"{frame} is out of range 0..{(n_frames or 1) - 1}")
+        kind = e.get("kind")
+        if kind not in KINDS:
+            raise SessionError(src, f"{w}.kind", f"must be one of {', '.join(KINDS)}, got {kind!r}")
+        params = parse_params(src, f"{w}.params", e.get("params"))
+        d = dim if dim is not None else 3
+        edit = Edit(frame, kind, params, raw={k: v for k, v in e.items() if k not in ("params", "solution")})
+        if kind == "stroke":
+            if e.get("target") not in TARGETS:
+                raise SessionError(src, f"{w}.target", f"must be one of {', '.join(TARGETS)}, got {e.get('target')!r}")
+            edit.target = e["target"]
+            if "pixels" in e:
+                raise SessionError(src, f"{w}.pixels", "screen strokes (pixels + camera) need 3D lifting, which is not built yet; give world \"points\"")
+            if "points" not in e:
+                raise SessionError(src, f"{w}.points", "missing")
+            edit.points = _points(src, f"{w}.points", e["points"], d, model, 2)
+            if dim is not None:
+                p = torch.tensor(edit.points, dtype=torch.float64)
+                if float((p[1:] - p[:-1]).norm(dim=1).sum()) <= 0:
+                    raise SessionError(src, f"{w}.points", "the stroke has zero length")
+        elif kind == "drag":
+            for key in ("from", "to"):
+                if key not in e:
+                    raise SessionError(src, f"{w}.{key}", "missing")
+                if isinstance(e[key], dict):
+                    raise SessionError(src, f"{w}.{key}", "screen drags (pixels + camera) need 3D lifting, which is not built yet; give a world point")
+            edit.source = _points(src, f"{w}.from", [e["from"]], d, model, 1)[0]
+            edit.dest = _points(src, f"{w}.to", [e["to"]], d, model, 1)[0]
+        else:
+            raise SessionError(src, f"{w}.kind", "mesh patch edits are not built yet")
+        sol = e.get("solution")
+        if sol is not None:
+            th = sol.get("theta") if isinstance(sol, dict) else None
+            if not isinstance(th, list) or not th or not all(isinstance(r, list) for r in th):
+                raise SessionError(src, f"{w}.solution.theta", "must be a list of basis parameter rows")
+            edit.solution = sol
+        edits.append(edit)
+    return Session(edits, src)
+
+
+def load_session(path, model: Model | None = None, n_frames: int | None = None) -> Session:
+    path = Path(path)
+    try:
+        obj = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise SessionError(path, "file", "no such file") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise SessionError(path, "file", f"cannot read: {e}") from None
+    except json.JSONDecodeError as e:
+        raise SessionError(path, "json", f"malformed JSON: {e}") from None
+    return parse_session(obj, str(path), model, n_frames)

@@ -30,11 +30,12 @@ class LMReport:
 
 
 def levenberg_marquardt(fun, theta0: torch.Tensor, max_iter: int = 100, gtol: float = 1e-3,
-                        ftol: float = 1e-6, lam0: float = 1e-3) -> tuple[torch.Tensor, LMReport]:
+                        ftol: float = 1e-6, etol: float = 1e-4, lam0: float = 1e-3) -> tuple[torch.Tensor, LMReport]:
     """``fun(θ, jacobian: bool) -> (r (R,), J (R, n) or None)``; θ any shape (solved flat).
 
-    Stops at ``max_iter`` iterations, when ‖∇E‖₂ = ‖2 Jᵀr‖₂ < ``gtol``, or when
-    an accepted step lowers E by less than ``ftol`` relative.
+    Stops at ``max_iter`` iterations, when ‖∇E‖₂ = ‖2 Jᵀr‖₂ < ``gtol``, when
+    an accepted step lowers E by less than ``ftol`` relative, or when E has
+    fallen below ``etol`` times its initial value.
     """
     t0 = time.perf_counter()
     shape = theta0.shape
@@ -76,7 +77,7 @@ def levenberg_marquardt(fun, theta0: torch.Tensor, max_iter: int = 100, gtol: fl
         dE = E - E_new
         r, J = fun(theta.view(shape), True)
         E = float(r @ r)
-        if dE < ftol * max(E, 1e-30):
+        if dE < ftol * max(E, 1e-30) or E < etol * rep.objective_before:
             status = "converged"
             break
     g = J.T @ r

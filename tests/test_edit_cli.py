@@ -1,0 +1,122 @@
+"""``liquidctl edit --keyframe-only`` end to end: sessions, reports, replay, bad input."""
+import hashlib
+import json
+
+import numpy as np
+import pytest
+
+from liquidctl.simulate import simulate
+from sim.scene import load_scene
+from sim.sequence import Sequence
+from test_cli import cli
+
+STROKE = {"frame": 2, "kind": "stroke", "target": "free_surface",
+          "points": [[0.35, 0.41], [0.42, 0.5], [0.5, 0.55], [0.58, 0.5], [0.65, 0.41]]}
+DRAG = {"frame": 1, "kind": "drag", "from": [0.2, 0.38], "to": [0.22, 0.46]}
+
+
+@pytest.fixture(scope="module")
+def tank_seq(tmp_path_factory):
+    out = tmp_path_factory.mktemp("seq") / "tank"
+    simulate(load_scene("tank2d").with_frames(4), out)
+    return out
+
+
+def digest(path):
+    h = hashlib.sha256()
+    for f in sorted(path.rglob("*")):
+        if f.is_file():
+            h.update(f.name.encode() + f.read_bytes())
+    return h.hexdigest()
+
+
+def write(tmp_path, obj, name="session.json"):
+    p = tmp_path / name
+    p.write_text(json.dumps(obj) if not isinstance(obj, str) else obj)
+    return p
+
+
+def test_edit_writes_new_sequence_report_and_replays_identically(tank_seq, tmp_path):
+    before = digest(tank_seq)
+    sess = write(tmp_path, {"version": 1, "edits": [STROKE, DRAG]})
+    rc, out, err = cli("edit", tank_seq, sess, "--out", tmp_path / "ed", "--keyframe-only")
+    assert rc == 0, err
+    assert digest(tank_seq) == before                                   # the input is untouched
+    ed = Sequence.open(tmp_path / "ed", require_complete=True)
+    assert ed.manifest["parent"] == str(tank_seq.resolve()) and ed.manifest["session"] == "session.json"
+    report = json.loads((tmp_path / "ed" / "report.json").read_text())["edits"]
+    for r in report:
+        for key in ("iterations", "objective_before", "objective_after", "gradient_norm", "solve_ms",
+                    "warp_ms", "volume_change", "max_displacement"):
+            assert key in r
+        assert r["objective_after"] < r["objective_before"]
+    parent = Sequence.open(tank_seq)
+    for k in (0, 3):                                                    # unedited frames are the parent's
+        assert (tmp_path / "ed" / "frames" / f"{k:06d}.npz").read_bytes() == \
+               (tank_seq / "frames" / f"{k:06d}.npz").read_bytes()
+    for k in (1, 2):                                                    # same particles, same order, moved
+        a, b = parent.read_frame(k)["x"], ed.read_frame(k)["x"]
+        assert a.shape == b.shape and np.abs(a - b).max() > 0.02
+    saved = json.loads((tmp_path / "ed" / "session.json").read_text())
+    assert all("theta" in e["solution"] for e in saved["edits"])
+    rc, out, err = cli("edit", tank_seq, tmp_path / "ed" / "session.json", "--out", tmp_path / "re", "--keyframe-only")
+    assert rc == 0 and "replayed" in out, err
+    for k in range(4):
+        assert (tmp_path / "ed" / "frames" / f"{k:06d}.npz").read_bytes() == \
+               (tmp_path / "re" / "frames" / f"{k:06d}.npz").read_bytes()
+    rc, _, err = cli("edit", tank_seq, sess, "--out", tmp_path / "ed", "--keyframe-only")
+    assert rc == 2 and "exists" in err                                  # never overwrites
+
+
+BAD = {
+    "empty stroke": ({**STROKE, "points": []}, "edits[0].points"),
+    "single point": ({**STROKE, "points": [[0.5, 0.5]]}, "edits[0].points"),
+    "outside": ({**STROKE, "points": [[0.5, 0.5], [1.5, 0.5]]}, "edits[0].points[1]"),
+    "nan": ('{"version": 1, "edits": [{"frame": 1, "kind": "drag", "from": [NaN, 0.3], "to": [0.2, 0.4]}]}', "edits[0].from"),
+    "target": ({**STROKE, "target": "surface"}, "edits[0].target"),
+    "kind": ({**STROKE, "kind": "sculpt"}, "edits[0].kind"),
+    "frame": ({**STROKE, "frame": 9}, "edits[0].frame"),
+    "weight": ({**STROKE, "params": {"f0": -1}}, "edits[0].params.f0"),
+    "w_r": ({**STROKE, "params": {"w_r": -0.5}}, "edits[0].params.w_r"),
+    "n_a": ({**STROKE, "params": {"n_a": 0}}, "edits[0].params.n_a"),
+    "json": ("{\"version\": 1, \"edits\": [", "json"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_session_exits_2_naming_edit_and_field(tank_seq, tmp_path, case):
+    edit, where = BAD[case]
+    obj = edit if isinstance(edit, str) else {"version": 1, "edits": [edit]}
+    sess = write(tmp_path, obj)
+    rc, _, err = cli("edit", tank_seq, sess, "--out", tmp_path / "o", "--keyframe-only")
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and where in lines[0] and str(sess) in lines[0], err
+    assert not (tmp_path / "o").exists()
+
+
+def test_points_inside_a_solid_are_rejected(tmp_path):
+    scene = tmp_path / "s.toml"
+    scene.write_text("dim = 2\nsize = [1.0, 1.0]\nresolution = 16\nfps = 30\nframes = 2\n"
+                     "[[liquid]]\nbox = { min = [0.0, 0.0], max = [1.0, 0.4] }\n"
+                     "[[solid]]\nbox = { min = [0.4, 0.5], max = [0.6, 0.7] }\n")
+    rc, _, err = cli("simulate", scene, "--out", tmp_path / "seq")
+    assert rc == 0, err
+    sess = write(tmp_path, {"version": 1, "edits": [{**STROKE, "frame": 1, "points": [[0.3, 0.6], [0.5, 0.6]]}]})
+    rc, _, err = cli("edit", tmp_path / "seq", sess, "--out", tmp_path / "o", "--keyframe-only")
+    assert rc == 2 and "edits[0].points[1]" in err and "inside a solid" in err
+
+
+def test_failed_solve_is_reported_and_frame_left_alone(tmp_path):
+    out = tmp_path / "shallow"
+    scene = tmp_path / "s.toml"
+    scene.write_text("dim = 2\nsize = [1.0, 1.0]\nresolution = 16\nfps = 30\nframes = 2\n"
+                     "[[liquid]]\nbox = { min = [0.0, 0.0], max = [1.0, 0.07] }\n")
+    assert cli("simulate", scene, "--out", out)[0] == 0
+    # a liquid layer one cell deep has no medial particles: nothing for a medial stroke to pull
+    sess = write(tmp_path, {"version": 1, "edits": [{"frame": 1, "kind": "stroke", "target": "medial",
+                                                     "points": [[0.3, 0.5], [0.7, 0.5]]}]})
+    rc, stdout, err = cli("edit", out, sess, "--out", tmp_path / "o", "--keyframe-only")
+    assert rc == 0, err
+    rep = json.loads((tmp_path / "o" / "report.json").read_text())["edits"][0]
+    assert rep["status"].startswith("failed")
+    assert (tmp_path / "o" / "frames" / "000001.npz").read_bytes() == (out / "frames" / "000001.npz").read_bytes()

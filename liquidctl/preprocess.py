@@ -14,7 +14,7 @@ import torch
 from sim.flip import Model
 from sim.grid import shifted
 from sim.levelset import FAR, opening, particle_levelset, redistance
-from sim.transfer import sample_cells, stencil
+from sim.transfer import gather, sample_cells, splat, stencil
 
 SUBSETS = {"boundary": "B", "free_surface": "S", "medial": "M"}
 
@@ -46,9 +46,9 @@ def unsigned_distance(model: Model, points: torch.Tensor, iterations: int | None
     big = FAR * grid.dx
     d = torch.full((_numel(grid.shape),), big, dtype=points.dtype, device=points.device)
     if points.shape[0]:
-        idx, _ = stencil(points, grid.dx, grid.shape, [0.5] * grid.dim)
+        idx = stencil(points, grid.dx, grid.shape, [0.5] * grid.dim).idx
         centers = grid.cell_centers(points.device, points.dtype).reshape(-1, grid.dim)
-        dist = (centers[idx] - points[:, None, :]).norm(dim=-1)
+        dist = (centers[idx] - points[None]).norm(dim=-1)
         d = d.scatter_reduce(0, idx.reshape(-1), dist.reshape(-1), "amin")
     return _propagate(d.view(grid.shape), grid.dx, iterations) / grid.dx
 
@@ -153,14 +153,12 @@ def downsample(model: Model, x: torch.Tensor, phi: torch.Tensor, factor: int = 2
     cand = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, grid.dim)
     cand = cand[sample_cells(grid, phi, cand) < 0]
     # moments of the originals on the coarse lattice (sample points at coarse cell centres)
-    idx, w = stencil(x, H, shape, [0.5] * grid.dim)
-    n = _numel(shape)
-    W = torch.zeros(n, dtype=x.dtype, device=x.device).index_add_(0, idx.reshape(-1), w.reshape(-1))
-    Mx = torch.stack([torch.zeros(n, dtype=x.dtype, device=x.device).index_add_(0, idx.reshape(-1), (w * x[:, a:a + 1]).reshape(-1))
-                      for a in range(grid.dim)], -1)
+    st = stencil(x, H, shape, [0.5] * grid.dim)
+    W = splat(st, None)
+    Mx = torch.stack([splat(st, x[:, a]) for a in range(grid.dim)])
     for _ in range(iterations):
-        ci, cw = stencil(cand, H, shape, [0.5] * grid.dim)
-        wsum = (W[ci] * cw).sum(-1)
-        mean = (Mx[ci] * cw[..., None]).sum(1) / wsum.clamp_min(1e-12)[:, None]
+        cs = stencil(cand, H, shape, [0.5] * grid.dim)
+        wsum = gather(W, cs)
+        mean = gather(Mx, cs).T / wsum.clamp_min(1e-12)[:, None]
         cand = torch.where(wsum[:, None] > 1e-9, mean, cand)
     return cand

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import torch
 
-from .grid import shifted
+from .grid import neighbour_views
 
 
 def extrapolate(field: torch.Tensor, valid: torch.Tensor, layers: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -20,12 +20,8 @@ def extrapolate(field: torch.Tensor, valid: torch.Tensor, layers: int | None = N
         if bool(valid.all()):
             break
         vf = valid.to(field.dtype)
-        total = torch.zeros_like(field)
-        count = torch.zeros_like(field)
-        for a in range(field.dim()):
-            for k in (-1, 1):
-                total += shifted(field * vf, a, k)
-                count += shifted(vf, a, k)
+        total = sum(lo + hi for lo, hi in neighbour_views(field * vf))
+        count = sum(lo + hi for lo, hi in neighbour_views(vf))
         new = (~valid) & (count > 0)
         if not bool(new.any()):
             break

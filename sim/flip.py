@@ -19,7 +19,7 @@ from .grid import Grid
 from .levelset import particle_levelset
 from .pressure import Projection, project
 from .solids import Solids
-from .transfer import g2p, p2g
+from .transfer import face_stencils, g2p, p2g
 
 #: A force hook: ``(state, model, u, dt) -> face velocity increment`` (list of face tensors, m/s).
 Force = Callable[["State", "Model", list, float], list]
@@ -104,10 +104,16 @@ def gravity_force(state: State, model: Model, u, dt: float) -> list[torch.Tensor
     return [torch.full_like(ua, model.params.gravity[a] * dt) for a, ua in enumerate(u)]
 
 
-def advect(model: Model, u: list[torch.Tensor], x: torch.Tensor, v: torch.Tensor, dt: float):
-    """Move particles through the grid velocity (midpoint rule), keeping them out of solids."""
+def advect(model: Model, u: list[torch.Tensor], x: torch.Tensor, v: torch.Tensor, dt: float,
+           u_at_x: torch.Tensor | None = None):
+    """Move particles through the grid velocity (midpoint rule), keeping them out of solids.
+
+    ``u_at_x``: the grid velocity already interpolated at x (N, d), if known.
+    """
     grid = model.grid
-    mid = x + 0.5 * dt * g2p(grid, u, x)
+    if u_at_x is None:
+        u_at_x = g2p(grid, u, x)
+    mid = x + 0.5 * dt * u_at_x
     x_new = x + dt * g2p(grid, u, mid)
     lo = model.margin
     hi = torch.tensor(grid.size, dtype=x.dtype, device=x.device) - model.margin
@@ -125,7 +131,8 @@ def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) ->
     grid = model.grid
     dev = state.x.device
     t0 = time.perf_counter()
-    u, wsum = p2g(grid, state.x, state.v)
+    stencils = face_stencils(grid, state.x)
+    u, wsum = p2g(grid, state.x, state.v, stencils)
     u = extrapolate_faces(u, [w > 0 for w in wsum], p.extrapolate_layers)
     u_old = [ua.clone() for ua in u]
     for force in (gravity_force, *forces):
@@ -141,12 +148,11 @@ def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) ->
     near_fluid = _faces_touching(fluid)
     u = apply_boundaries(model, extrapolate_faces(u, near_fluid, p.extrapolate_layers))
     u_old = extrapolate_faces(u_old, near_fluid, p.extrapolate_layers)
-    pic = g2p(grid, u, state.x)
-    flip = state.v + (pic - g2p(grid, u_old, state.x))
-    v = p.flip_ratio * flip + (1 - p.flip_ratio) * pic
+    pic, delta = g2p(grid, [torch.stack([ua, ua - uo]) for ua, uo in zip(u, u_old)], state.x, stencils)
+    v = p.flip_ratio * (state.v + delta) + (1 - p.flip_ratio) * pic
     _sync(dev)
     t3 = time.perf_counter()
-    x, v = advect(model, u, state.x, v, dt)
+    x, v = advect(model, u, state.x, v, dt, u_at_x=pic)
     _sync(dev)
     t4 = time.perf_counter()
     info = StepInfo(dt, proj, transfer_s=(t1 - t0) + (t3 - t2), pressure_s=t2 - t1, advect_s=t4 - t3)

@@ -76,6 +76,18 @@ def shifted(t: torch.Tensor, axis: int, k: int, fill: float = 0) -> torch.Tensor
     return out
 
 
+def neighbour_views(t: torch.Tensor, fill: float = 0.0) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """For each axis, views of ``t`` shifted by −1 and +1 (``fill`` outside), from one padded copy."""
+    d = t.dim()
+    P = torch.nn.functional.pad(t, (1, 1) * d, value=fill)
+    out = []
+    for a in range(d):
+        lo = tuple(slice(0, -2) if k == a else slice(1, -1) for k in range(d))
+        hi = tuple(slice(2, None) if k == a else slice(1, -1) for k in range(d))
+        out.append((P[lo], P[hi]))
+    return out
+
+
 def divergence(u: list[torch.Tensor], dx: float) -> torch.Tensor:
     """Cell-centred divergence (1/s) of a face field ``u`` (m/s)."""
     div = None

@@ -7,7 +7,7 @@ from __future__ import annotations
 import torch
 
 from .grid import Grid, shifted
-from .transfer import quadratic_stencil, splat, stencil
+from .transfer import cell_stencil, quadratic_stencil, splat
 
 FAR = 1e3  # "no information" distance, in cells
 
@@ -30,15 +30,15 @@ def particle_levelset(grid: Grid, x: torch.Tensor, kernel: str = "quadratic") ->
     to the interface are meaningful; call :func:`redistance` for a distance field.
     """
     if kernel == "quadratic":
-        idx, w = quadratic_stencil(x, grid.dx, grid.shape, [0.5] * grid.dim)
+        st = quadratic_stencil(x, grid.dx, grid.shape, [0.5] * grid.dim)
         radius = 0.5
     elif kernel == "linear":
-        idx, w = stencil(x, grid.dx, grid.shape, [0.5] * grid.dim)
+        st = cell_stencil(grid, x)
         radius = 0.38
     else:
         raise ValueError(f"unknown kernel {kernel!r}")
-    wsum = splat(idx, w, None, grid.shape)
-    mean = torch.stack([splat(idx, w, x[:, a], grid.shape) for a in range(grid.dim)], dim=-1)
+    wsum = splat(st, None)
+    mean = torch.stack([splat(st, x[:, a]) for a in range(grid.dim)], dim=-1)
     centers = grid.cell_centers(x.device, x.dtype)
     has = wsum > 0
     mean = mean / wsum.clamp_min(1e-12)[..., None]

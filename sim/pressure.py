@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .grid import Grid, shifted
+from .grid import Grid, neighbour_views, shifted
 
 THETA_MIN = 0.05
 
@@ -37,14 +37,10 @@ class Operator:
         self.inv_diag = torch.where(self.diag > 0, 1.0 / self.diag.clamp_min(1e-30), torch.zeros_like(self.diag))
 
     def neighbours(self, p: torch.Tensor) -> torch.Tensor:
-        """Σ_j c_ij p_j over the axis neighbours (one zero-padded copy, then views)."""
-        d = p.dim()
-        P = torch.nn.functional.pad(p[None, None] if d == 3 else p[None], (1, 1) * d)[(0,) * (1 if d == 2 else 2)]
+        """Σ_j c_ij p_j over the axis neighbours."""
         s = None
-        for a in range(d):
-            hi = tuple(slice(2, None) if k == a else slice(1, -1) for k in range(d))
-            lo = tuple(slice(0, -2) if k == a else slice(1, -1) for k in range(d))
-            t = self.up[a] * P[hi] + self.down[a] * P[lo]
+        for a, (lo, hi) in enumerate(neighbour_views(p)):
+            t = self.up[a] * hi + self.down[a] * lo
             s = t if s is None else s + t
         return s
 

@@ -1,63 +1,84 @@
-"""Particle ↔ grid transfer with (bi/tri)linear weights on staggered grids.
+"""Particle ↔ grid transfer with B-spline weights on staggered lattices.
 
-Positions ``x`` are (N, d) metres; a sample grid is given by its shape and the
-offset, in cells, of its first sample from the world origin (0.5 on axes where
-the samples sit at cell centres, 0 on the axis normal to a face grid).
+Positions ``x`` are (N, d) metres; a sample lattice is given by its shape and
+the offset, in cells, of its first sample from the world origin (0.5 on axes
+where the samples sit at cell centres, 0 on the axis normal to a face grid).
+A :class:`Stencil` (flat sample indices and weights per particle) is built
+once per particle set and lattice and reused for every transfer on it.
 """
 from __future__ import annotations
 
-import itertools
+from dataclasses import dataclass
 
 import torch
 
-from .grid import Grid, corner_offsets
+from .grid import Grid
 
 
-def stencil(x: torch.Tensor, dx: float, shape: tuple[int, ...], offset) -> tuple[torch.Tensor, torch.Tensor]:
-    """Linear-interpolation stencil of each particle on a sample lattice.
+@dataclass
+class Stencil:
+    """``idx`` (K, N) flat sample indices and ``w`` (K, N) weights on a lattice of ``shape``.
 
-    Returns ``idx`` (N, 2**d) flat sample indices and ``w`` (N, 2**d) weights
-    summing to 1 per particle. Points outside the lattice use the nearest
-    boundary cell of samples (clamped), so the stencil is always valid.
+    Samples-major layout: every product and sum runs over contiguous rows of
+    N particles (with N innermost, broadcasting over tiny axes of 2 or 3 is
+    ~25× slower in torch on a CPU).
     """
-    d = x.shape[1]
-    dims = torch.tensor(shape, device=x.device)
-    q = x / dx - torch.as_tensor(offset, dtype=x.dtype, device=x.device)
-    base = torch.floor(q).long()
-    base = torch.minimum(torch.clamp(base, min=0), dims - 2)
-    frac = (q - base.to(x.dtype)).clamp(0.0, 1.0)
-    corners = corner_offsets(d, x.device)                       # (K, d)
-    cidx = base[:, None, :] + corners[None]                     # (N, K, d)
-    w = torch.where(corners[None].bool(), frac[:, None, :], 1.0 - frac[:, None, :]).prod(-1)
-    return _flatten(cidx, shape), w
+
+    idx: torch.Tensor
+    w: torch.Tensor
+    shape: tuple[int, ...]
 
 
-def quadratic_stencil(x: torch.Tensor, dx: float, shape: tuple[int, ...], offset) -> tuple[torch.Tensor, torch.Tensor]:
-    """Quadratic B-spline stencil (3**d samples, support 1.5 cells) on a sample lattice.
+def _outer(ia: list[torch.Tensor], wa: list[torch.Tensor], shape) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-axis indices/weights (K1, N) → flat indices/weights (K1**d, N), last axis fastest."""
+    k1, n = ia[0].shape
+    d = len(ia)
+    idx = w = None
+    stride = 1
+    for a in range(d - 1, -1, -1):
+        view = [1] * d + [n]
+        view[a] = k1
+        ti, tw = (ia[a] * stride).view(view), wa[a].view(view)
+        idx = ti if idx is None else idx + ti
+        w = tw if w is None else w * tw
+        stride *= shape[a]
+    return idx.reshape(-1, n), w.reshape(-1, n)
 
-    Returns ``idx`` (N, 3**d) and ``w`` (N, 3**d); samples outside the lattice
-    get weight 0 (weights then sum to less than 1 near the boundary).
+
+def stencil(x: torch.Tensor, dx: float, shape: tuple[int, ...], offset) -> Stencil:
+    """Multilinear stencil (2**d samples; weights sum to 1).
+
+    Points outside the lattice use its nearest boundary cell of samples
+    (clamped), so the stencil is always valid.
     """
-    d = x.shape[1]
-    dims = torch.tensor(shape, device=x.device)
-    q = x / dx - torch.as_tensor(offset, dtype=x.dtype, device=x.device)
-    base = torch.floor(q + 0.5).long() - 1
-    offs = torch.tensor(list(itertools.product(range(3), repeat=d)), device=x.device)
-    cidx = base[:, None, :] + offs[None]                        # (N, K, d)
-    t = (q[:, None, :] - cidx.to(x.dtype)).abs()
-    w = torch.where(t < 0.5, 0.75 - t * t, 0.5 * (1.5 - t).clamp_min(0) ** 2).prod(-1)
-    inside = ((cidx >= 0) & (cidx < dims)).all(-1)
-    w = w * inside
-    cidx = torch.minimum(cidx.clamp_min(0), dims - 1)
-    return _flatten(cidx, shape), w
+    ia, wa = [], []
+    for a in range(x.shape[1]):
+        q = x[:, a] / dx - offset[a]
+        base = torch.floor(q).clamp(0, shape[a] - 2)
+        f = (q - base).clamp(0.0, 1.0)
+        b = base.long()
+        ia.append(torch.stack([b, b + 1]))
+        wa.append(torch.stack([1 - f, f]))
+    return Stencil(*_outer(ia, wa, shape), tuple(shape))
 
 
-def _flatten(cidx: torch.Tensor, shape) -> torch.Tensor:
-    d = cidx.shape[-1]
-    strides = torch.ones(d, dtype=torch.long, device=cidx.device)
-    for a in range(d - 2, -1, -1):
-        strides[a] = strides[a + 1] * shape[a + 1]
-    return (cidx * strides).sum(-1)
+def quadratic_stencil(x: torch.Tensor, dx: float, shape: tuple[int, ...], offset) -> Stencil:
+    """Quadratic B-spline stencil (3**d samples, support 1.5 cells).
+
+    Samples outside the lattice get weight 0 (weights then sum to less than 1
+    near the boundary).
+    """
+    ia, wa = [], []
+    for a in range(x.shape[1]):
+        q = x[:, a] / dx - offset[a]
+        base = torch.floor(q + 0.5).long() - 1
+        i = base[None] + torch.arange(3, device=x.device)[:, None]
+        t = (q[None] - i.to(x.dtype)).abs()
+        w = torch.where(t < 0.5, 0.75 - t * t, 0.5 * (1.5 - t).clamp_min(0) ** 2)
+        w = w * ((i >= 0) & (i < shape[a]))
+        ia.append(i.clamp(0, shape[a] - 1))
+        wa.append(w)
+    return Stencil(*_outer(ia, wa, shape), tuple(shape))
 
 
 def face_offset(dim: int, axis: int) -> list[float]:
@@ -66,48 +87,53 @@ def face_offset(dim: int, axis: int) -> list[float]:
     return off
 
 
-def splat(idx: torch.Tensor, w: torch.Tensor, values: torch.Tensor | None, shape) -> torch.Tensor:
-    """Σ_p w_pk · value_p into a flat lattice of ``shape`` (values None → weights)."""
+def face_stencils(grid: Grid, x: torch.Tensor) -> list[Stencil]:
+    return [stencil(x, grid.dx, grid.face_shape(a), face_offset(grid.dim, a)) for a in range(grid.dim)]
+
+
+def cell_stencil(grid: Grid, x: torch.Tensor) -> Stencil:
+    return stencil(x, grid.dx, grid.shape, [0.5] * grid.dim)
+
+
+def splat(st: Stencil, values: torch.Tensor | None) -> torch.Tensor:
+    """Σ_p w_pk · value_p onto the lattice (values None → the weights themselves)."""
     n = 1
-    for s in shape:
+    for s in st.shape:
         n *= s
-    contrib = w if values is None else w * values[:, None]
-    out = torch.zeros(n, dtype=w.dtype, device=w.device)
-    out.index_add_(0, idx.reshape(-1), contrib.reshape(-1))
-    return out.view(shape)
+    contrib = st.w if values is None else st.w * values[None]
+    out = torch.zeros(n, dtype=st.w.dtype, device=st.w.device)
+    out.index_add_(0, st.idx.reshape(-1), contrib.reshape(-1))
+    return out.view(st.shape)
 
 
-def gather(field: torch.Tensor, idx: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """Interpolate a lattice field at the particles of a stencil: (N,)."""
-    return (field.reshape(-1)[idx] * w).sum(-1)
+def gather(field: torch.Tensor, st: Stencil) -> torch.Tensor:
+    """Interpolate a lattice field (or a stack (B, *shape) of fields) at the stencil's particles: (N,) or (B, N)."""
+    if field.dim() == len(st.shape):
+        return (field.reshape(-1)[st.idx] * st.w).sum(0)
+    return (field.reshape(field.shape[0], -1)[:, st.idx] * st.w).sum(1)
 
 
-def p2g(grid: Grid, x: torch.Tensor, v: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+def p2g(grid: Grid, x: torch.Tensor, v: torch.Tensor, stencils: list[Stencil] | None = None):
     """Particle velocities (N, d) m/s → face velocities and face weight sums.
 
     Faces with zero weight received no particle; their velocity is 0.
     """
+    stencils = stencils or face_stencils(grid, x)
     u, wsum = [], []
-    for a in range(grid.dim):
-        shape = grid.face_shape(a)
-        idx, w = stencil(x, grid.dx, shape, face_offset(grid.dim, a))
-        num = splat(idx, w, v[:, a], shape)
-        den = splat(idx, w, None, shape)
+    for a, st in enumerate(stencils):
+        num = splat(st, v[:, a])
+        den = splat(st, None)
         u.append(torch.where(den > 0, num / den.clamp_min(1e-12), torch.zeros_like(num)))
         wsum.append(den)
     return u, wsum
 
 
-def g2p(grid: Grid, u: list[torch.Tensor], x: torch.Tensor) -> torch.Tensor:
-    """Face velocities → velocity at each particle, (N, d) m/s."""
-    out = []
-    for a in range(grid.dim):
-        idx, w = stencil(x, grid.dx, grid.face_shape(a), face_offset(grid.dim, a))
-        out.append(gather(u[a], idx, w))
-    return torch.stack(out, dim=-1)
+def g2p(grid: Grid, u: list[torch.Tensor], x: torch.Tensor, stencils: list[Stencil] | None = None) -> torch.Tensor:
+    """Face velocities → velocity at each particle, (N, d) m/s. ``u`` entries may be stacks (B, ...) → (B, N, d)."""
+    stencils = stencils or face_stencils(grid, x)
+    return torch.stack([gather(ua, st) for ua, st in zip(u, stencils)], dim=-1)
 
 
 def sample_cells(grid: Grid, field: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """Linear interpolation of a cell-centred field at points x (N, d): (N,)."""
-    idx, w = stencil(x, grid.dx, grid.shape, [0.5] * grid.dim)
-    return gather(field, idx, w)
+    return gather(field, cell_stencil(grid, x))

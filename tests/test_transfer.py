@@ -1,15 +1,17 @@
 import torch
 
 from sim.grid import Grid
-from sim.transfer import g2p, p2g, sample_cells, splat, stencil
+from sim.transfer import g2p, p2g, quadratic_stencil, sample_cells, splat, stencil
 
 
 def test_stencil_weights_sum_to_one_and_splat_conserves_mass():
     torch.manual_seed(0)
     x = torch.rand(1000, 3, dtype=torch.float64)
-    idx, w = stencil(x, 0.1, (10, 10, 10), [0.5, 0.5, 0.5])
-    assert torch.allclose(w.sum(1), torch.ones(1000, dtype=torch.float64))
-    assert abs(float(splat(idx, w, None, (10, 10, 10)).sum()) - 1000) < 1e-9
+    st = stencil(x, 0.1, (10, 10, 10), [0.5, 0.5, 0.5])
+    assert torch.allclose(st.w.sum(0), torch.ones(1000, dtype=torch.float64))
+    assert abs(float(splat(st, None).sum()) - 1000) < 1e-9
+    q = quadratic_stencil(x[(x > 0.15).all(1) & (x < 0.85).all(1)], 0.1, (10, 10, 10), [0.5, 0.5, 0.5])
+    assert torch.allclose(q.w.sum(0), torch.ones(q.w.shape[1], dtype=torch.float64))   # partition of unity inside
 
 
 def test_g2p_reproduces_linear_fields_exactly():

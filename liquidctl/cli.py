@@ -133,14 +133,21 @@ def cmd_edit(args) -> int:
     session = load_session(args.session, model, seq.frames_written)
     bar = _progress_bar(len(session.edits), 0, "edits")
 
-    def progress(i, rep):
+    def progress(stage, rep):
+        if stage != "edit":
+            return
         bar.update(1)
-        print(f"edit {i} (frame {rep['frame']}, {rep['kind']}): {rep.get('status')}, "
+        extra = ""
+        if "guided_distance_to_keyframe" in rep:
+            extra = (f", guided keyframe within {rep['guided_distance_to_keyframe']:.2f} cells of the edit "
+                     f"(parent {rep['parent_distance_to_keyframe']:.2f})")
+        print(f"edit {rep['edit']} (frame {rep['frame']}, {rep['kind']}): {rep.get('status')}, "
               f"{rep.get('iterations', 0)} iterations, objective {rep.get('objective_before', 0):.4g} -> "
               f"{rep.get('objective_after', 0):.4g}, solve {rep.get('solve_ms', 0):.0f} ms, "
-              f"warp {rep['warp_ms']:.0f} ms, volume change {100 * rep['volume_change']:+.2f}%")
+              f"warp {rep['warp_ms']:.0f} ms, volume change {100 * rep['volume_change']:+.2f}%{extra}", flush=True)
 
-    report = edit_sequence(seq, session, Path(args.out), args.keyframe_only, progress)
+    mode = "keyframe" if args.keyframe_only else "preview" if args.no_resimulate else "full"
+    report = edit_sequence(seq, session, Path(args.out), mode, progress)
     bar.close()
     failed = [r for r in report["edits"] if str(r.get("status", "")).startswith("failed")]
     print(f"wrote {args.out} ({len(report['edits'])} edits, {len(failed)} failed)")
@@ -175,7 +182,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("seq")
     s.add_argument("session", help="edit session JSON (docs/session.md)")
     s.add_argument("--out", required=True, help="new sequence directory (never the input)")
-    s.add_argument("--keyframe-only", action="store_true", help="edit the keyframes only (no propagation)")
+    g = s.add_mutually_exclusive_group()
+    g.add_argument("--keyframe-only", action="store_true", help="edit the keyframes only (no propagation)")
+    g.add_argument("--no-resimulate", action="store_true",
+                   help="preview: the keyframes and their blended windows, no re-simulation")
     s.set_defaults(func=cmd_edit)
     return p
 

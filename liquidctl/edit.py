@@ -1,8 +1,11 @@
 """Applying an edit session to a sequence (Algorithm 3), writing a new sequence.
 
-The output is assembled in a hidden temporary directory next to ``out`` and
-renamed into place only when complete, so an interrupted edit never leaves
-a sequence that looks finished; the input is never modified.
+Modes: ``keyframe`` (edit the keyframes only), ``preview`` (plus the blended
+window of §5.1) and ``full`` (the window re-simulated under ghost forces,
+§5.2, then the simulation resumed to the end). The output is assembled in a
+hidden ``.NAME.partial-PID`` directory next to ``out`` and renamed into
+place only when complete, so an interrupted edit never leaves a sequence
+that looks finished; the input is never modified.
 """
 from __future__ import annotations
 
@@ -14,12 +17,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from sim.flip import State, advance_to
 from sim.scene import parse_scene
 from sim.sequence import Sequence, SequenceError, atomic_write_json, frame_name
 
 from . import controls as ctl
+from .guided import GhostForce, levelset
 from .keyframe import edit_keyframe
+from .propagate import blend_window, window_start
 from .session import Edit, Session
+
+MODES = ("keyframe", "preview", "full")
 
 
 def controls_for(edit: Edit, h: float) -> list[ctl.Control]:
@@ -59,6 +67,82 @@ def apply_edit(model, x: torch.Tensor, edit: Edit):
     return res.x, rep, solution
 
 
+def surface_distance(model, phi_a: torch.Tensor, phi_b: torch.Tensor, mask: torch.Tensor | None = None) -> float:
+    """Mean distance (cells) between two liquid surfaces: |φ_b| on A's interface cells and vice versa."""
+    h = model.grid.dx
+
+    def one_way(pa, pb):
+        at = pa.abs() < 0.5 * h * model.grid.dim ** 0.5
+        if mask is not None:
+            at = at & mask
+        return pb[at].abs().mean() / h if bool(at.any()) else torch.tensor(0.0)
+
+    return float((one_way(phi_a, phi_b) + one_way(phi_b, phi_a)) / 2)
+
+
+class Frames:
+    """The frames of the sequence being written: edited ones in the partial directory, the rest the parent's."""
+
+    def __init__(self, parent: Sequence, new: Sequence):
+        self.parent, self.new = parent, new
+        self.replaced: set[int] = set()
+
+    def read(self, k: int):
+        f = (self.new if k in self.replaced else self.parent).read_frame(k)
+        return torch.from_numpy(np.ascontiguousarray(f["x"])), torch.from_numpy(np.ascontiguousarray(f["v"]))
+
+    def write(self, k: int, x: torch.Tensor, v: torch.Tensor) -> None:
+        self.new.write_frame(k, x.cpu().numpy(), v.cpu().numpy())
+        self.replaced.add(k)
+
+
+def _propagate(model, scene, frames: Frames, edit: Edit, theta: torch.Tensor, x_key: torch.Tensor,
+               mode: str, n_frames: int, progress) -> dict:
+    """§5: blend the window, and in ``full`` mode re-simulate it under ghost forces and resume."""
+    K, p = edit.frame, edit.params
+    fps = float(scene.fps)
+    start = window_start(K, p)
+    t0 = time.perf_counter()
+    targets = {K: x_key}
+    for k, xk in blend_window(model, p, theta, K, frames.read, fps):
+        if k <= start:
+            break
+        targets[k] = xk
+    blend_ms = (time.perf_counter() - t0) * 1e3
+    info = {"window": [start, K], "blend_ms": blend_ms,
+            "blend_ms_per_frame": blend_ms / max(1, len(targets) - 1)}
+    if mode == "preview":
+        for k, xk in targets.items():
+            frames.write(k, xk, frames.read(k)[1])
+        return info
+    x0, v0 = frames.read(start)
+    state = State(x0, v0, start / fps)
+    phi_prev = levelset(model, x0)
+    t1 = time.perf_counter()
+    for j in range(start + 1, K + 1):
+        phi_t = levelset(model, targets[j])
+        force = GhostForce(phi_t, phi_prev, 1.0 / fps)
+        state, _ = advance_to(state, model, j / fps, forces=[force])
+        frames.write(j, state.x, state.v)
+        phi_prev = phi_t
+        if progress:
+            progress("guided", j)
+    guided_ms = (time.perf_counter() - t1) * 1e3
+    phi_key, phi_got = levelset(model, x_key), levelset(model, state.x)
+    parent_K = levelset(model, torch.from_numpy(frames.parent.read_frame(K)["x"]))
+    info.update(guided_ms=guided_ms, guided_ms_per_frame=guided_ms / max(1, K - start),
+                guided_distance_to_keyframe=surface_distance(model, phi_got, phi_key),
+                parent_distance_to_keyframe=surface_distance(model, parent_K, phi_key))
+    t2 = time.perf_counter()
+    for j in range(K + 1, n_frames):
+        state, _ = advance_to(state, model, j / fps)
+        frames.write(j, state.x, state.v)
+        if progress:
+            progress("resimulate", j)
+    info["resimulate_ms"] = (time.perf_counter() - t2) * 1e3
+    return info
+
+
 def _link_or_copy(src: Path, dst: Path) -> None:
     try:
         os.link(src, dst)
@@ -66,51 +150,50 @@ def _link_or_copy(src: Path, dst: Path) -> None:
         shutil.copy2(src, dst)
 
 
-def edit_sequence(seq: Sequence, session: Session, out: Path, keyframe_only: bool = True, progress=None) -> dict:
+def edit_sequence(seq: Sequence, session: Session, out: Path, mode: str = "full", progress=None) -> dict:
     """Apply ``session`` to ``seq`` into the new sequence ``out``; returns the report."""
     out = Path(out)
+    if mode not in MODES:
+        raise ValueError(f"unknown mode {mode!r}")
     if out.exists():
         raise SequenceError(out, "out", "exists (an edit never overwrites; choose a new --out)")
-    if not keyframe_only:
-        raise SequenceError(out, "mode", "propagating edits and re-simulating (§5) is not built yet; use --keyframe-only")
     scene, model = sequence_model(seq)
-    order = sorted(range(len(session.edits)), key=lambda i: session.edits[i].frame)
+    for stale in out.parent.glob(f".{out.name}.partial-*"):
+        shutil.rmtree(stale, ignore_errors=True)
     tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
     manifest = dict(seq.manifest)
-    manifest.update(parent=str(seq.path.resolve()), session="session.json", complete=False, frames_written=0)
+    manifest.update(parent=str(seq.path.resolve()), session="session.json", complete=False, frames_written=0,
+                    edit_mode=mode)
     new = Sequence.create(tmp, manifest)
-    reports = [None] * len(session.edits)
+    frames = Frames(seq, new)
+    n = seq.frames_written
+    reports = []
     try:
-        edited = {}
-        for i in order:
-            e = session.edits[i]
-            x = edited.get(e.frame)
-            if x is None:
-                x = torch.from_numpy(np.ascontiguousarray(seq.read_frame(e.frame)["x"]))
+        for i, e in enumerate(session.edits):
             t0 = time.perf_counter()
-            x, rep, sol = apply_edit(model, x, e)
-            rep = dict(rep, edit=i, frame=e.frame, kind=e.kind, total_ms=(time.perf_counter() - t0) * 1e3)
-            reports[i] = rep
+            x, v = frames.read(e.frame)
+            x_new, rep, sol = apply_edit(model, x, e)
+            rep = dict(rep, edit=i, frame=e.frame, kind=e.kind)
             if sol is not None:
                 e.solution = sol
-            edited[e.frame] = x
+                if mode == "keyframe":
+                    frames.write(e.frame, x_new, v)
+                else:
+                    theta = torch.tensor(sol["theta"], dtype=torch.float64)
+                    rep.update(_propagate(model, scene, frames, e, theta, x_new, mode, n, progress))
+            rep["total_ms"] = (time.perf_counter() - t0) * 1e3
+            reports.append(rep)
             if progress:
-                progress(i, rep)
-        for k in range(seq.frames_written):
-            src = seq.path / "frames" / frame_name(k)
-            if k in edited:
-                f = seq.read_frame(k)
-                new.write_frame(k, edited[k].numpy(), f["v"])
-            else:
-                seq.read_frame(k)          # refuse to propagate a torn parent frame
-                _link_or_copy(src, tmp / "frames" / frame_name(k))
+                progress("edit", rep)
+        for k in range(n):
+            if k not in frames.replaced:
+                seq.read_frame(k)          # refuse to pass on a torn parent frame
+                _link_or_copy(seq.path / "frames" / frame_name(k), tmp / "frames" / frame_name(k))
         session.save(tmp / "session.json")
-        report = {"edits": reports}
+        report = {"mode": mode, "edits": reports}
         atomic_write_json(tmp / "report.json", report)
         new.manifest["stats"] = seq.manifest.get("stats", [])
-        new.finish_frame(seq.frames_written - 1)
+        new.finish_frame(n - 1)
         os.replace(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -53,22 +53,33 @@ __all__ = [
     "write_png",
     "write_mp4",
     "WATER_RGB",
+    "WATER_RGB_2D",
+    "PARTICLE_RGB",
     "SOLID_RGB",
 ]
 
-#: Base colour of the liquid surface (linear-ish RGB in [0, 1]).
+# Colours are material inputs in [0, 1].  Open3D's unlit mesh shader, its
+# point shader and its lit shader map them to output pixels along different
+# tone curves, so each has its own value, tuned by eye to the same blue.
+#: Base colour of the lit 3D liquid surface.
 WATER_RGB = (0.10, 0.42, 0.85)
-#: Base colour of solid obstacles.
+#: Colour of the unlit 2D liquid region (renders close to the lit 3D blue).
+WATER_RGB_2D = (0.40, 0.64, 1.0)
+#: Colour of particles when no velocities are given.
+PARTICLE_RGB = (0.03, 0.15, 0.70)
+#: Base colour of solid obstacles (3D lit; 2D unlit uses SOLID_RGB_2D).
 SOLID_RGB = (0.62, 0.62, 0.60)
+SOLID_RGB_2D = (0.55, 0.55, 0.53)
 #: Colour of the domain wireframe.
 BOX_RGB = (0.25, 0.27, 0.30)
 #: Default background (light, so blue liquid and the dark box both read well).
 BACKGROUND_RGB = (0.96, 0.965, 0.97)
 
-# Speed colour map for particle mode: slow = deep blue, fast = near white.
-_SPEED_STOPS = np.array([0.0, 0.45, 1.0])
+# Speed colour map for particle mode: slow = navy, medium = azure, fast =
+# light cyan (stays visible on the light background).
+_SPEED_STOPS = np.array([0.0, 0.5, 1.0])
 _SPEED_COLORS = np.array(
-    [[0.04, 0.20, 0.60], [0.15, 0.55, 0.95], [0.90, 0.97, 1.00]]
+    [[0.015, 0.06, 0.30], [0.04, 0.22, 0.85], [0.12, 0.75, 1.00]]
 )
 
 
@@ -195,32 +206,41 @@ def default_camera(
             width=width,
             height=height,
         )
-    center = size / 2.0
     direction = np.array([0.55, 0.45, 1.0])  # front-right, above
     direction /= np.linalg.norm(direction)
+    up = (0.0, 1.0, 0.0)
     corners = _box_corners(size)
+    target = size / 2.0
 
-    def extent(dist: float) -> float:
-        cam = Camera(tuple(center + dist * direction), tuple(center), (0.0, 1.0, 0.0),
-                     fov, width, height)
-        uv = project(cam, corners)
+    def make(tgt: np.ndarray, dist: float) -> Camera:
+        return Camera(tuple(map(float, tgt + dist * direction)), tuple(map(float, tgt)), up,
+                      fov, width, height)
+
+    def extent(cam: Camera) -> tuple[float, np.ndarray]:
+        """Largest |offset| of a corner from the image centre (1 = frame
+        edge) and the centre of the corners' pixel bounding box."""
+        uv = project(cam, corners) + 0.5
         if not np.all(np.isfinite(uv)):
-            return np.inf
-        du = np.abs(uv[:, 0] + 0.5 - width / 2.0) / (width / 2.0)
-        dv = np.abs(uv[:, 1] + 0.5 - height / 2.0) / (height / 2.0)
-        return float(max(du.max(), dv.max()))
+            return np.inf, np.zeros(2)
+        half = np.array([width / 2.0, height / 2.0])
+        return float(np.max(np.abs(uv - half) / half)), 0.5 * (uv.min(0) + uv.max(0)) - half
 
     radius = 0.5 * float(np.linalg.norm(size))
-    lo, hi = radius * 1.01, radius / np.sin(np.radians(fov) / 2.0 * min(1.0, aspect)) * 4
-    for _ in range(60):  # extent() decreases with distance; bisect to 0.9
-        mid = 0.5 * (lo + hi)
-        if extent(mid) > 0.9:
-            lo = mid
-        else:
-            hi = mid
-    eye = center + hi * direction
-    return Camera(tuple(map(float, eye)), tuple(map(float, center)), (0.0, 1.0, 0.0),
-                  fov, width, height)
+    dist = radius
+    for _ in range(3):  # fit the distance, then re-centre the box in the frame
+        lo, hi = radius * 1.01, radius / np.sin(np.radians(fov) / 2.0 * min(1.0, aspect)) * 4
+        for _ in range(50):  # extent decreases with distance: bisect to 0.9
+            mid = 0.5 * (lo + hi)
+            if extent(make(target, mid))[0] > 0.9:
+                lo = mid
+            else:
+                hi = mid
+        dist = hi
+        cam = make(target, dist)
+        _, off = extent(cam)
+        right, cam_up, _ = cam.basis()
+        target = target + (off[0] * right - off[1] * cam_up) * dist / cam.focal_px
+    return make(target, dist)
 
 
 # --------------------------------------------------------------------------
@@ -426,6 +446,28 @@ def _near_far(camera: Camera, pts: np.ndarray) -> tuple[float, float]:
     return near, far
 
 
+def _tensor_mesh(vertices: np.ndarray, triangles: np.ndarray):
+    """``open3d.t.geometry.TriangleMesh`` with vertex normals.
+
+    vertices : (V, 3) metres; triangles : (T, 3) int, counter-clockwise seen
+    from the front.
+
+    Why the tensor type: for a legacy ``geometry.TriangleMesh`` without UVs,
+    Open3D 0.20 builds the Filament vertex buffer with a UV0 attribute whose
+    bytes are left uninitialised (``malloc``).  Whatever garbage the heap held
+    -- e.g. freed numpy/skimage arrays -- then reaches the shaders as texture
+    coordinates, and on lavapipe a frame that normally takes 0.3 s took 30-60 s
+    (measured; same image).  The tensor path zero-fills missing UVs.
+    """
+    import open3d as o3d
+
+    m = o3d.t.geometry.TriangleMesh()
+    m.vertex.positions = o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32))
+    m.triangle.indices = o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.int32))
+    m.compute_vertex_normals()
+    return m
+
+
 def _render_image(renderer) -> np.ndarray:
     img = np.array(renderer.render_to_image(), copy=True)
     if img.ndim == 3 and img.shape[2] == 4:
@@ -529,9 +571,9 @@ class FrameRenderer:
             solid.base_roughness = 0.8
         else:
             water.shader = "defaultUnlit"
-            water.base_color = (*WATER_RGB, 1.0)
+            water.base_color = (*WATER_RGB_2D, 1.0)
             solid.shader = "defaultUnlit"
-            solid.base_color = (*SOLID_RGB, 1.0)
+            solid.base_color = (*SOLID_RGB_2D, 1.0)
         points = rendering.MaterialRecord()
         points.shader = "defaultUnlit"
         points.point_size = self.point_size
@@ -554,12 +596,11 @@ class FrameRenderer:
         sc.show_axes(False)
         self._mats = self._materials()
         _, solid_mat, _, line_mat = self._mats
-        if self.dim == 3:
-            sc.set_lighting(rendering.Open3DScene.LightingProfile.SOFT_SHADOWS,
-                            np.array([-0.35, -1.0, -0.55], np.float32))
-        else:
-            sc.set_lighting(rendering.Open3DScene.LightingProfile.NO_SHADOWS,
-                            np.array([0.0, 0.0, -1.0], np.float32))
+        # Shadow maps come out with large triangular artefacts on lavapipe
+        # (all of SOFT/MED/HARD/DARK_SHADOWS), so the sun casts no shadows.
+        sun = [-0.35, -1.0, -0.55] if self.dim == 3 else [0.0, 0.0, -1.0]
+        sc.set_lighting(rendering.Open3DScene.LightingProfile.NO_SHADOWS,
+                        np.array(sun, np.float32))
         if self.show_box:
             ls = o3d.geometry.LineSet()
             if self.dim == 3:
@@ -579,10 +620,7 @@ class FrameRenderer:
             if self.dim == 2:  # just in front of the liquid to avoid z-fighting
                 sv = sv.copy()
                 sv[:, 2] += 1e-4 * float(self.size.max())
-            m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(sv),
-                                          o3d.utility.Vector3iVector(st))
-            m.compute_vertex_normals()
-            sc.add_geometry("solid", m, solid_mat)
+            sc.add_geometry("solid", _tensor_mesh(sv, st), solid_mat)
         self._slot["owner"] = self
 
     # -- per frame ----------------------------------------------------------
@@ -641,17 +679,13 @@ class FrameRenderer:
             h = float(dx) if dx is not None else float(self.size[0]) / phi.shape[0]
             mesh = (_surface_mesh_3d if self.dim == 3 else _surface_mesh_2d)(phi, h)
             if mesh is not None:
-                mv, mt = mesh
-                m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mv),
-                                              o3d.utility.Vector3iVector(mt))
-                m.compute_vertex_normals()
-                sc.add_geometry("liquid", m, water_mat)
+                sc.add_geometry("liquid", _tensor_mesh(*mesh), water_mat)
         elif len(x):
             pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(_as3(x)))
             if v is not None:
                 cols = _speed_colors(v, self.speed_max)
             else:
-                cols = np.tile(np.asarray(WATER_RGB), (len(x), 1))
+                cols = np.tile(np.asarray(PARTICLE_RGB), (len(x), 1))
             pc.colors = o3d.utility.Vector3dVector(cols)
             sc.add_geometry("liquid", pc, point_mat)
 

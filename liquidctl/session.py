@@ -134,7 +134,12 @@ def parse_session(obj, source: str = "<session>", model: Model | None = None, n_
         kind = e.get("kind")
         if kind not in KINDS:
             raise SessionError(src, f"{w}.kind", f"must be one of {', '.join(KINDS)}, got {kind!r}")
+        if edits and frame < edits[-1].frame:
+            raise SessionError(src, f"{w}.frame", f"edits must be in frame order ({frame} comes after {edits[-1].frame})")
         params = parse_params(src, f"{w}.params", e.get("params"))
+        if isinstance(e.get("params"), dict) and "window" in e["params"] and params.window > frame:
+            raise SessionError(src, f"{w}.params.window", f"{params.window} reaches before the sequence start "
+                               f"(frame {frame} has {frame} frames before it)")
         d = dim if dim is not None else 3
         edit = Edit(frame, kind, params, raw={k: v for k, v in e.items() if k not in ("params", "solution")})
         if kind == "stroke":

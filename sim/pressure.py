@@ -279,3 +279,46 @@ def project(grid: Grid, u: list[torch.Tensor], phi: torch.Tensor, solid: torch.T
         g.narrow(a, 1, n - 1).copy_(pt.narrow(a, 1, n - 1) - pt.narrow(a, 0, n - 1))
         out.append(ua - w[a] * g)
     return out, fluid, Projection(iters, res, int(fluid.sum()))
+
+
+def harmonic_extension(values: torch.Tensor, known: torch.Tensor, domain: torch.Tensor, solid: torch.Tensor,
+                       tol: float = 1e-4, max_iter: int = 200) -> tuple[torch.Tensor, int]:
+    """Laplace's equation with Dirichlet data: the smoothest field matching ``values`` where ``known``.
+
+    values: (*shape) or (B, *shape) data, used where ``known``; domain: cells
+    where the solution is wanted (unknown cells are ``domain & ~known``);
+    solid: closed cells (zero-flux). Solves ∇²f = 0 on the unknown cells
+    with the same matrix-free operator and MGPCG as the pressure, one solve
+    per leading batch entry. Returns (field, total CG iterations); outside
+    ``domain | known`` the field is 0.
+    """
+    batched = values.dim() == known.dim() + 1
+    vals = values if batched else values[None]
+    unknown = domain & ~known & ~solid
+    open_ = ~solid
+    w = []
+    for a in range(known.dim()):
+        n = known.shape[a]
+        wa = torch.zeros([s + (1 if k == a else 0) for k, s in enumerate(known.shape)], dtype=vals.dtype, device=vals.device)
+        lo, hi = open_.narrow(a, 0, n - 1), open_.narrow(a, 1, n - 1)
+        ulo, uhi = unknown.narrow(a, 0, n - 1), unknown.narrow(a, 1, n - 1)
+        klo, khi = known.narrow(a, 0, n - 1), known.narrow(a, 1, n - 1)
+        # faces from an unknown cell to another unknown or to a known (Dirichlet) cell
+        wa.narrow(a, 1, n - 1).copy_((lo & hi & ((ulo & (uhi | khi)) | (uhi & klo))).to(vals.dtype))
+        w.append(wa)
+    op = build_operator(unknown, w)
+    known_f = known.to(vals.dtype)
+    out, iters = [], 0
+    for v in vals:
+        g = v * known_f
+        # b_i = Σ over faces to known neighbours of w·g_j
+        b = torch.zeros_like(g)
+        for a, (lo, hi) in enumerate(neighbour_views(g)):
+            n = known.shape[a]
+            b += w[a].narrow(a, 1, n) * hi + w[a].narrow(a, 0, n) * lo
+        b = b * unknown.to(vals.dtype)
+        x, it, _ = pcg(op, b, tol, max_iter, "mg")
+        iters += it
+        out.append(torch.where(known, v, torch.where(unknown, x, torch.zeros_like(x))))
+    res = torch.stack(out)
+    return (res if batched else res[0]), iters

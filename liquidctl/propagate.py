@@ -1,0 +1,63 @@
+"""Local subsequence update of §5.1 (Algorithm 2): blend an edit into the frames before it."""
+from __future__ import annotations
+
+import torch
+
+from sim.extrapolate import extrapolate_faces
+from sim.flip import Model
+from sim.transfer import g2p, p2g
+
+from .keyframe import EditParams, warp
+
+
+def fade(t: float, slope: float) -> float:
+    """The cubic ramp F of §5.1: F(0) = 0, F'(0) = 0, F(1) = 1, F'(1) = ``slope``.
+
+    F(t) = (s − 2) t³ + (3 − s) t²; monotone on [0, 1] for 0 ≤ s ≤ 3. A larger
+    end slope puts more of the deformation into the last frames before the
+    keyframe, which injects more energy (Fig. 10).
+    """
+    return (slope - 2) * t ** 3 + (3 - slope) * t ** 2
+
+
+def fluid_velocity(model: Model, x: torch.Tensor, v: torch.Tensor) -> list[torch.Tensor]:
+    """A frame's grid velocity (faces, m/s), extrapolated to the whole domain (§5.1)."""
+    u, w = p2g(model.grid, x, v)
+    return extrapolate_faces(u, [wa > 0 for wa in w], layers=None)
+
+
+def advect_centres(model: Model, theta: torch.Tensor, x: torch.Tensor, v: torch.Tensor, frame_dt: float) -> torch.Tensor:
+    """Move the bases' centres one frame back in time along frame's fluid velocity (RK2, cells)."""
+    grid = model.grid
+    d = grid.dim
+    u = fluid_velocity(model, x, v)
+    C = theta[:, :d] * grid.dx
+    mid = C - 0.5 * frame_dt * g2p(grid, u, C.to(u[0].dtype)).to(C.dtype)
+    C = C - frame_dt * g2p(grid, u, mid.to(u[0].dtype)).to(C.dtype)
+    out = theta.clone()
+    out[:, :d] = C / grid.dx
+    return out
+
+
+def window_start(K: int, params: EditParams) -> int:
+    """First frame whose particles the edit leaves alone: K − w, clipped at 0."""
+    return max(0, K - params.window)
+
+
+def blend_window(model: Model, params: EditParams, theta: torch.Tensor, K: int, read_frame, fps: float):
+    """Yield (frame index, warped particles) for K − 1 down to K − w + 1 (Algorithm 2).
+
+    ``read_frame(i) -> (x, v)`` gives the parent's frame i (m, m/s). Frame
+    K − i is post-warped by F(1 − i/w) of the keyframe's deformation, with
+    the force centres carried back along the simulated flow so the growing
+    deformation acts on about the same liquid as at frame K.
+    """
+    w = params.window
+    th = theta
+    for i in range(1, w):
+        k = K - i
+        if k < 0:
+            break
+        x, v = read_frame(k)
+        th = advect_centres(model, th, x, v, 1.0 / fps)
+        yield k, warp(model, params, th, x, fraction=fade(1 - i / w, params.ramp_slope))

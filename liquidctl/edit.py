@@ -88,7 +88,7 @@ class Frames:
         self.replaced: set[int] = set()
 
     def read(self, k: int):
-        f = (self.new if k in self.replaced else self.parent).read_frame(k)
+        f = self.new.read_frame_file(k) if k in self.replaced else self.parent.read_frame(k)
         return torch.from_numpy(np.ascontiguousarray(f["x"])), torch.from_numpy(np.ascontiguousarray(f["v"]))
 
     def write(self, k: int, x: torch.Tensor, v: torch.Tensor) -> None:

@@ -803,7 +803,10 @@ def write_mp4(
                     raise ValueError(f"frame {n} has shape {frame.shape}, expected {first.shape}")
                 if ph or pw:
                     frame = np.pad(frame, ((0, ph), (0, pw), (0, 0)), mode="edge")
-                proc.stdin.write(frame.tobytes())
+                try:
+                    proc.stdin.write(frame.tobytes())
+                except BrokenPipeError:  # ffmpeg died; its stderr says why
+                    break
                 n += 1
                 try:
                     frame = _check_image(next(it))

@@ -129,6 +129,10 @@ class Sequence:
         """Frame i as a dict of numpy arrays (at least ``x``, ``v``: (N, d) float32)."""
         if not 0 <= i < self.frames_written:
             raise SequenceError(self.path, "frame", f"{i} out of range 0..{self.frames_written - 1}")
+        return self.read_frame_file(i)
+
+    def read_frame_file(self, i: int) -> dict:
+        """Frame i from its file, whether or not the manifest counts it yet (a sequence being written)."""
         fpath = self.path / "frames" / frame_name(i)
         try:
             with np.load(fpath) as z:

@@ -30,6 +30,16 @@ Open3D pitfalls handled here
   can clip everything on the first frame.  The projection is set explicitly
   instead (``scene.camera.set_projection`` with a vertical field of view and
   near/far planes computed from the scene, then ``look_at``).
+* Meshes are passed as ``open3d.t.geometry.TriangleMesh``: the legacy
+  ``geometry.TriangleMesh`` path leaves the vertex UVs uninitialised, and heap
+  garbage there made lavapipe frames ~100x slower (see :func:`_tensor_mesh`).
+* Shadow maps render with large triangular artefacts on lavapipe, so the sun
+  casts no shadows (``LightingProfile.NO_SHADOWS``).
+* With post-processing on (needed for tone mapping), Filament shifts the
+  projection by a fraction of a pixel from frame to frame (measured: a small
+  marker's centroid has a std of 0.3-0.7 px; with post-processing off it sits
+  within 0.01 px of :func:`project`).  Thin features such as the wireframe
+  therefore shimmer slightly between otherwise identical frames.
 * ``open3d.visualization.gui`` is never imported.
 """
 
@@ -278,8 +288,11 @@ def _surface_mesh_3d(phi: np.ndarray, dx: float) -> tuple[np.ndarray, np.ndarray
         return None
     padded = _pad_closed(phi)
     try:
+        # skimage's default "descent" winding is counter-clockwise seen from
+        # the side with *lower* values, i.e. outward for phi < 0 inside
+        # (checked: positive signed volume).
         verts, faces, _, _ = marching_cubes(
-            padded, level=0.0, spacing=(dx, dx, dx), gradient_direction="ascent"
+            padded, level=0.0, spacing=(dx, dx, dx), gradient_direction="descent"
         )
     except (ValueError, RuntimeError):
         return None
@@ -350,6 +363,13 @@ def _surface_mesh_2d(phi: np.ndarray, dx: float) -> tuple[np.ndarray, np.ndarray
     verts = np.concatenate([xy, np.zeros((len(xy), 1))], 1)
     tris_idx = np.arange(len(verts), dtype=np.int32).reshape(-1, 3)
     return verts, tris_idx
+
+
+def _signed_volume(vertices: np.ndarray, triangles: np.ndarray) -> float:
+    """Signed volume (m^3) enclosed by a triangle mesh; positive when the
+    triangles are wound counter-clockwise seen from outside."""
+    v = vertices[triangles]
+    return float(np.einsum("ij,ij->i", v[:, 0], np.cross(v[:, 1], v[:, 2])).sum() / 6.0)
 
 
 def _speed_colors(v: np.ndarray, vmax: float | None) -> np.ndarray:
@@ -498,7 +518,7 @@ class FrameRenderer:
         int)`` drawn in neutral grey (2D: (V, 2) vertices are accepted, drawn
         at z = 0).  Static for the renderer's lifetime.
     width, height : image size in pixels (when ``camera`` is None).
-    point_size : particle size in pixels (default ``3 * height / 540``).
+    point_size : particle size in pixels (default ``max(2, 3 * height / 540)``).
     background : RGB in [0, 1].
     show_box : draw the domain boundary as a thin wireframe.
     speed_max : speed (m/s) mapped to the top of the colour map in particle
@@ -536,7 +556,8 @@ class FrameRenderer:
         self.camera = camera if camera is not None else default_camera(dim, self.size, width, height)
         self.width, self.height = int(self.camera.width), int(self.camera.height)
         self.mode = mode
-        self.point_size = float(point_size) if point_size is not None else 3.0 * self.height / 540.0
+        self.point_size = (float(point_size) if point_size is not None
+                           else max(2.0, 3.0 * self.height / 540.0))
         self.background = tuple(float(c) for c in background)
         self.show_box = show_box
         self.speed_max = speed_max
@@ -547,6 +568,8 @@ class FrameRenderer:
             st = np.asarray(st, dtype=np.int32).reshape(-1, 3)
             if len(st) and (st.min() < 0 or st.max() >= len(sv)):
                 raise ValueError("solid_mesh triangle index out of range")
+            if dim == 3 and _signed_volume(sv, st) < 0:
+                st = st[:, ::-1].copy()  # e.g. marching cubes' default winding: turn outward
             self._solid = (sv, st)
         self._slot = _offscreen(self.width, self.height)
         pts = [_box_corners(np.append(self.size, 0.0) if dim == 2 else self.size)]
@@ -580,7 +603,7 @@ class FrameRenderer:
         points.base_color = (1.0, 1.0, 1.0, 1.0)
         line = rendering.MaterialRecord()
         line.shader = "unlitLine"
-        line.line_width = max(1.0, 1.5 * self.height / 540.0)
+        line.line_width = max(1.0, 1.5 * self.height / 540.0)  # pixels
         line.base_color = (*BOX_RGB, 1.0)
         return water, solid, points, line
 
@@ -594,6 +617,7 @@ class FrameRenderer:
         sc.clear_geometry()
         sc.set_background([*self.background, 1.0])
         sc.show_axes(False)
+        sc.view.set_post_processing(True)  # tone mapping + FXAA (tests may turn it off)
         self._mats = self._materials()
         _, solid_mat, _, line_mat = self._mats
         # Shadow maps come out with large triangular artefacts on lavapipe
@@ -602,7 +626,6 @@ class FrameRenderer:
         sc.set_lighting(rendering.Open3DScene.LightingProfile.NO_SHADOWS,
                         np.array(sun, np.float32))
         if self.show_box:
-            ls = o3d.geometry.LineSet()
             if self.dim == 3:
                 corners = _box_corners(self.size)
                 edges = [(a, b) for a in range(8) for b in range(a + 1, 8)
@@ -611,8 +634,8 @@ class FrameRenderer:
                 sx, sy = self.size
                 corners = np.array([[0, 0, 0], [sx, 0, 0], [sx, sy, 0], [0, sy, 0]], float)
                 edges = [(0, 1), (1, 2), (2, 3), (3, 0)]
-            ls.points = o3d.utility.Vector3dVector(corners)
-            ls.lines = o3d.utility.Vector2iVector(np.array(edges, np.int32))
+            ls = o3d.geometry.LineSet(o3d.utility.Vector3dVector(corners),
+                                      o3d.utility.Vector2iVector(np.array(edges, np.int32)))
             ls.colors = o3d.utility.Vector3dVector(np.tile(BOX_RGB, (len(edges), 1)))
             sc.add_geometry("box", ls, line_mat)
         if self._solid is not None and len(self._solid[1]):
@@ -726,6 +749,15 @@ def _atomic_target(path: str | os.PathLike, suffix: str) -> tuple[str, str]:
     return path, tmp
 
 
+def _publish(tmp: str, path: str) -> None:
+    """Give ``tmp`` the permissions a newly created file would get (mkstemp
+    makes it 0600) and move it over ``path`` atomically."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
+    os.replace(tmp, path)
+
+
 def _png_bytes(img: np.ndarray) -> bytes:
     h, w, _ = img.shape
 
@@ -750,7 +782,7 @@ def write_png(path: str | os.PathLike, image: np.ndarray) -> None:
     try:
         with open(tmp, "wb") as f:
             f.write(_png_bytes(img))
-        os.replace(tmp, path)
+        _publish(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
@@ -821,7 +853,7 @@ def write_mp4(
         rc = proc.wait()
         if rc != 0:
             raise RuntimeError(f"ffmpeg failed (exit {rc}): {err.strip()}")
-        os.replace(tmp, path)
+        _publish(tmp, path)
     except BaseException:
         if proc.poll() is None:
             proc.kill()

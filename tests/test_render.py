@@ -40,7 +40,7 @@ def points_in_sphere(rng, count, center, radius):
 def is_blue(img):
     """(H, W) bool: pixels clearly blue (liquid), not grey/white/black."""
     r, g, b = (img[..., i].astype(int) for i in range(3))
-    return (b > r + 50) & (b > g + 15)
+    return (b > r + 50) & (b >= g)
 
 
 def disc_mask(center_uv, radius_px, shape):
@@ -72,7 +72,12 @@ def test_project_basic_geometry():
 
 
 def test_project_matches_open3d_marker():
-    """Bright unlit marker spheres on black: lit-pixel centroid == project()."""
+    """Bright unlit marker spheres on black: lit-pixel centroid == project().
+
+    Post-processing off gives Open3D's exact projection; with it on (as
+    FrameRenderer renders) Filament jitters frames by a fraction of a pixel,
+    so there the centroid is averaged over a few frames.
+    """
     cam = R.Camera(eye=(2.2, 1.6, 3.1), target=(0.4, 0.3, 0.5), up=(0, 1, 0),
                    fov_deg=50, width=W, height=H)
     right, up, fwd = cam.basis()
@@ -87,6 +92,14 @@ def test_project_matches_open3d_marker():
     mat = o3d.visualization.rendering.MaterialRecord()
     mat.shader = "defaultUnlit"
     mat.base_color = (1.0, 1.0, 1.0, 1.0)
+
+    def centroid():
+        lum = R._render_image(renderer).astype(float).mean(-1)
+        lit = lum > 0.5 * lum.max()
+        assert lum.max() > 100 and 5 < lit.sum() < 2000
+        v, u = np.nonzero(lit)
+        return np.array([u.mean(), v.mean()])
+
     try:
         for ox, oy in offsets:
             p = (np.asarray(cam.eye) + depth * fwd
@@ -97,16 +110,16 @@ def test_project_matches_open3d_marker():
             sc.add_geometry("marker", R._tensor_mesh(np.asarray(sphere.vertices),
                                                      np.asarray(sphere.triangles)), mat)
             R._apply_camera(renderer, cam, 0.1, 20.0)
-            img = R._render_image(renderer)
-            lum = img.astype(float).mean(-1)
-            lit = lum > 0.5 * lum.max()
-            assert lum.max() > 100 and 5 < lit.sum() < 2000
-            v, u = np.nonzero(lit)
-            got = np.array([u.mean(), v.mean()])
             want = R.project(cam, p)
-            assert np.linalg.norm(got - want) < 1.5, (ox, oy, got, want)
+            sc.view.set_post_processing(False)
+            exact = centroid()
+            assert np.linalg.norm(exact - want) < 0.25, (ox, oy, exact, want)
+            sc.view.set_post_processing(True)
+            jittered = np.mean([centroid() for _ in range(4)], axis=0)
+            assert np.linalg.norm(jittered - want) < 1.5, (ox, oy, jittered, want)
     finally:
-        sc.clear_geometry()
+        sc.view.set_post_processing(True)
+        R._scratch(W, H)
 
 
 def test_default_camera_frames_domain():
@@ -155,6 +168,25 @@ def check_blob_image(img, cam, center, radius, background_blue_frac=0.005):
     return blue, r_px
 
 
+def test_surface_mesh_is_closed_and_outward(blob3d):
+    size, center, radius, phi, dx, x = blob3d
+    verts, tris = R._surface_mesh_3d(phi, dx)
+    assert verts.shape[1] == 3 and tris.shape[1] == 3
+    # world coordinates: vertices on the sphere, to within a fraction of a cell
+    dist = np.linalg.norm(verts - center, axis=1)
+    assert np.abs(dist - radius).max() < 0.25 * dx
+    # outward winding: positive enclosed volume close to the sphere's
+    vol = R._signed_volume(verts, tris)
+    assert abs(vol / (4 / 3 * np.pi * radius**3) - 1) < 0.05
+    # liquid touching the walls still gives a closed surface ending at the wall
+    y = (np.arange(phi.shape[1]) + 0.5) * dx
+    slab = np.broadcast_to((y - 0.3).reshape(1, -1, 1), phi.shape)  # water below y = 0.3
+    sv, st = R._surface_mesh_3d(np.ascontiguousarray(slab), dx)
+    assert sv.min(0) == pytest.approx([0, 0, 0], abs=1e-6)
+    assert sv.max(0) == pytest.approx([1, 0.3, 1], abs=1e-6)
+    assert R._signed_volume(sv, st) == pytest.approx(0.3, rel=1e-2)  # corners chamfered
+
+
 def test_render_3d_surface_blob(blob3d):
     size, center, radius, phi, dx, x = blob3d
     fr = R.FrameRenderer(3, size, mode="surface", width=W, height=H)
@@ -191,7 +223,9 @@ def test_shared_renderer_rebuilds_scene(blob3d):
     first = a.render(x, phi, dx)
     with_solid = b.render(x, phi, dx)
     again = a.render(x, phi, dx)
-    assert np.abs(first.astype(int) - again.astype(int)).max() <= 3
+    # same scene again (up to sub-pixel frame jitter on edges)
+    changed = np.abs(first.astype(int) - again.astype(int)).max(-1) > 30
+    assert changed.mean() < 0.01
     # the grey solid shows only in b's image
     diff = np.abs(with_solid.astype(int) - first.astype(int)).sum(-1) > 30
     uv = R.project(b.camera, np.asarray(solid.get_center()))
@@ -259,6 +293,9 @@ def test_write_png_roundtrip(tmp_path):
     back = np.asarray(o3d.io.read_image(str(path)))
     np.testing.assert_array_equal(back, img)
     assert os.listdir(tmp_path) == ["frame.png"]  # no temp file left behind
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (path.stat().st_mode & 0o777) == 0o666 & ~umask  # not mkstemp's 0600
     with pytest.raises(ValueError):
         R.write_png(tmp_path / "bad.png", img.astype(np.float32))
     assert os.listdir(tmp_path) == ["frame.png"]

@@ -9,18 +9,24 @@ from .grid import neighbour_views
 def extrapolate(field: torch.Tensor, valid: torch.Tensor, layers: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Fill invalid samples with the mean of their valid axis neighbours, layer by layer.
 
-    ``field`` and ``valid`` share one shape (any lattice). Each layer extends the
-    valid region by one sample; ``layers`` None extends until everything
-    reachable is filled. Returns the new field and validity mask.
+    ``valid`` has the lattice's shape; ``field`` that shape or a stack
+    (B, *shape) extrapolated alike. Each layer extends the valid region by one
+    sample; ``layers`` None extends until everything reachable is filled.
+    Returns the new field and validity mask.
     """
     field = torch.where(valid, field, torch.zeros_like(field))
     valid = valid.clone()
-    n = max(field.shape) * 2 if layers is None else layers
+    batched = field.dim() == valid.dim() + 1
+    n = max(valid.shape) * 2 if layers is None else layers
     for _ in range(n):
         if bool(valid.all()):
             break
         vf = valid.to(field.dtype)
-        total = sum(lo + hi for lo, hi in neighbour_views(field * vf))
+        fv = field * vf
+        if batched:
+            total = torch.stack([sum(lo + hi for lo, hi in neighbour_views(f)) for f in fv])
+        else:
+            total = sum(lo + hi for lo, hi in neighbour_views(fv))
         count = sum(lo + hi for lo, hi in neighbour_views(vf))
         new = (~valid) & (count > 0)
         if not bool(new.any()):

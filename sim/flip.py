@@ -35,7 +35,7 @@ class Params:
     pressure_tol: float = 1e-5    # relative max-norm residual of the Poisson solve
     pressure_max_iter: int = 500
     preconditioner: str = "mg"
-    extrapolate_layers: int = 4
+    extrapolate_layers: int = 3   # past the fluid after projection: cfl + 2 covers the RK2 midpoints
 
 
 @dataclass
@@ -133,7 +133,7 @@ def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) ->
     t0 = time.perf_counter()
     stencils = face_stencils(grid, state.x)
     u, wsum = p2g(grid, state.x, state.v, stencils)
-    u = extrapolate_faces(u, [w > 0 for w in wsum], p.extrapolate_layers)
+    u = extrapolate_faces(u, [w > 0 for w in wsum], 2)          # faces next to fluid that no particle reached
     u_old = [ua.clone() for ua in u]
     for force in (gravity_force, *forces):
         du = force(state, model, u, dt)
@@ -145,10 +145,11 @@ def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) ->
     u, fluid, proj = project(grid, u, phi, model.solid_cells, p.pressure_tol, p.pressure_max_iter, p.preconditioner)
     _sync(dev)
     t2 = time.perf_counter()
-    near_fluid = _faces_touching(fluid)
-    u = apply_boundaries(model, extrapolate_faces(u, near_fluid, p.extrapolate_layers))
-    u_old = extrapolate_faces(u_old, near_fluid, p.extrapolate_layers)
-    pic, delta = g2p(grid, [torch.stack([ua, ua - uo]) for ua, uo in zip(u, u_old)], state.x, stencils)
+    # the new velocity and the FLIP change, valid next to fluid, extrapolated as far as particles reach
+    both = extrapolate_faces([torch.stack([ua, ua - uo]) for ua, uo in zip(u, u_old)], _faces_touching(fluid),
+                             p.extrapolate_layers)
+    u = apply_boundaries(model, [b[0] for b in both])
+    pic, delta = g2p(grid, [torch.stack([ua, b[1]]) for ua, b in zip(u, both)], state.x)
     v = p.flip_ratio * (state.v + delta) + (1 - p.flip_ratio) * pic
     _sync(dev)
     t3 = time.perf_counter()

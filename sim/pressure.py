@@ -144,7 +144,7 @@ class Multigrid:
 
     def __init__(self, op: Operator, coarse_cells: int = 256, sweeps: int = 1, omega: float = 1.8):
         self.levels = [op]
-        while self.levels[-1].diag.numel() > coarse_cells and min(self.levels[-1].diag.shape) > 2:
+        while self.levels[-1].diag.numel() > coarse_cells:
             self.levels.append(coarsen(self.levels[-1]))
         self.sweeps = sweeps
         self.omega = omega
@@ -254,6 +254,18 @@ class Projection:
     fluid_cells: int
 
 
+def fluid_box(fluid: torch.Tensor) -> list[tuple[int, int]] | None:
+    """Per axis, the half-open index range of cells holding fluid (None when there are none)."""
+    box = []
+    for a in range(fluid.dim()):
+        other = tuple(k for k in range(fluid.dim()) if k != a)
+        occ = fluid.any(dim=other).nonzero()
+        if occ.numel() == 0:
+            return None
+        box.append((int(occ[0]), int(occ[-1]) + 1))
+    return box
+
+
 def project(grid: Grid, u: list[torch.Tensor], phi: torch.Tensor, solid: torch.Tensor,
             tol: float = 1e-5, max_iter: int = 500, precond: str = "mg"):
     """Make ``u`` divergence-free in the liquid (free surface p = 0 at φ = 0).
@@ -263,14 +275,22 @@ def project(grid: Grid, u: list[torch.Tensor], phi: torch.Tensor, solid: torch.T
     adjacent to no fluid cell are left as they were (extrapolate them after).
     """
     fluid, w = face_weights(grid, phi, solid)
-    op = build_operator(fluid, w)
     flux = None
     for a, ua in enumerate(u):
         n = grid.shape[a]
         t = ua.narrow(a, 1, n) - ua.narrow(a, 0, n)
         flux = t if flux is None else flux + t
     b = torch.where(fluid, -flux, torch.zeros_like(flux))
-    pt, iters, res = pcg(op, b, tol, max_iter, precond)
+    # solve on the fluid's bounding box only: the rest of the domain holds no unknowns
+    box = fluid_box(fluid)
+    pt = torch.zeros_like(b)
+    iters, res = 0, 0.0
+    if box is not None:
+        cells = tuple(slice(lo, hi) for lo, hi in box)
+        wc = [wa[tuple(slice(lo, hi + (1 if k == a else 0)) for k, (lo, hi) in enumerate(box))]
+              for a, wa in enumerate(w)]
+        x, iters, res = pcg(build_operator(fluid[cells], wc), b[cells], tol, max_iter, precond)
+        pt[cells] = x
     pt = torch.where(fluid, pt, torch.zeros_like(pt))
     out = []
     for a, ua in enumerate(u):

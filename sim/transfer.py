@@ -30,7 +30,10 @@ class Stencil:
 
 
 def _outer(ia: list[torch.Tensor], wa: list[torch.Tensor], shape) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-axis indices/weights (K1, N) → flat indices/weights (K1**d, N), last axis fastest."""
+    """Per-axis indices/weights (K1, N) → flat indices/weights (K1**d, N), last axis fastest.
+
+    Indices are int32: half the memory traffic of int64 (lattices stay far below 2³¹ samples).
+    """
     k1, n = ia[0].shape
     d = len(ia)
     idx = w = None
@@ -38,7 +41,7 @@ def _outer(ia: list[torch.Tensor], wa: list[torch.Tensor], shape) -> tuple[torch
     for a in range(d - 1, -1, -1):
         view = [1] * d + [n]
         view[a] = k1
-        ti, tw = (ia[a] * stride).view(view), wa[a].view(view)
+        ti, tw = (ia[a].int() * stride).view(view), wa[a].view(view)
         idx = ti if idx is None else idx + ti
         w = tw if w is None else w * tw
         stride *= shape[a]
@@ -113,27 +116,47 @@ def gather(field: torch.Tensor, st: Stencil) -> torch.Tensor:
     return (field.reshape(field.shape[0], -1)[:, st.idx] * st.w).sum(1)
 
 
+def interpolate(fields: torch.Tensor, x: torch.Tensor, dx: float, offset) -> torch.Tensor:
+    """Multilinear interpolation of a lattice field (*shape) or stack (C, *shape) at x (N, d): (N,) or (C, N).
+
+    One fused ``grid_sample`` call (no per-sample temporaries); its border
+    padding clamps exactly like :func:`stencil`. No forward-mode derivative:
+    the editing code that needs one uses :func:`stencil` / its own lookups.
+    """
+    d = x.shape[1]
+    shape = fields.shape[-d:]
+    single = fields.dim() == d
+    f = (fields[None] if single else fields)[None].to(x.dtype)            # (1, C, *shape)
+    size = torch.tensor(shape, dtype=x.dtype, device=x.device)
+    q = x / dx - torch.as_tensor(offset, dtype=x.dtype, device=x.device)
+    g = (2 * q / (size - 1) - 1).flip(-1).view((1,) * (d - 1) + (1, x.shape[0], d))
+    out = torch.nn.functional.grid_sample(f, g, mode="bilinear", padding_mode="border", align_corners=True)
+    out = out.reshape(f.shape[1], x.shape[0])
+    return out[0] if single else out
+
+
 def p2g(grid: Grid, x: torch.Tensor, v: torch.Tensor, stencils: list[Stencil] | None = None):
     """Particle velocities (N, d) m/s → face velocities and face weight sums.
 
     Faces with zero weight received no particle; their velocity is 0.
     """
-    stencils = stencils or face_stencils(grid, x)
-    u, wsum = [], []
-    for a, st in enumerate(stencils):
-        num = splat(st, v[:, a])
-        den = splat(st, None)
-        u.append(torch.where(den > 0, num / den.clamp_min(1e-12), torch.zeros_like(num)))
-        wsum.append(den)
-    return u, wsum
+    def axis(a):
+        st = stencils[a] if stencils else stencil(x, grid.dx, grid.face_shape(a), face_offset(grid.dim, a))
+        num, den = splat(st, v[:, a]), splat(st, None)
+        return torch.where(den > 0, num / den.clamp_min(1e-12), torch.zeros_like(num)), den
+
+    out = [axis(a) for a in range(grid.dim)]
+    return [o[0] for o in out], [o[1] for o in out]
 
 
-def g2p(grid: Grid, u: list[torch.Tensor], x: torch.Tensor, stencils: list[Stencil] | None = None) -> torch.Tensor:
-    """Face velocities → velocity at each particle, (N, d) m/s. ``u`` entries may be stacks (B, ...) → (B, N, d)."""
-    stencils = stencils or face_stencils(grid, x)
-    return torch.stack([gather(ua, st) for ua, st in zip(u, stencils)], dim=-1)
+def g2p(grid: Grid, u: list[torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+    """Face velocities → velocity at each particle, (N, d) m/s. ``u`` entries may be stacks (B, ...) → (B, N, d).
+
+    (Measured: the fused grid_sample beats a gather through the P2G stencils.)
+    """
+    return torch.stack([interpolate(ua, x, grid.dx, face_offset(grid.dim, a)) for a, ua in enumerate(u)], dim=-1)
 
 
 def sample_cells(grid: Grid, field: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """Linear interpolation of a cell-centred field at points x (N, d): (N,)."""
-    return gather(field, cell_stencil(grid, x))
+    return interpolate(field, x, grid.dx, [0.5] * grid.dim)

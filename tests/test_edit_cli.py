@@ -38,7 +38,7 @@ def write(tmp_path, obj, name="session.json"):
 
 def test_edit_writes_new_sequence_report_and_replays_identically(tank_seq, tmp_path):
     before = digest(tank_seq)
-    sess = write(tmp_path, {"version": 1, "edits": [STROKE, DRAG]})
+    sess = write(tmp_path, {"version": 1, "edits": [DRAG, STROKE]})
     rc, out, err = cli("edit", tank_seq, sess, "--out", tmp_path / "ed", "--keyframe-only")
     assert rc == 0, err
     assert digest(tank_seq) == before                                   # the input is untouched

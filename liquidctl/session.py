@@ -45,10 +45,10 @@ class Edit:
     raw: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
+        """The edit as the user wrote it, plus its solution (which records every parameter it used)."""
         out = dict(self.raw)
-        out["params"] = self.params.as_dict()
         if self.solution is not None:
-            out["solution"] = self.solution
+            out["solution"] = dict(self.solution, params=self.params.as_dict())
         return out
 
 
@@ -141,7 +141,7 @@ def parse_session(obj, source: str = "<session>", model: Model | None = None, n_
             raise SessionError(src, f"{w}.params.window", f"{params.window} reaches before the sequence start "
                                f"(frame {frame} has {frame} frames before it)")
         d = dim if dim is not None else 3
-        edit = Edit(frame, kind, params, raw={k: v for k, v in e.items() if k not in ("params", "solution")})
+        edit = Edit(frame, kind, params, raw={k: v for k, v in e.items() if k != "solution"})
         if kind == "stroke":
             if e.get("target") not in TARGETS:
                 raise SessionError(src, f"{w}.target", f"must be one of {', '.join(TARGETS)}, got {e.get('target')!r}")
@@ -170,7 +170,9 @@ def parse_session(obj, source: str = "<session>", model: Model | None = None, n_
             th = sol.get("theta") if isinstance(sol, dict) else None
             if not isinstance(th, list) or not th or not all(isinstance(r, list) for r in th):
                 raise SessionError(src, f"{w}.solution.theta", "must be a list of basis parameter rows")
-            edit.solution = sol
+            if "params" in sol:     # replay with exactly the parameters the solve used
+                edit.params = parse_params(src, f"{w}.solution.params", sol["params"])
+            edit.solution = {k: v for k, v in sol.items() if k != "params"}
         edits.append(edit)
     return Session(edits, src)
 

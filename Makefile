@@ -33,12 +33,11 @@ test: setup
 	$(PY) -m pytest -q -p no:cacheprovider tests
 
 demo: setup
-	$(VENV)/bin/liquidctl simulate dam3d --resolution 32 --frames 48 --out $(DEMO_DIR)/dam3d
-	$(VENV)/bin/liquidctl render $(DEMO_DIR)/dam3d --out $(DEMO_DIR)/dam3d.mp4
-	$(VENV)/bin/liquidctl render $(DEMO_DIR)/dam3d --out $(DEMO_DIR)/frames --frames 0:48:12
+	$(PY) scripts/demo.py $(DEMO_DIR)
 
 bench: setup
 	$(PY) bench/sim_bench.py
+	$(PY) bench/edit_bench.py
 
 clean:
 	rm -rf $(VENV) $(DEMO_DIR) bench/results

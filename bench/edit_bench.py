@@ -1,15 +1,18 @@
 """Keyframe-solve benchmark (§4, Table 1): a 3D edit with ~600 control samples and 10 bases.
 
-The frame is a resting 3D tank, downsampled (§6) to about 20k particles as
-the paper's washer preview; the controls are ~600 samples of a raised
-surface patch (what an extruded 3D stroke gives). Timed in the same run:
+The frame is a resting 3D tank; the subsets and distance fields come from
+all its particles, the preview set is its §6 downsampling (one particle per
+coarse cell, ~64:1 as in the paper's Table 1). The controls are ~600 samples
+of a raised surface patch (what an extruded 3D stroke gives). Timed in the
+same run:
 
 - our solve: dense LM with the analytic tangent-linear Jacobian;
 - the baseline: ``scipy.optimize.least_squares`` (trust-region reflective,
   2-point finite-difference Jacobian) on the *same* residual function and
-  start, given the same number of iterations' worth of Jacobians;
-- post-warp time on the 20k set and on the full frame (10×), and the solve
-  time on both (it should not depend on the particle count).
+  start, allowed as many iterations as ours took;
+- solve time on the full frame and on a random tenth of it (it should not
+  depend on the particle count), and post-warp time on the preview, the
+  tenth and the full frame (it should grow linearly).
 
 Writes bench/results/edit.json. Usage: python bench/edit_bench.py [--repeats 3]
 """
@@ -47,7 +50,7 @@ def patch_controls(h: float, n_side=(30, 20)):
 
 def main(argv=None):
     ap = argparse.ArgumentParser()
-    ap.add_argument("--resolution", type=int, default=44)
+    ap.add_argument("--resolution", type=int, default=64)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "edit.json"))
     args = ap.parse_args(argv)
@@ -56,31 +59,34 @@ def main(argv=None):
     scene = load_scene("tank3d").with_resolution(args.resolution)
     model = scene.model()
     full = seed_particles(scene).x
-    frame_full = preprocess(model, full)
-    small = downsample(model, full, frame_full.phi, factor=2)
-    frame_small = preprocess(model, small)
+    tenth = full[torch.randperm(full.shape[0], generator=torch.Generator().manual_seed(0))[: full.shape[0] // 10]]
+    t0 = time.perf_counter()
+    frame = preprocess(model, full)
+    preprocess_ms = (time.perf_counter() - t0) * 1e3
+    frame_tenth = preprocess(model, tenth)
+    small = downsample(model, full, frame.phi, factor=2)
     ctl = patch_controls(scene.dx)
     params = EditParams()
 
     solves = []
     for _ in range(args.repeats):
-        theta, rep = solve_controls(model, frame_small, [ctl], params)
+        theta, rep = solve_controls(model, frame, [ctl], params)
         solves.append(rep)
     med = statistics.median(r.solve_ms for r in solves)
     rep = solves[0]
-    theta_full, rep_full = solve_controls(model, frame_full, [ctl], params)
+    _, rep_tenth = solve_controls(model, frame_tenth, [ctl], params)
 
     def timed_warp(x):
         t0 = time.perf_counter()
         warp(model, params, theta, x)
         return (time.perf_counter() - t0) * 1e3
 
-    warp_small = statistics.median(timed_warp(small) for _ in range(args.repeats))
-    warp_full = statistics.median(timed_warp(full) for _ in range(max(1, args.repeats // 2)))
+    warps = {name: statistics.median(timed_warp(x) for _ in range(2))
+             for name, x in (("preview", small), ("tenth", tenth), ("full", full))}
 
     # baseline: scipy least_squares, finite-difference Jacobian, same residual
     field = BasisField(model.solids, model.grid.dx, 3, params.f0, params.epsilon)
-    fun = make_residual(field, {k: v.double() for k, v in frame_small.distance.items()}, [ctl],
+    fun = make_residual(field, {k: v.double() for k, v in frame.distance.items()}, [ctl],
                         params.n_a, params.w_r, params.w_l, params.w_a)
     theta0 = initial_theta(basis_centres([ctl], params.n_bases), 3)
     shape = theta0.shape
@@ -102,28 +108,30 @@ def main(argv=None):
     scipy_per_iter = scipy_s * 1e3 / max(1, scipy_iters)
     result = {
         "grid": list(scene.shape), "particles_full": int(full.shape[0]), "particles_preview": int(small.shape[0]),
+        "particles_tenth": int(tenth.shape[0]), "preprocess_ms_full": preprocess_ms,
         "control_samples": int(ctl.points.shape[0]), "bases": params.n_bases, "parameters": n,
         "ours": {"solve_ms_median": med, "solve_ms_all": [r.solve_ms for r in solves],
                  "iterations": rep.iterations, "ms_per_iteration": ours_per_iter,
                  "objective_before": rep.objective_before, "objective_after": rep.objective_after,
                  "gradient_norm": rep.gradient_norm, "status": rep.status,
-                 "warp_ms_preview": warp_small, "warp_ms_full": warp_full,
-                 "solve_ms_full_frame": rep_full.solve_ms},
+                 "warp_ms": warps, "solve_ms_tenth_frame": rep_tenth.solve_ms},
         "scipy_least_squares_fd": {"seconds": scipy_s, "iterations": scipy_iters, "ms_per_iteration": scipy_per_iter,
                                    "objective_after": scipy_obj, "residual_evaluations": calls["n"]},
         "speedup_per_iteration": scipy_per_iter / ours_per_iter,
         "speedup_total_same_iterations": scipy_s * 1e3 / med,
     }
-    print(f"3D edit: grid {'x'.join(map(str, scene.shape))}, preview {small.shape[0]} particles "
-          f"(full {full.shape[0]}), {ctl.points.shape[0]} control samples, {params.n_bases} bases ({n} parameters)")
+    print(f"3D edit: grid {'x'.join(map(str, scene.shape))}, {full.shape[0]} particles (preview {small.shape[0]}), "
+          f"{ctl.points.shape[0]} control samples, {params.n_bases} bases ({n} parameters)")
     print(f"  ours : solve {med:.0f} ms median, {rep.iterations} LM iterations ({ours_per_iter:.1f} ms/iteration), "
           f"objective {rep.objective_before:.1f} -> {rep.objective_after:.2f}, |grad| {rep.gradient_norm:.2e} ({rep.status})")
     print(f"  scipy least_squares (FD Jacobian), same {budget} iterations: {scipy_s:.1f} s "
           f"({scipy_per_iter:.0f} ms/iteration), objective -> {scipy_obj:.2f}")
     print(f"  speed-up per iteration {result['speedup_per_iteration']:.0f}x, same-iteration total "
           f"{result['speedup_total_same_iterations']:.0f}x")
-    print(f"  solve on the full frame ({full.shape[0]} particles): {rep_full.solve_ms:.0f} ms; "
-          f"post-warp {warp_small:.0f} ms ({small.shape[0]}) vs {warp_full:.0f} ms ({full.shape[0]})")
+    print(f"  solve with {full.shape[0]} particles {med:.0f} ms, with {tenth.shape[0]} {rep_tenth.solve_ms:.0f} ms; "
+          f"preprocess (full frame) {preprocess_ms:.0f} ms")
+    print(f"  post-warp: preview {small.shape[0]}: {warps['preview']:.0f} ms, {tenth.shape[0]}: {warps['tenth']:.0f} ms, "
+          f"{full.shape[0]}: {warps['full']:.0f} ms")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out + ".tmp"
     with open(tmp, "w") as f:

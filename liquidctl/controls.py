@@ -19,8 +19,9 @@ class Control:
     stroke/patch: ``target`` names the particle subset (free_surface, boundary,
     medial) whose distance field the pulled-back points should reach;
     ``laplacian`` is the (P, P) sparse neighbour-averaging operator of eq. 9
-    (rows: Σ_j w_ij δ_j − δ_i). drag: ``points`` is the target t (1, d) and
-    ``source`` the start s (1, d).
+    (rows: Σ_j w_ij δ_j − δ_i); ``weights`` (P,) optionally scales each
+    point's Θ residual (a 3D stroke's depth fall-off). drag: ``points`` is
+    the target t (1, d) and ``source`` the start s (1, d).
     """
 
     kind: str
@@ -28,6 +29,7 @@ class Control:
     target: str | None = None
     source: torch.Tensor | None = None
     laplacian: torch.Tensor | None = None
+    weights: torch.Tensor | None = None
 
 
 def resample_polyline(points: torch.Tensor, spacing: float = 1.0) -> torch.Tensor:

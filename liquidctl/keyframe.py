@@ -66,7 +66,8 @@ def solve_controls(model: Model, frame: Frame, controls: list[Control], params: 
     dt = torch.float64
     field = BasisField(model.solids, model.grid.dx, model.grid.dim, params.f0, params.epsilon)
     controls = [Control(c.kind, c.points.to(dt), c.target, None if c.source is None else c.source.to(dt),
-                        None if c.laplacian is None else c.laplacian.to(dt)) for c in controls]
+                        None if c.laplacian is None else c.laplacian.to(dt),
+                        None if c.weights is None else c.weights.to(dt)) for c in controls]
     distance = {k: v.to(dt) for k, v in frame.distance.items()}
     theta0 = initial_theta(basis_centres(controls, params.n_bases), model.grid.dim)
     fun = make_residual(field, distance, controls, params.n_a, params.w_r, params.w_l, params.w_a)

@@ -75,6 +75,8 @@ def make_residual(field: BasisField, distance: dict, controls: list[Control], n_
                     Js.append(Yc.reshape(-1, n))
                 continue
             val, grad = interp_with_gradient(distance[c.target], yc)
+            if c.weights is not None:
+                val, grad = val * c.weights, grad * c.weights[:, None]
             dl = yc - c.points
             rs += [val, sr * dl.reshape(-1), sl * torch.sparse.mm(c.laplacian, dl).reshape(-1)]
             if jacobian:

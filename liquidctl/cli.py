@@ -154,6 +154,14 @@ def cmd_edit(args) -> int:
     return 0
 
 
+def cmd_gui(args) -> int:
+    try:
+        from gui.app import main as gui_main          # only this sub-command imports the GUI
+    except ImportError as e:
+        raise InputError(f"gui: the editor is not available ({e})") from None
+    return gui_main(args.target, args.session)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="liquidctl", description="Simulate and edit liquid animations.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -187,6 +195,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--no-resimulate", action="store_true",
                    help="preview: the keyframes and their blended windows, no re-simulation")
     s.set_defaults(func=cmd_edit)
+    s = sub.add_parser("gui", help="open the interactive editor on a sequence or a scene")
+    s.add_argument("target", nargs="?", help="sequence directory, scene name or scene .toml")
+    s.add_argument("--session", help="session JSON that Ctrl+S writes and each accepted edit autosaves")
+    s.set_defaults(func=cmd_gui)
     return p
 
 

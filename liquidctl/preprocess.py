@@ -13,7 +13,7 @@ import torch
 
 from sim.flip import Model
 from sim.grid import shifted
-from sim.levelset import FAR, opening, particle_levelset, redistance
+from sim.levelset import FAR, godunov_update, opening, particle_levelset, redistance
 from sim.transfer import gather, sample_cells, splat, stencil
 
 SUBSETS = {"boundary": "B", "free_surface": "S", "medial": "M"}
@@ -67,16 +67,8 @@ def _propagate(d: torch.Tensor, dx: float, iterations: int | None) -> torch.Tens
     n = max(d.shape) * 2 if iterations is None else iterations
     dim = d.dim()
     for _ in range(n):
-        a_list = [torch.minimum(shifted(d, a, -1, fill=big), shifted(d, a, 1, fill=big)) for a in range(dim)]
-        s, _ = torch.sort(torch.stack(a_list), dim=0)
-        u = s[0] + dx
-        if dim >= 2:
-            u2 = (s[0] + s[1] + torch.sqrt((2 * dx * dx - (s[0] - s[1]) ** 2).clamp_min(0))) / 2
-            u = torch.where(u > s[1], u2, u)
-        if dim >= 3:
-            t = s[0] + s[1] + s[2]
-            u3 = (t + torch.sqrt((t * t - 3 * (s[0] ** 2 + s[1] ** 2 + s[2] ** 2 - dx * dx)).clamp_min(0))) / 3
-            u = torch.where(u > s[2], u3, u)
+        u = godunov_update([torch.minimum(shifted(d, a, -1, fill=big), shifted(d, a, 1, fill=big))
+                            for a in range(dim)], dx)
         new = torch.where(fixed, d, torch.minimum(d, u))
         if torch.equal(new, d):
             break

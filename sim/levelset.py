@@ -61,6 +61,20 @@ def _interface_distance(phi: torch.Tensor, dx: float) -> tuple[torch.Tensor, tor
     return at, torch.where(at, inv2.clamp_min(1e-30).rsqrt(), torch.zeros_like(phi))
 
 
+def godunov_update(neighbour_min: list[torch.Tensor], dx: float) -> torch.Tensor:
+    """Solve Σ_a ((u − m_a)⁺)² = dx² for u, m_a the smaller neighbour distance along axis a."""
+    s, _ = torch.sort(torch.stack(neighbour_min, dim=0), dim=0)
+    u = s[0] + dx
+    if len(neighbour_min) >= 2:
+        u2 = (s[0] + s[1] + torch.sqrt((2 * dx * dx - (s[0] - s[1]) ** 2).clamp_min(0))) / 2
+        u = torch.where(u > s[1], u2, u)
+    if len(neighbour_min) >= 3:
+        t = s[0] + s[1] + s[2]
+        u3 = (t + torch.sqrt((t * t - 3 * (s[0] ** 2 + s[1] ** 2 + s[2] ** 2 - dx * dx)).clamp_min(0))) / 3
+        u = torch.where(u > s[2], u3, u)
+    return u
+
+
 def redistance(phi: torch.Tensor, dx: float, iterations: int | None = None) -> torch.Tensor:
     """Signed distance with the sign of ``phi`` (|∇φ| = 1), by Jacobi sweeps of Godunov's scheme.
 
@@ -76,26 +90,15 @@ def redistance(phi: torch.Tensor, dx: float, iterations: int | None = None) -> t
     big = FAR * dx
     d = torch.where(at, d0, torch.full_like(phi, big))
     dim = phi.dim()
+    # only neighbours on the same side of the interface carry distance
+    other_side = [(shifted(sign, a, -1, fill=0) != sign, shifted(sign, a, 1, fill=0) != sign) for a in range(dim)]
     for _ in range(iterations):
         a_list = []
-        for a in range(dim):
-            lo = shifted(d, a, -1, fill=big)
-            hi = shifted(d, a, 1, fill=big)
-            # only neighbours on the same side of the interface carry distance
-            lo = torch.where(shifted(sign, a, -1, fill=0) == sign, lo, torch.full_like(lo, big))
-            hi = torch.where(shifted(sign, a, 1, fill=0) == sign, hi, torch.full_like(hi, big))
+        for a, (lo_off, hi_off) in enumerate(other_side):
+            lo = shifted(d, a, -1, fill=big).masked_fill_(lo_off, big)
+            hi = shifted(d, a, 1, fill=big).masked_fill_(hi_off, big)
             a_list.append(torch.minimum(lo, hi))
-        s, _ = torch.sort(torch.stack(a_list, dim=0), dim=0)
-        u = s[0] + dx
-        if dim >= 2:
-            disc = 2 * dx * dx - (s[0] - s[1]) ** 2
-            u2 = (s[0] + s[1] + torch.sqrt(disc.clamp_min(0))) / 2
-            u = torch.where(u > s[1], u2, u)
-        if dim >= 3:
-            t = s[0] + s[1] + s[2]
-            disc = t * t - 3 * (s[0] ** 2 + s[1] ** 2 + s[2] ** 2 - dx * dx)
-            u3 = (t + torch.sqrt(disc.clamp_min(0))) / 3
-            u = torch.where(u > s[2], u3, u)
+        u = godunov_update(a_list, dx)
         new = torch.where(at, d, torch.minimum(d, u.clamp_max(big)))
         if torch.equal(new, d):
             break

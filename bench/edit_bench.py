@@ -9,7 +9,9 @@ same run:
 - our solve: dense LM with the analytic tangent-linear Jacobian;
 - the baseline: ``scipy.optimize.least_squares`` (trust-region reflective,
   2-point finite-difference Jacobian) on the *same* residual function and
-  start, allowed as many iterations as ours took;
+  start, run for a few iterations (each costs 1 + n residual evaluations,
+  which its ``max_nfev`` does not count); its time per iteration times our
+  iteration count is the time it would need for the same solve;
 - solve time on the full frame and on a random tenth of it (it should not
   depend on the particle count), and post-warp time on the preview, the
   tenth and the full frame (it should grow linearly).
@@ -52,6 +54,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--resolution", type=int, default=64)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--baseline-iterations", type=int, default=3)
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "edit.json"))
     args = ap.parse_args(argv)
     from scipy.optimize import least_squares
@@ -97,12 +100,11 @@ def main(argv=None):
         calls["n"] += 1
         return fun(torch.from_numpy(p).view(shape), False)[0].numpy()
 
-    budget = rep.iterations
     t0 = time.perf_counter()
     ls = least_squares(resid, theta0.reshape(-1).numpy(), jac="2-point", method="trf",
-                       max_nfev=budget, x_scale="jac")
+                       max_nfev=args.baseline_iterations, x_scale="jac")
     scipy_s = time.perf_counter() - t0
-    scipy_iters = ls.nfev
+    scipy_iters = ls.njev
     scipy_obj = float((ls.fun ** 2).sum())
     ours_per_iter = med / max(1, rep.iterations)
     scipy_per_iter = scipy_s * 1e3 / max(1, scipy_iters)
@@ -118,16 +120,16 @@ def main(argv=None):
         "scipy_least_squares_fd": {"seconds": scipy_s, "iterations": scipy_iters, "ms_per_iteration": scipy_per_iter,
                                    "objective_after": scipy_obj, "residual_evaluations": calls["n"]},
         "speedup_per_iteration": scipy_per_iter / ours_per_iter,
-        "speedup_total_same_iterations": scipy_s * 1e3 / med,
+        "scipy_ms_for_our_iterations": scipy_per_iter * rep.iterations,
     }
     print(f"3D edit: grid {'x'.join(map(str, scene.shape))}, {full.shape[0]} particles (preview {small.shape[0]}), "
           f"{ctl.points.shape[0]} control samples, {params.n_bases} bases ({n} parameters)")
     print(f"  ours : solve {med:.0f} ms median, {rep.iterations} LM iterations ({ours_per_iter:.1f} ms/iteration), "
           f"objective {rep.objective_before:.1f} -> {rep.objective_after:.2f}, |grad| {rep.gradient_norm:.2e} ({rep.status})")
-    print(f"  scipy least_squares (FD Jacobian), same {budget} iterations: {scipy_s:.1f} s "
-          f"({scipy_per_iter:.0f} ms/iteration), objective -> {scipy_obj:.2f}")
-    print(f"  speed-up per iteration {result['speedup_per_iteration']:.0f}x, same-iteration total "
-          f"{result['speedup_total_same_iterations']:.0f}x")
+    print(f"  scipy least_squares (FD Jacobian): {scipy_iters} iterations in {scipy_s:.1f} s "
+          f"({scipy_per_iter:.0f} ms/iteration, objective -> {scipy_obj:.2f}); "
+          f"{rep.iterations} iterations would take {scipy_per_iter * rep.iterations / 1e3:.0f} s")
+    print(f"  speed-up per iteration {result['speedup_per_iteration']:.0f}x")
     print(f"  solve with {full.shape[0]} particles {med:.0f} ms, with {tenth.shape[0]} {rep_tenth.solve_ms:.0f} ms; "
           f"preprocess (full frame) {preprocess_ms:.0f} ms")
     print(f"  post-warp: preview {small.shape[0]}: {warps['preview']:.0f} ms, {tenth.shape[0]}: {warps['tenth']:.0f} ms, "

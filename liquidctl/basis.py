@@ -80,6 +80,10 @@ class BasisField:
         E = torch.exp(-(f * f + self.f0)[None] * dist)                # (Q, N)
         return (Ac[None] + self._cross(Aw[None], r)) * E[..., None]
 
+    def near_solid(self, y: torch.Tensor) -> torch.Tensor:
+        """(Q,) points (cells) where the ramp acts; elsewhere M = I exactly."""
+        return self.solids.sdf(y * self.h) < (self.epsilon + 1.5) * self.h
+
     def ramp_matrix(self, y: torch.Tensor) -> torch.Tensor:
         """M(y) with H_R = M H: R·I + (1 − R)·N Nᵀ in 3D, R in 2D; (Q, c, c)."""
         x = y * self.h
@@ -110,8 +114,10 @@ class BasisField:
         if x.shape[0] > chunk:
             return torch.cat([self.velocity(x[i:i + chunk], theta, chunk) for i in range(0, x.shape[0], chunk)])
         y = self._offsets(x)
-        H = self.potentials(y, theta).sum(1)                                          # (Q, c)
-        HR = (self.ramp_matrix(y) @ H[:, :, None])[..., 0]
+        HR = self.potentials(y, theta).sum(1)                                         # (Q, c)
+        near = self.near_solid(y).nonzero().squeeze(1)
+        if near.numel():
+            HR[near] = (self.ramp_matrix(y[near]) @ HR[near][:, :, None])[..., 0]
         return self._curl(HR.view(x.shape[0], 2 * self.dim, self.c))
 
     def jet(self, x: torch.Tensor, theta: torch.Tensor, delta: float = 1e-4):
@@ -144,13 +150,19 @@ class BasisField:
         dHdAw = dGdAw * E[..., None, None]
         dHdf = (G * (-2 * f[None] * dist * E)[..., None])[..., None]
         dHdth = torch.cat([-dHdy, dHdAc, dHdAw, dHdf], dim=-1)                        # (Q, N, c, k)
-        M = self.ramp_matrix(y)                                                       # (Q, c, c)
-        dM = torch.stack([(self.ramp_matrix(y + delta * eye_d[a]) - self.ramp_matrix(y - delta * eye_d[a]))
-                          / (2 * delta) for a in range(d)], dim=1)                    # (Q, d, c, c)
         Hs = H.sum(1)
-        HR = (M @ Hs[:, :, None])[..., 0]                                             # (Q, c)
-        dHRdy = torch.einsum("qij,qjd->qid", M, dHdy.sum(1)) + torch.einsum("qdij,qj->qid", dM, Hs)
-        dHRdth = torch.einsum("qij,qnjk->qink", M, dHdth)                             # (Q, c, N, k)
+        HR = Hs.clone()                                                               # (Q, c)
+        dHRdy = dHdy.sum(1)                                                           # (Q, c, d)
+        dHRdth = dHdth.permute(0, 2, 1, 3).contiguous()                               # (Q, c, N, k)
+        near = self.near_solid(y).nonzero().squeeze(1)
+        if near.numel():                                  # the ramp only acts within ε of a solid
+            yn = y[near]
+            M = self.ramp_matrix(yn)                                                  # (q, c, c)
+            dM = torch.stack([(self.ramp_matrix(yn + delta * eye_d[a]) - self.ramp_matrix(yn - delta * eye_d[a]))
+                              / (2 * delta) for a in range(d)], dim=1)                # (q, d, c, c)
+            HR[near] = (M @ Hs[near][:, :, None])[..., 0]
+            dHRdy[near] = torch.einsum("qij,qjd->qid", M, dHRdy[near]) + torch.einsum("qdij,qj->qid", dM, Hs[near])
+            dHRdth[near] = torch.einsum("qij,qjnk->qink", M, dHRdth[near])
         V = self._curl(HR.view(P, 2 * d, c))
         Jx = self._curl(dHRdy.view(P, 2 * d, c, d))
         Jp = self._curl(dHRdth.view(P, 2 * d, c, N, k))

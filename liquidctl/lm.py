@@ -30,12 +30,15 @@ class LMReport:
 
 
 def levenberg_marquardt(fun, theta0: torch.Tensor, max_iter: int = 100, gtol: float = 1e-3,
-                        ftol: float = 1e-6, etol: float = 1e-4, lam0: float = 1e-3) -> tuple[torch.Tensor, LMReport]:
+                        ftol: float = 1e-6, etol: float = 1e-4, ptol: float = 2e-3, window: int = 5,
+                        lam0: float = 1e-3) -> tuple[torch.Tensor, LMReport]:
     """``fun(θ, jacobian: bool) -> (r (R,), J (R, n) or None)``; θ any shape (solved flat).
 
     Stops at ``max_iter`` iterations, when ‖∇E‖₂ = ‖2 Jᵀr‖₂ < ``gtol``, when
-    an accepted step lowers E by less than ``ftol`` relative, or when E has
-    fallen below ``etol`` times its initial value.
+    an accepted step lowers E by less than ``ftol`` relative, when E has
+    fallen below ``etol`` times its initial value, or when the last
+    ``window`` iterations together lowered E by less than ``ptol`` relative
+    (a plateau: the deformation no longer changes visibly).
     """
     t0 = time.perf_counter()
     shape = theta0.shape
@@ -79,6 +82,9 @@ def levenberg_marquardt(fun, theta0: torch.Tensor, max_iter: int = 100, gtol: fl
         E = float(r @ r)
         if dE < ftol * max(E, 1e-30) or E < etol * rep.objective_before:
             status = "converged"
+            break
+        if len(rep.history) >= window and rep.history[-window][0] - E < ptol * E:
+            status = "plateau"
             break
     g = J.T @ r
     rep.gradient_norm = 2 * float(g.norm())

@@ -33,7 +33,7 @@ class EditParams:
     n_bases: int = 10           # cap on force bases
     window: int = 50            # w of §5.1
     ramp_slope: float = 1.0     # F'(1) of §5.1
-    warp_steps: int = 20        # RK4 steps of the post-warp
+    warp_steps: int = 10        # RK4 steps of the post-warp
     epsilon: float = 2.0        # solid ramp thickness, cells
     max_iter: int = 100
     gtol: float = 1e-3

@@ -68,7 +68,7 @@ def make_residual(field: BasisField, distance: dict, controls: list[Control], n_
         n = theta.numel()
         rs, Js = [], []
         for c, yc, Yc in zip(controls, y.split(sizes), (Y.split(sizes) if jacobian else [None] * len(sizes))):
-            P, d = yc.shape
+            P = yc.shape[0]
             if c.kind == "drag":
                 rs.append((yc - c.source).reshape(-1))
                 if jacobian:

@@ -6,11 +6,10 @@ import torch
 
 from liquidctl.basis import BasisField, n_params, ramp
 from liquidctl.controls import drag, neighbour_laplacian, resample_polyline, stroke
-from liquidctl.deform import pull_back
-from liquidctl.keyframe import EditParams, edit_keyframe, initial_theta, mean_spacing, warp
+from liquidctl.keyframe import EditParams, edit_keyframe, mean_spacing, warp
 from liquidctl.objective import interp_with_gradient, make_residual
 from liquidctl.preprocess import downsample, preprocess
-from sim.scene import load_scene, parse_scene, seed_particles
+from sim.scene import parse_scene, seed_particles
 from sim.solids import Shape, Solids
 
 torch.manual_seed(0)

@@ -1,0 +1,502 @@
+"""What the editor's actions do, as plain functions on liquidctl/ (no window, no Open3D GUI).
+
+Every number the editor shows comes from a call here into liquidctl/ or
+sim/: frames from :class:`sim.sequence.Sequence`, the keyframe solve from
+:mod:`liquidctl.keyframe`, the preview from its ``warp`` of the downsampled
+particles (:func:`liquidctl.preprocess.downsample`), accepting from
+:func:`liquidctl.edit.edit_sequence`, sessions from :mod:`liquidctl.session`.
+The only arithmetic of its own is the camera: turning view pixels into rays
+and the SceneWidget's matrices into a :class:`liquidctl.render.Camera`.
+
+Edits are kept as the session JSON ``liquidctl edit`` replays
+(docs/formats.md); an edit accepted in the window writes the same sequence
+that replaying the saved session writes.
+"""
+from __future__ import annotations
+
+import tempfile
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from liquidctl.render import Camera
+from sim.scene import Scene, SceneError, load_scene
+from sim.sequence import Sequence, SequenceError
+
+from .state import PendingEdit, param_overrides
+
+
+class GuiInputError(ValueError):
+    """Input the editor refuses; the message goes to the status line."""
+
+
+class Cancelled(Exception):
+    """Raised from a progress callback to stop a long job (edit_sequence cleans up after itself)."""
+
+
+# ----------------------------------------------------------------------------- opening things
+def classify(target: str):
+    """``("sequence", path)``, ``("session", path)`` or ``("scene", Scene)``; raises the liquidctl error.
+
+    A path to a sequence directory or its ``manifest.json`` is a sequence, a
+    ``.json`` file a session, anything else a scene name or ``.toml`` file.
+    """
+    p = Path(target)
+    if p.name == "manifest.json" and p.is_file():
+        p = p.parent
+    if p.is_dir():
+        Sequence.open(p)                               # SequenceError when it is not one
+        return "sequence", p
+    if p.suffix == ".json":
+        if not p.is_file():
+            raise SequenceError(p, "file", "no such file")
+        return "session", p
+    return "scene", load_scene(target)                 # SceneError for anything else
+
+
+@dataclass
+class Project:
+    """An open sequence with its scene and model (frames read on demand)."""
+
+    path: Path
+    seq: Sequence
+    scene: Scene
+    model: object
+
+    @property
+    def dim(self) -> int:
+        return self.model.grid.dim
+
+    @property
+    def size(self) -> tuple:
+        return tuple(float(s) for s in self.model.grid.size)
+
+    def frame_x(self, i: int) -> np.ndarray:
+        """Frame i's positions (N, d) float32 metres (re-reading the manifest if the frame is new)."""
+        if i >= self.seq.frames_written:
+            self.seq = Sequence.open(self.path)
+        return np.ascontiguousarray(self.seq.read_frame(i)["x"])
+
+
+_projects: dict[str, Project] = {}
+_projects_lock = threading.Lock()
+
+
+def project(path) -> Project:
+    """The (cached) :class:`Project` of a sequence directory; raises SequenceError / SceneError."""
+    from liquidctl.edit import sequence_model
+
+    key = str(Path(path).resolve())
+    with _projects_lock:
+        p = _projects.get(key)
+    if p is None:
+        seq = Sequence.open(path)
+        scene, model = sequence_model(seq)
+        p = Project(Path(path), seq, scene, model)
+        with _projects_lock:
+            _projects[key] = p
+    return p
+
+
+def refresh(path) -> Project:
+    """Re-read a sequence's manifest (while a simulation writes it)."""
+    p = project(path)
+    p.seq = Sequence.open(p.path)
+    return p
+
+
+def make_work_dir(session_path: str | None, hint: str = "edits") -> Path:
+    """A new directory for what the editor writes: next to the session, else in the temp dir.
+
+    Never an existing directory: ``NAME.gui``, ``NAME.gui-2``, … next to the
+    session file, or a fresh ``liquidctl-gui-*`` temp directory.
+    """
+    if session_path:
+        sp = Path(session_path).resolve()
+        base = sp.parent / f"{sp.stem}.gui"
+        for i in range(1, 1000):
+            cand = base if i == 1 else base.with_name(f"{base.name}-{i}")
+            try:
+                cand.mkdir(parents=True)
+                return cand
+            except FileExistsError:
+                continue
+    return Path(tempfile.mkdtemp(prefix=f"liquidctl-gui-{hint}-"))
+
+
+def new_out(work_dir, stem: str) -> Path:
+    """A path in ``work_dir`` that does not exist yet (``stem-001``, ``stem-002``, …)."""
+    for i in range(1, 100000):
+        p = Path(work_dir) / f"{stem}-{i:03d}"
+        if not p.exists() and not any(Path(work_dir).glob(f".{p.name}.partial-*")):
+            return p
+    raise RuntimeError("no free output name")
+
+
+# ----------------------------------------------------------------------------- camera
+def camera_dict(cam: Camera) -> dict:
+    return {"eye": [float(c) for c in cam.eye], "target": [float(c) for c in cam.target],
+            "up": [float(c) for c in cam.up], "fov_deg": float(cam.fov_deg),
+            "width": int(cam.width), "height": int(cam.height)}
+
+
+def camera_from_view(model_matrix, projection, width: int, height: int, centre) -> Camera:
+    """The :class:`Camera` of an Open3D view: camera-to-world ``model_matrix`` (4, 4) (OpenGL: the camera
+    looks down its −z), ``projection`` (4, 4), the view's size in pixels, and a point (m) whose depth
+    places ``target`` on the optical axis."""
+    M = np.asarray(model_matrix, dtype=np.float64)
+    P = np.asarray(projection, dtype=np.float64)
+    eye = M[:3, 3]
+    fwd = -M[:3, 2] / np.linalg.norm(M[:3, 2])
+    up = M[:3, 1] / np.linalg.norm(M[:3, 1])
+    fov = float(np.degrees(2.0 * np.arctan(1.0 / P[1, 1])))
+    depth = float(np.dot(np.asarray(centre, dtype=np.float64) - eye, fwd))
+    target = eye + fwd * (depth if depth > 1e-6 else 1.0)
+    return Camera(tuple(map(float, eye)), tuple(map(float, target)), tuple(map(float, up)), fov,
+                  int(width), int(height))
+
+
+def pixel_rays(cam: Camera, pixels) -> tuple[np.ndarray, np.ndarray]:
+    """Rays through view pixels (P, 2) (``project``'s convention): origins (P, 3), unit directions (P, 3)."""
+    px = np.atleast_2d(np.asarray(pixels, dtype=np.float64))
+    right, up, fwd = cam.basis()
+    f = cam.focal_px
+    a = (px[:, 0] + 0.5 - 0.5 * cam.width) / f
+    b = (0.5 * cam.height - 0.5 - px[:, 1]) / f
+    d = a[:, None] * right + b[:, None] * up + fwd
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return np.broadcast_to(np.asarray(cam.eye, np.float64), d.shape).copy(), d
+
+
+def pixels_to_plane(cam: Camera, pixels, point, normal) -> np.ndarray:
+    """Where the rays through ``pixels`` meet the plane through ``point`` with ``normal``: (P, 3) m."""
+    o, d = pixel_rays(cam, pixels)
+    n = np.asarray(normal, dtype=np.float64)
+    denom = d @ n
+    denom = np.where(np.abs(denom) < 1e-12, 1e-12, denom)
+    t = ((np.asarray(point, dtype=np.float64) - o) @ n) / denom
+    return o + t[:, None] * d
+
+
+def pixels_to_world(cam: Camera, pixels, dim: int, size) -> np.ndarray:
+    """View pixels → world points used for drawing (and for the edit in 2D): (P, dim) m.
+
+    2D: the z = 0 plane, returning (x, y). 3D: the plane through the domain
+    centre facing the camera — a stand-in while the stroke is drawn; the
+    solve lifts 3D strokes onto the liquid with :mod:`liquidctl.lift`
+    (:func:`finalize_edit`), and uses this plane only if that module is absent.
+    """
+    if dim == 2:
+        return pixels_to_plane(cam, pixels, (0, 0, 0), (0, 0, 1))[:, :2]
+    centre = np.asarray(size, dtype=np.float64) / 2
+    return pixels_to_plane(cam, pixels, centre, cam.basis()[2])
+
+
+def clip_to_domain(points: np.ndarray, size) -> np.ndarray:
+    """Points clamped into the domain box [0, size] (a stroke may overshoot the walls)."""
+    return np.clip(np.asarray(points, dtype=np.float64), 0.0, np.asarray(size, dtype=np.float64))
+
+
+# ----------------------------------------------------------------------------- edits as session JSON
+def edit_object(e: PendingEdit, size) -> dict:
+    """The session JSON of an edit in progress, world-point form (docs/formats.md).
+
+    Points are clamped into the domain; a stroke's points inside solids are
+    dropped (the session refuses both).
+    """
+    pts = clip_to_domain([p for p in e.points if p is not None], size).round(6)
+    obj = {"frame": int(e.frame), "kind": e.kind}
+    if e.kind == "stroke":
+        obj.update(target=e.target, points=pts.tolist())
+    else:
+        obj.update({"from": pts[0].tolist(), "to": pts[-1].tolist()})
+    params = param_overrides(e.params, e.frame)
+    if params:
+        obj["params"] = params
+    return obj
+
+
+def drop_in_solids(obj: dict, model) -> dict:
+    if obj.get("kind") != "stroke" or "points" not in obj:
+        return obj
+    pts = torch.tensor(obj["points"], dtype=torch.float64)
+    keep = model.solids.obstacles_sdf(pts) >= 0
+    return dict(obj, points=[p for p, k in zip(obj["points"], keep.tolist()) if k])
+
+
+def check_edit(obj: dict, model, n_frames: int, source: str = "edit"):
+    """Validate one edit as the session parser does: its :class:`liquidctl.session.Edit`.
+
+    Raises :class:`GuiInputError` with the parser's message.
+    """
+    from liquidctl.session import SessionError, parse_session
+
+    try:
+        return parse_session({"version": 1, "edits": [obj]}, source, model, n_frames).edits[0]
+    except SessionError as err:
+        where = err.where.replace("edits[0].", "").replace("edits[0]", "edit")
+        raise GuiInputError(f"{where}: {err.message}") from None
+
+
+def lift_module():
+    """``liquidctl.lift`` when it is there (3D screen strokes), else None."""
+    try:
+        from liquidctl import lift
+    except ImportError:
+        return None
+    return lift if hasattr(lift, "lift_stroke") and hasattr(lift, "lift_drag") else None
+
+
+@dataclass
+class Finalized:
+    """An edit ready to solve: its session JSON, the parsed Edit, its controls, and the
+    control points (world metres, (P, 3) or (P, 2)) to draw."""
+
+    obj: dict
+    edit: object
+    controls: list
+    lifted: np.ndarray | None
+
+
+def finalize_edit(e: PendingEdit, model, frame, n_frames: int) -> Finalized:
+    """Turn the drawn edit into session JSON and controls (liquidctl.edit.controls_for / liquidctl.lift).
+
+    2D: the world points as drawn. 3D with liquidctl.lift: a drag is lifted to
+    world points (``lift_drag``); a stroke is kept as ``pixels`` + ``camera``
+    when the session format accepts that, lifted with ``lift_stroke`` (patch of
+    width W, depth fall-off α), otherwise as the lifted 3D curve (world points).
+    3D without liquidctl.lift: the points on the plane through the domain centre
+    facing the camera (:func:`pixels_to_world`).
+    """
+    from liquidctl.edit import controls_for
+
+    h = model.grid.dx
+    size = model.grid.size
+    obj = drop_in_solids(edit_object(e, size), model)
+    lift = lift_module() if model.grid.dim == 3 and e.camera else None
+    lifted = None
+    if lift is not None:
+        cam = Camera(**e.camera)
+        px = [p for p in e.pixels if p is not None]
+        try:
+            if e.kind == "drag":
+                src, dst = lift.lift_drag(cam, px[0], px[-1], model, frame)
+                obj = dict(obj, **{"from": (src * h).tolist(), "to": (dst * h).tolist()})
+                obj.pop("pixels", None)
+            else:
+                from liquidctl.session import SessionError, parse_params
+
+                try:
+                    params = parse_params("edit", "params", obj.get("params"))
+                except SessionError as err:
+                    raise GuiInputError(f"{err.where}: {err.message}") from None
+                detail = lift.lift_stroke_detail(cam, px, model, frame, e.target, params.width,
+                                                 params.depth_alpha)
+                screen = {k: v for k, v in obj.items() if k != "points"}
+                screen.update(pixels=[[round(u, 3), round(v, 3)] for u, v in px], camera=dict(e.camera))
+                try:
+                    edit = check_edit(screen, model, n_frames)
+                except GuiInputError:            # the session cannot hold screen strokes yet
+                    curve = (detail.curve.numpy() * h).round(6)
+                    obj = dict(obj, points=curve.tolist())
+                else:
+                    ctrl = detail.control
+                    return Finalized(screen, edit, [ctrl], ctrl.points.numpy() * h)
+        except lift.LiftError as err:
+            raise GuiInputError(f"{err.field}: {err.message}") from None
+    edit = check_edit(obj, model, n_frames)
+    ctrls = controls_for(edit, h)
+    lifted = ctrls[0].points.numpy() * h if model.grid.dim == 3 else None
+    return Finalized(obj, edit, ctrls, lifted)
+
+
+# ----------------------------------------------------------------------------- frames for display
+@dataclass
+class FrameView:
+    """Display data of one frame: particles (N, d) m and the liquid surface (vertices (V, 3) m,
+    triangles (T, 3)) or None."""
+
+    x: np.ndarray
+    mesh: tuple | None
+
+
+def frame_view(model, x: np.ndarray, surface: bool = True) -> FrameView:
+    """The level set of the particles (sim.levelset) meshed as liquidctl.render draws it."""
+    from liquidctl.render import _surface_mesh_2d, _surface_mesh_3d
+    from sim.levelset import particle_levelset, redistance
+
+    x = np.ascontiguousarray(x, dtype=np.float32)
+    mesh = None
+    if surface and len(x):
+        grid = model.grid
+        phi = redistance(particle_levelset(grid, torch.from_numpy(x)), grid.dx, 4).numpy()
+        mesh = (_surface_mesh_3d if grid.dim == 3 else _surface_mesh_2d)(phi, grid.dx)
+    return FrameView(x, mesh)
+
+
+# ----------------------------------------------------------------------------- solving
+@dataclass
+class Prepared:
+    """A keyframe ready for solves: particles, :class:`liquidctl.preprocess.Frame`, preview set."""
+
+    x: torch.Tensor
+    frame: object
+    preview: torch.Tensor
+
+
+def prepare(model, x: np.ndarray, factor: int = 2) -> Prepared:
+    """Preprocess a keyframe (§4) and downsample it for the preview (§6)."""
+    from liquidctl.preprocess import downsample, preprocess
+
+    xt = torch.from_numpy(np.ascontiguousarray(x))
+    fr = preprocess(model, xt)
+    return Prepared(xt, fr, downsample(model, xt, fr.phi, factor=factor))
+
+
+@dataclass
+class SolveOutcome:
+    obj: dict                         # the edit's session JSON, with "solution" when it succeeded
+    solution: dict | None
+    report: dict
+    x: np.ndarray | None              # the post-warped frame (N, d) m
+    lifted: np.ndarray | None
+
+
+SOLUTION_REPORT = ("iterations", "objective_before", "objective_after", "gradient_norm", "status")
+
+
+def solve(model, prep: Prepared, fin: Finalized, on_preview=None, stale=lambda: False) -> SolveOutcome | None:
+    """Algorithm 1 for one edit: optimise the bases, warp the preview set (``on_preview(points, report)``),
+    then post-warp the whole frame. Returns None when ``stale()`` says a newer solve superseded it.
+
+    A solve that does not lower the objective (the rule ``liquidctl edit`` applies) has no solution.
+    """
+    from liquidctl.keyframe import edit_keyframe, solve_controls, warp
+
+    params = fin.edit.params
+    theta, lm = solve_controls(model, prep.frame, fin.controls, params)
+    rep = lm.as_dict()
+    ok = bool(torch.isfinite(theta).all()) and rep["objective_after"] < rep["objective_before"] * (1 - 1e-6)
+    if not ok:
+        rep["status"] = "failed: the solve did not reduce the objective"
+        return SolveOutcome(fin.obj, None, rep, None, fin.lifted)
+    if stale():
+        return None
+    if on_preview is not None:
+        on_preview(warp(model, params, theta, prep.preview).detach().numpy(), dict(rep))
+    if stale():
+        return None
+    res = edit_keyframe(model, prep.x, fin.controls, params, theta=theta)
+    rep.update({k: v for k, v in res.report.items() if k != "status"})
+    if not bool(torch.isfinite(res.x).all()):
+        rep["status"] = "failed: the warp left the domain"
+        return SolveOutcome(fin.obj, None, rep, None, fin.lifted)
+    solution = {"theta": theta.tolist(), "report": {k: rep[k] for k in SOLUTION_REPORT}}
+    return SolveOutcome(dict(fin.obj, solution=solution), solution, rep, res.x.detach().numpy(), fin.lifted)
+
+
+# ----------------------------------------------------------------------------- accepting
+def progress_total(edit, n_frames: int, mode: str) -> int:
+    """How many progress calls ``edit_sequence`` makes for one edit in ``mode``."""
+    from liquidctl.propagate import window_start
+
+    if mode != "full":
+        return 1
+    K = edit.frame
+    return (K - window_start(K, edit.params)) + max(0, n_frames - K - 1) + 1
+
+
+def apply_edits(seq_path, edits, out: Path, mode: str = "full", progress=None, cancelled=None):
+    """``liquidctl edit`` of ``edits`` (parsed :class:`liquidctl.session.Edit`) into a new sequence ``out``.
+
+    ``progress(done, total)`` after each frame; ``cancelled()`` → stop (the
+    partial output is removed by edit_sequence). Returns (edit JSONs with
+    their solutions, report).
+    """
+    from liquidctl.edit import edit_sequence
+    from liquidctl.session import Session
+
+    seq = Sequence.open(seq_path, require_complete=True)
+    n = seq.frames_written
+    total = sum(progress_total(e, n, mode) for e in edits)
+    done = [0]
+
+    def cb(stage, info):
+        if cancelled is not None and cancelled():
+            raise Cancelled()
+        done[0] += 1
+        if progress is not None:
+            progress(min(done[0], total), total, stage)
+
+    session = Session(list(edits), "gui")
+    report = edit_sequence(seq, session, Path(out), mode=mode, progress=cb)
+    return [e.to_json() for e in session.edits], report
+
+
+def accept(seq_path, obj: dict, n_frames: int, out: Path, mode: str = "full", progress=None, cancelled=None):
+    """Accept an edit (session JSON with its solution) on the sequence ``seq_path``: (edit JSON, report)."""
+    model = project(seq_path).model
+    edit = check_edit(obj, model, n_frames)
+    edits, report = apply_edits(seq_path, [edit], out, mode, progress, cancelled)
+    return edits[0], report["edits"][0]
+
+
+# ----------------------------------------------------------------------------- sessions
+def session_object(edits: list) -> dict:
+    return {"version": 1, "edits": list(edits)}
+
+
+def save_session(path, edits: list) -> Path:
+    """Write the session JSON atomically (sim.sequence's writer); refuses an empty session."""
+    from liquidctl.session import SessionError, parse_session
+
+    if not edits:
+        raise GuiInputError("nothing to save: no solved or accepted edit")
+    from sim.sequence import atomic_write_json
+
+    try:
+        parse_session(session_object(edits), str(path))      # never write a session liquidctl refuses
+    except SessionError as err:
+        raise GuiInputError(str(err)) from None
+    path = Path(path)
+    atomic_write_json(path, session_object(edits))
+    return path
+
+
+def read_session(path, seq_path) -> list:
+    """A session file checked against a sequence: its parsed edits. Raises GuiInputError."""
+    from liquidctl.session import SessionError, load_session
+
+    p = project(seq_path)
+    try:
+        return load_session(path, p.model, p.seq.frames_written).edits
+    except SessionError as err:
+        raise GuiInputError(str(err)) from None
+
+
+# ----------------------------------------------------------------------------- simulating
+def simulate_scene(scene: Scene, out: Path, progress=None, cancelled=None) -> Sequence:
+    """liquidctl.simulate of a scene into ``out``; ``progress(frames_written, total)`` per frame."""
+    from liquidctl.simulate import simulate
+
+    def cb(i, stats):
+        if progress is not None:
+            progress(i + 1, scene.frames)
+        if cancelled is not None and cancelled():
+            raise Cancelled()
+
+    return simulate(scene, Path(out), progress=cb)
+
+
+def describe_error(err: BaseException) -> str:
+    """One line for the status line from a liquidctl error."""
+    if isinstance(err, (SequenceError, SceneError, GuiInputError)):
+        return str(err)
+    from liquidctl.session import SessionError
+
+    if isinstance(err, SessionError):
+        return str(err)
+    return f"{type(err).__name__}: {err}"

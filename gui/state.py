@@ -1,0 +1,490 @@
+"""The editor's state, apart from any window (no Open3D here).
+
+:class:`EditorState` is what the tools change; :func:`gui.app.Editor.apply_state`
+pushes it into the widgets and the 3D scene. The functions below are the
+editor's actions on that state: each mutates it in place, sets ``status``,
+and returns whether it did something, so tests drive them without a window.
+
+Undo model (Ctrl+Z / Ctrl+Shift+Z): an edit in progress (drawn, maybe solved,
+not accepted) is undone first — it is put aside and the frame shows the
+unedited liquid again; then accepted edits are undone one at a time. Accepted
+edits each produced a sequence on disk, so undoing one only switches the
+displayed sequence back to its predecessor and redoing it switches forward
+again: nothing is recomputed. Starting a new edit clears the redo stack.
+"""
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+from liquidctl.keyframe import EditParams
+
+#: tool name → key. The stroke tools are named after the particle subset they target.
+TOOLS = {"camera": "C", "free_surface": "S", "boundary": "B", "medial": "M", "drag": "D"}
+STROKE_TOOLS = ("free_surface", "boundary", "medial")
+TOOL_LABELS = {"camera": "Camera", "free_surface": "Surface stroke", "boundary": "Boundary stroke",
+               "medial": "Medial stroke", "drag": "Drag"}
+
+_DEFAULTS = EditParams()
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    name: str
+    label: str
+    integer: bool
+    lo: float
+    hi: float
+    tip: str
+
+    @property
+    def default(self):
+        return getattr(_DEFAULTS, self.name)
+
+
+#: the parameters the side panel exposes (the session's ``params``; docs/formats.md)
+PARAMS = (
+    ParamSpec("f0", "f0 locality", False, 0.05, 3.0, "smallest fade rate of a basis, per cell (Fig. 7)"),
+    ParamSpec("width", "W patch width", False, 0.5, 16.0, "3D stroke patch width, cells"),
+    ParamSpec("depth_alpha", "depth α", False, 0.05, 8.0, "3D depth fall-off of the patch (Fig. 15)"),
+    ParamSpec("w_r", "w_r", False, 0.0, 0.5, "weight of E_reg, eq. 8: larger stays closer to the original"),
+    ParamSpec("w_l", "w_l", False, 0.0, 2.0, "weight of E_lap, eq. 9: larger is smoother"),
+    ParamSpec("n_a", "N_A steps", True, 1, 40, "forward-Euler steps of D^-1"),
+    ParamSpec("n_bases", "bases", True, 1, 40, "cap on the number of force bases"),
+    ParamSpec("window", "window w", True, 1, 200, "frames before the keyframe that the edit is blended into"),
+    ParamSpec("ramp_slope", "ramp F'(1)", False, 0.0, 3.0, "end slope of the blend ramp F (Fig. 10)"),
+)
+PARAM_NAMES = tuple(p.name for p in PARAMS)
+_SPEC = {p.name: p for p in PARAMS}
+_EDIT_PARAM_FIELDS = {f.name for f in fields(EditParams)}
+
+_ids = itertools.count(1)
+
+
+def default_params() -> dict:
+    return {p.name: p.default for p in PARAMS}
+
+
+@dataclass
+class PendingEdit:
+    """The edit in progress: drawn on frame ``frame``, maybe solved, not yet accepted.
+
+    ``pixels`` are scene-view pixels (u right, v down, from the view's top-left
+    corner) as drawn, ``points`` the same positions in world metres (2D: on the
+    z = 0 plane, (x, y); 3D: on the plane through the domain centre facing the
+    camera, for drawing — the solve lifts 3D strokes with liquidctl.lift).
+    ``camera`` is the view they were drawn in (liquidctl.render.Camera fields).
+    """
+
+    kind: str                           # "stroke" | "drag"
+    target: str | None                  # stroke subset, None for a drag
+    frame: int
+    camera: dict | None
+    pixels: list = field(default_factory=list)
+    points: list = field(default_factory=list)
+    params: dict = field(default_factory=default_params)
+    drawing: bool = True
+    id: int = field(default_factory=lambda: next(_ids))
+    revision: int = 0                   # bumped whenever the inputs of the solve change
+    solving: bool = False
+    solved_revision: int = -1           # revision the solution/result belong to
+    solution: dict | None = None        # {"theta", "report"} as the session stores it
+    report: dict | None = None          # the full solve + warp report
+    result: object = None               # display data of the warped frame (see gui.actions.FrameView)
+    lifted: list | None = None          # control points the solve used, world metres (for drawing)
+
+    @property
+    def solved(self) -> bool:
+        return self.solution is not None and self.solved_revision == self.revision
+
+
+@dataclass
+class AcceptedEdit:
+    """An accepted edit: its session JSON (solution included) and the sequence it produced."""
+
+    edit: dict
+    sequence: str
+    report: dict = field(default_factory=dict)
+
+
+@dataclass
+class EditorState:
+    root: str | None = None             # the sequence the session's edits apply to
+    dim: int = 0
+    size: tuple = ()
+    n_frames: int = 0                   # frames available (grows while a scene simulates)
+    fps: float = 30.0
+    complete: bool = False
+    frame: int = 0
+    playing: bool = False
+    tool: str = "camera"
+    params: dict = field(default_factory=default_params)
+    edit: PendingEdit | None = None
+    accepted: list = field(default_factory=list)      # [AcceptedEdit]
+    redo: list = field(default_factory=list)          # [("pending", PendingEdit) | ("accepted", AcceptedEdit)]
+    preview: np.ndarray | None = None   # warped downsampled particles (M, d) m of the edit in progress
+    ghost: bool = False
+    show_particles: bool = True
+    show_surface: bool = True
+    auto_solve: bool = True
+    accept_mode: str = "full"
+    busy: str | None = None             # "simulate" | "accept" | "replay" while a long job runs
+    progress: float = 0.0
+    progress_text: str = ""
+    status: str = "Open a sequence (Ctrl+O)"
+    session_path: str | None = None
+    work_dir: str | None = None
+    messages: list = field(default_factory=list)      # status history (the log)
+
+    @property
+    def sequence(self) -> str | None:
+        """The sequence shown: the result of the last accepted edit, or the root."""
+        return self.accepted[-1].sequence if self.accepted else self.root
+
+    @property
+    def parent_sequence(self) -> str | None:
+        """What the ghost shows: the sequence before the last accepted edit (None if none)."""
+        if len(self.accepted) >= 2:
+            return self.accepted[-2].sequence
+        return self.root if self.accepted else None
+
+    @property
+    def loaded(self) -> bool:
+        return self.root is not None and self.n_frames > 0
+
+
+# ----------------------------------------------------------------------------- status
+def say(state: EditorState, message: str) -> None:
+    state.status = message
+    state.messages.append(message)
+    del state.messages[:-200]
+
+
+def refuse(state: EditorState, message: str) -> bool:
+    """Report bad input; the state is otherwise left as it was."""
+    say(state, message)
+    return False
+
+
+# ----------------------------------------------------------------------------- loading
+def load_sequence(state: EditorState, path: str, dim: int, size, n_frames: int, fps: float,
+                  complete: bool) -> None:
+    """Show a new root sequence (discarding edits of a previous one)."""
+    state.root, state.dim, state.size = str(path), int(dim), tuple(float(s) for s in size)
+    state.n_frames, state.fps, state.complete = int(n_frames), float(fps), bool(complete)
+    state.frame = min(state.frame, max(0, state.n_frames - 1))
+    state.edit, state.preview, state.playing = None, None, False
+    state.accepted, state.redo = [], []
+
+
+def frames_grew(state: EditorState, n_frames: int, complete: bool) -> None:
+    state.n_frames, state.complete = int(n_frames), bool(complete)
+
+
+# ----------------------------------------------------------------------------- timeline
+def set_frame(state: EditorState, i: int) -> bool:
+    if not state.loaded:
+        return refuse(state, "No sequence loaded: open one with Ctrl+O")
+    i = int(min(max(i, 0), state.n_frames - 1))
+    if i == state.frame:
+        return False
+    state.frame = i
+    return True
+
+
+def step(state: EditorState, delta: int, wrap: bool = False) -> bool:
+    if not state.loaded:
+        return refuse(state, "No sequence loaded: open one with Ctrl+O")
+    i = state.frame + delta
+    if wrap:
+        i %= state.n_frames
+    return set_frame(state, i)
+
+
+def toggle_play(state: EditorState) -> bool:
+    if not state.loaded:
+        return refuse(state, "No sequence loaded: open one with Ctrl+O")
+    if state.n_frames < 2:
+        return refuse(state, "Nothing to play: the sequence has one frame")
+    state.playing = not state.playing
+    return True
+
+
+# ----------------------------------------------------------------------------- tools
+def set_tool(state: EditorState, tool: str) -> bool:
+    if tool not in TOOLS:
+        return refuse(state, f"Unknown tool {tool!r}")
+    state.tool = tool
+    if tool != "camera" and not state.loaded:
+        say(state, f"{TOOL_LABELS[tool]}: no frame loaded yet")
+    else:
+        say(state, f"{TOOL_LABELS[tool]} ({TOOLS[tool]})" + ("" if tool == "camera" else ": drag in the view to draw"))
+    return True
+
+
+def begin_edit(state: EditorState, pixel, point, camera: dict | None) -> bool:
+    """Mouse down with a drawing tool: start a new edit at the current frame."""
+    if state.tool not in STROKE_TOOLS and state.tool != "drag":
+        return False
+    if not state.loaded:
+        return refuse(state, f"{TOOL_LABELS[state.tool]}: no frame loaded")
+    if state.busy:
+        return refuse(state, f"Busy ({state.busy}): wait or cancel before editing")
+    state.playing = False
+    kind = "drag" if state.tool == "drag" else "stroke"
+    e = PendingEdit(kind, None if kind == "drag" else state.tool, state.frame, camera,
+                    params=dict(state.params))
+    e.pixels.append([float(pixel[0]), float(pixel[1])])
+    e.points.append([float(c) for c in point])
+    if state.edit is not None:           # the edit it replaces can come back with redo
+        state.redo = [("pending", state.edit)]
+    else:
+        state.redo = []
+    state.edit, state.preview = e, None
+    return True
+
+
+def extend_edit(state: EditorState, pixel, point, min_px: float = 2.0) -> bool:
+    e = state.edit
+    if e is None or not e.drawing:
+        return False
+    if e.kind == "drag":                 # a drag is its start and where the mouse is now
+        if len(e.pixels) == 1:
+            e.pixels.append(None)
+            e.points.append(None)
+        e.pixels[1] = [float(pixel[0]), float(pixel[1])]
+        e.points[1] = [float(c) for c in point]
+        return True
+    last = e.pixels[-1]
+    if np.hypot(pixel[0] - last[0], pixel[1] - last[1]) < min_px:
+        return False
+    e.pixels.append([float(pixel[0]), float(pixel[1])])
+    e.points.append([float(c) for c in point])
+    return True
+
+
+def finish_edit(state: EditorState, pixel=None, point=None) -> bool:
+    """Mouse up: the edit is complete when it has length; otherwise it is dropped (message)."""
+    e = state.edit
+    if e is None or not e.drawing:
+        return False
+    if pixel is not None:
+        extend_edit(state, pixel, point, min_px=0.5)
+    e.drawing = False
+    px = np.asarray([p for p in e.pixels if p is not None], dtype=np.float64)
+    length = float(np.linalg.norm(np.diff(px, axis=0), axis=1).sum()) if len(px) > 1 else 0.0
+    if length < 2.0:
+        return discard_edit(state, f"{'Drag' if e.kind == 'drag' else 'Stroke'} too short: "
+                                   "press and drag in the view")
+    e.revision += 1
+    what = "drag" if e.kind == "drag" else f"{e.target.replace('_', ' ')} stroke"
+    say(state, f"{what} on frame {e.frame}: {len(e.points)} points" +
+        (" — solving" if state.auto_solve else " — Enter solves"))
+    return True
+
+
+def discard_edit(state: EditorState, message: str) -> bool:
+    """Drop the edit being drawn and bring back the one it replaced (bad input: state untouched)."""
+    prev = [e for kind, e in state.redo if kind == "pending"]
+    state.edit = prev[0] if prev else None
+    state.redo = []
+    state.preview = None
+    return refuse(state, message)
+
+
+def set_param(state: EditorState, name: str, value) -> bool:
+    """Change a panel parameter; returns True when the edit in progress must be re-solved."""
+    spec = _SPEC.get(name)
+    if spec is None:
+        return refuse(state, f"Unknown parameter {name!r}")
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return refuse(state, f"{spec.label}: not a number: {value!r}")
+    if not np.isfinite(v):
+        return refuse(state, f"{spec.label}: must be finite")
+    v = min(max(v, spec.lo), spec.hi)
+    v = int(round(v)) if spec.integer else v
+    if state.params.get(name) == v:
+        return False
+    state.params[name] = v
+    e = state.edit
+    if e is not None and not e.drawing:
+        e.params[name] = v
+        e.revision += 1
+        return True
+    return False
+
+
+def param_overrides(params: dict, frame: int) -> dict:
+    """The session's ``params`` for an edit: the values that differ from the defaults.
+
+    A ``window`` given explicitly may not reach before frame 0 (the session
+    parser refuses it), so a changed window is capped at the edit's frame.
+    """
+    out = {}
+    for k, v in params.items():
+        if k not in _EDIT_PARAM_FIELDS or v == getattr(_DEFAULTS, k):
+            continue
+        if k == "window":
+            v = min(int(v), frame)
+            if v < 1:
+                continue
+        out[k] = v
+    return out
+
+
+# ----------------------------------------------------------------------------- solving
+def can_solve(state: EditorState) -> bool:
+    e = state.edit
+    if e is None:
+        return refuse(state, "Nothing to solve: draw a stroke (S, B, M) or a drag (D) first")
+    if e.drawing:
+        return refuse(state, "Finish the stroke first")
+    if state.busy:
+        return refuse(state, f"Busy ({state.busy}): wait or cancel")
+    return True
+
+
+def solve_started(state: EditorState) -> None:
+    if state.edit is not None:
+        state.edit.solving = True
+        say(state, f"Solving frame {state.edit.frame} …")
+
+
+def solve_preview(state: EditorState, edit_id: int, revision: int, preview: np.ndarray, report: dict) -> bool:
+    """The first result of a solve: its warped preview particles. Stale results are ignored."""
+    e = state.edit
+    if e is None or e.id != edit_id or e.revision != revision:
+        return False
+    state.preview = preview
+    say(state, "preview: " + describe_report(report))
+    return True
+
+
+def solve_finished(state: EditorState, edit_id: int, revision: int, solution: dict | None, report: dict,
+                   result=None, lifted=None) -> bool:
+    e = state.edit
+    if e is None or e.id != edit_id:
+        return False
+    if e.revision != revision:
+        return False                     # a newer solve is queued
+    e.solving = False
+    e.report = report
+    if solution is None:
+        e.solution, e.result, state.preview = None, None, None
+        e.solved_revision = -1
+        return refuse(state, f"Solve failed ({report.get('status', '?')}): the frame is left unedited; "
+                             "change the stroke or the parameters")
+    e.solution, e.result, e.solved_revision, e.lifted = solution, result, revision, lifted
+    state.preview = None
+    say(state, describe_report(report) + " — A accepts")
+    return True
+
+
+def solve_failed(state: EditorState, edit_id: int, revision: int, message: str) -> bool:
+    e = state.edit
+    if e is not None and e.id == edit_id:
+        e.solving = False
+        if e.revision == revision:
+            e.solution, e.result, state.preview = None, None, None
+            e.solved_revision = -1
+    return refuse(state, message)
+
+
+def describe_report(rep: dict) -> str:
+    parts = [f"{rep.get('iterations', 0)} iterations",
+             f"objective {rep.get('objective_before', 0):.4g} → {rep.get('objective_after', 0):.4g}",
+             f"solve {rep.get('solve_ms', 0):.0f} ms"]
+    if "warp_ms" in rep:
+        parts.append(f"warp {rep['warp_ms']:.0f} ms")
+    if "volume_change" in rep:
+        parts.append(f"volume {100 * rep['volume_change']:+.2f}%")
+    return ", ".join(parts)
+
+
+# ----------------------------------------------------------------------------- accepting
+def can_accept(state: EditorState) -> bool:
+    e = state.edit
+    if state.busy:
+        return refuse(state, f"Busy ({state.busy}): wait or cancel")
+    if e is None:
+        return refuse(state, "Nothing to accept: draw and solve an edit first")
+    if e.solving or not e.solved:
+        return refuse(state, "Solve the edit first (Enter)" if not e.solving else "Wait for the solve to finish")
+    if not state.complete:
+        return refuse(state, "The sequence is still incomplete: wait for the simulation to finish")
+    last = state.accepted[-1].edit["frame"] if state.accepted else -1
+    if e.frame < last:
+        return refuse(state, f"Edits go in frame order: this one is on frame {e.frame}, the last accepted "
+                             f"on frame {last} (undo that one first)")
+    return True
+
+
+def accept_started(state: EditorState, total: int) -> None:
+    state.busy, state.progress = "accept", 0.0
+    state.progress_text = f"Accepting: 0/{total} frames"
+    say(state, f"Accepting the edit on frame {state.edit.frame} ({state.accept_mode})…")
+
+
+def accept_finished(state: EditorState, accepted: AcceptedEdit) -> None:
+    state.busy, state.progress, state.progress_text = None, 1.0, ""
+    state.accepted.append(accepted)
+    state.edit, state.preview, state.redo = None, None, []
+    r = accepted.report
+    say(state, f"Accepted the edit on frame {accepted.edit['frame']}: {accepted.sequence}"
+        + (f" ({r['status']})" if r.get("status") else ""))
+
+
+def busy_ended(state: EditorState, message: str) -> None:
+    state.busy, state.progress, state.progress_text = None, 0.0, ""
+    say(state, message)
+
+
+# ----------------------------------------------------------------------------- undo / redo
+def undo(state: EditorState) -> bool:
+    if state.busy:
+        return refuse(state, f"Busy ({state.busy}): wait or cancel")
+    if state.edit is not None:
+        e = state.edit
+        state.edit, state.preview = None, None
+        e.drawing, e.solving = False, False
+        state.redo.append(("pending", e))
+        say(state, f"Undid the edit in progress on frame {e.frame}")
+        return True
+    if state.accepted:
+        a = state.accepted.pop()
+        state.redo.append(("accepted", a))
+        say(state, f"Undid the accepted edit on frame {a.edit['frame']}")
+        return True
+    return refuse(state, "Nothing to undo")
+
+
+def redo(state: EditorState) -> bool:
+    if state.busy:
+        return refuse(state, f"Busy ({state.busy}): wait or cancel")
+    if not state.redo:
+        return refuse(state, "Nothing to redo")
+    kind, item = state.redo[-1]
+    if kind == "accepted" and state.edit is not None:
+        return refuse(state, "Undo the edit in progress before redoing an accepted edit")
+    state.redo.pop()
+    if kind == "pending":
+        state.edit = item
+        say(state, f"Redid the edit in progress on frame {item.frame}")
+    else:
+        state.accepted.append(item)
+        say(state, f"Redid the accepted edit on frame {item.edit['frame']}")
+    return True
+
+
+# ----------------------------------------------------------------------------- view toggles
+def toggle(state: EditorState, name: str) -> bool:
+    if name not in ("ghost", "show_particles", "show_surface", "auto_solve"):
+        return refuse(state, f"Unknown toggle {name!r}")
+    setattr(state, name, not getattr(state, name))
+    if name == "ghost" and state.ghost and state.edit is None and not state.accepted:
+        say(state, "Ghost on: nothing edited yet, so there is no parent frame to show")
+    return True

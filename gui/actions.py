@@ -449,8 +449,9 @@ def session_object(edits: list) -> dict:
     return {"version": 1, "edits": list(edits)}
 
 
-def save_session(path, edits: list) -> Path:
-    """Write the session JSON atomically (sim.sequence's writer); refuses an empty session."""
+def save_session(path, edits: list, model=None, n_frames: int | None = None) -> Path:
+    """Write the session JSON atomically (sim.sequence's writer), checked against the sequence's
+    ``model`` and ``n_frames`` when given; refuses an empty session."""
     from liquidctl.session import SessionError, parse_session
 
     if not edits:
@@ -458,7 +459,7 @@ def save_session(path, edits: list) -> Path:
     from sim.sequence import atomic_write_json
 
     try:
-        parse_session(session_object(edits), str(path))      # never write a session liquidctl refuses
+        parse_session(session_object(edits), str(path), model, n_frames)      # never write a session liquidctl refuses
     except SessionError as err:
         raise GuiInputError(str(err)) from None
     path = Path(path)

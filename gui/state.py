@@ -48,7 +48,7 @@ class ParamSpec:
 PARAMS = (
     ParamSpec("f0", "f0 locality", False, 0.05, 3.0, "smallest fade rate of a basis, per cell (Fig. 7)"),
     ParamSpec("width", "W patch width", False, 0.5, 16.0, "3D stroke patch width, cells"),
-    ParamSpec("depth_alpha", "depth α", False, 0.05, 8.0, "3D depth fall-off of the patch (Fig. 15)"),
+    ParamSpec("depth_alpha", "depth alpha", False, 0.05, 8.0, "3D depth fall-off of the patch (Fig. 15)"),
     ParamSpec("w_r", "w_r", False, 0.0, 0.5, "weight of E_reg, eq. 8: larger stays closer to the original"),
     ParamSpec("w_l", "w_l", False, 0.0, 2.0, "weight of E_lap, eq. 9: larger is smoother"),
     ParamSpec("n_a", "N_A steps", True, 1, 40, "forward-Euler steps of D^-1"),
@@ -93,7 +93,8 @@ class PendingEdit:
     solution: dict | None = None        # {"theta", "report"} as the session stores it
     report: dict | None = None          # the full solve + warp report
     result: object = None               # display data of the warped frame (see gui.actions.FrameView)
-    lifted: list | None = None          # control points the solve used, world metres (for drawing)
+    lifted: object = None               # control points the solve used, (P, d) world metres (for drawing)
+    session_edit: dict | None = None    # the edit as the session stores it, solution included
 
     @property
     def solved(self) -> bool:
@@ -156,7 +157,16 @@ class EditorState:
 
 
 # ----------------------------------------------------------------------------- status
+_PLAIN = str.maketrans({"→": "->", "…": "...", "—": "-", "α": "alpha", "←": "<-"})
+
+
+def plain(text: str) -> str:
+    """Text the GUI font can draw (its glyphs stop at Latin-1)."""
+    return text.translate(_PLAIN)
+
+
 def say(state: EditorState, message: str) -> None:
+    message = plain(message)
     state.status = message
     state.messages.append(message)
     del state.messages[:-200]
@@ -365,7 +375,7 @@ def solve_preview(state: EditorState, edit_id: int, revision: int, preview: np.n
 
 
 def solve_finished(state: EditorState, edit_id: int, revision: int, solution: dict | None, report: dict,
-                   result=None, lifted=None) -> bool:
+                   result=None, lifted=None, session_edit: dict | None = None) -> bool:
     e = state.edit
     if e is None or e.id != edit_id:
         return False
@@ -374,11 +384,12 @@ def solve_finished(state: EditorState, edit_id: int, revision: int, solution: di
     e.solving = False
     e.report = report
     if solution is None:
-        e.solution, e.result, state.preview = None, None, None
+        e.solution, e.result, e.session_edit, state.preview = None, None, None, None
         e.solved_revision = -1
         return refuse(state, f"Solve failed ({report.get('status', '?')}): the frame is left unedited; "
                              "change the stroke or the parameters")
     e.solution, e.result, e.solved_revision, e.lifted = solution, result, revision, lifted
+    e.session_edit = session_edit
     state.preview = None
     say(state, describe_report(report) + " — A accepts")
     return True
@@ -488,3 +499,27 @@ def toggle(state: EditorState, name: str) -> bool:
     if name == "ghost" and state.ghost and state.edit is None and not state.accepted:
         say(state, "Ghost on: nothing edited yet, so there is no parent frame to show")
     return True
+
+
+# ----------------------------------------------------------------------------- sessions
+def session_edits(state: EditorState, include_pending: bool = True) -> list:
+    """The session JSON edits: the accepted ones, then the edit in progress when it is solved
+    and keeps the frame order."""
+    edits = [a.edit for a in state.accepted]
+    e = state.edit
+    if include_pending and e is not None and e.solved and e.session_edit is not None:
+        last = state.accepted[-1].edit["frame"] if state.accepted else -1
+        if e.frame >= last:
+            edits.append(e.session_edit)
+    return edits
+
+
+def replay_started(state: EditorState, n: int) -> None:
+    state.busy, state.progress = "replay", 0.0
+    state.progress_text = f"Replaying {n} edit(s)"
+    state.accepted, state.redo, state.edit, state.preview = [], [], None, None
+    say(state, f"Replaying the session's {n} edit(s)…")
+
+
+def replay_added(state: EditorState, accepted: AcceptedEdit) -> None:
+    state.accepted.append(accepted)

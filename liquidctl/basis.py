@@ -109,15 +109,19 @@ class BasisField:
             return torch.stack([D[1][:, 0], -D[0][:, 0]], dim=1)
         return torch.stack([D[1][:, 2] - D[2][:, 1], D[2][:, 0] - D[0][:, 2], D[0][:, 1] - D[1][:, 0]], dim=1)
 
+    def ramped_potential(self, y: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+        """Total H_R at points y (Q, d) cells → (Q, c)."""
+        HR = self.potentials(y, theta).sum(1)
+        near = self.near_solid(y).nonzero().squeeze(1)
+        if near.numel():
+            HR[near] = (self.ramp_matrix(y[near]) @ HR[near][:, :, None])[..., 0]
+        return HR
+
     def velocity(self, x: torch.Tensor, theta: torch.Tensor, chunk: int = 32768) -> torch.Tensor:
         """V = ∇×H_R at points x (P, d) cells → (P, d), cells per unit fictitious time."""
         if x.shape[0] > chunk:
             return torch.cat([self.velocity(x[i:i + chunk], theta, chunk) for i in range(0, x.shape[0], chunk)])
-        y = self._offsets(x)
-        HR = self.potentials(y, theta).sum(1)                                         # (Q, c)
-        near = self.near_solid(y).nonzero().squeeze(1)
-        if near.numel():
-            HR[near] = (self.ramp_matrix(y[near]) @ HR[near][:, :, None])[..., 0]
+        HR = self.ramped_potential(self._offsets(x), theta)
         return self._curl(HR.view(x.shape[0], 2 * self.dim, self.c))
 
     def jet(self, x: torch.Tensor, theta: torch.Tensor, delta: float = 1e-4):

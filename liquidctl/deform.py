@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import torch
 
+from sim.grid import Grid, curl_to_faces
 from sim.solids import Solids
+from sim.transfer import g2p
 
 from .basis import BasisField
 
@@ -35,36 +37,46 @@ def pull_back(field: BasisField, theta: torch.Tensor, L: torch.Tensor, n_a: int,
     return y, Y
 
 
-def post_warp(field: BasisField, theta: torch.Tensor, x: torch.Tensor, steps: int,
-              solids: Solids | None = None, fraction: float = 1.0) -> torch.Tensor:
-    """D(x) for particles x (N, d) metres: RK4 along V for ``fraction`` of the unit time.
+def grid_velocity(field: BasisField, theta: torch.Tensor, grid: Grid, chunk: int = 65536) -> list[torch.Tensor]:
+    """V discretised on the MAC grid (Algorithm 1, "Discretize V on the grid"): faces, cells per unit time.
 
-    ``fraction`` < 1 is the attenuated warp of §5.1. Particles the bases
-    cannot reach (E < 1e-9 at every centre) are not touched. With ``solids``,
-    any particle that the discrete warp left inside a solid returns to where
-    it started (V is tangent to solids, so this only catches round-off).
-    The warp runs in the particles' dtype (float32 frames: 2× faster than
-    float64 and exact to ~1e-5 cells).
+    H_R is sampled at the grid nodes (3D: averaged onto the edges) and its
+    discrete curl taken onto the faces (:func:`sim.grid.curl_to_faces`), so
+    the face field is divergence-free to round-off and has no flux through
+    the domain walls (tangential H_R vanishes there).
     """
-    h = field.h
-    d = field.dim
-    theta = theta.to(x.dtype)
-    C = theta[:, :d]
-    rate = theta[:, -1] ** 2 + field.f0
-    y0 = x / h
-    reach = (torch.cdist(y0, C) * rate[None]).min(dim=1).values < 21.0
-    y = y0[reach]
+    d = grid.dim
+    axes = [torch.arange(n + 1, dtype=theta.dtype, device=theta.device) for n in grid.shape]
+    nodes = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, d)
+    H = torch.cat([field.ramped_potential(nodes[i:i + chunk], theta) for i in range(0, nodes.shape[0], chunk)])
+    H = H.view(*[n + 1 for n in grid.shape], field.c)
+    if d == 2:
+        return curl_to_faces(H[..., 0], 1.0)
+    edges = [(H[1:, :, :, 0] + H[:-1, :, :, 0]) / 2, (H[:, 1:, :, 1] + H[:, :-1, :, 1]) / 2,
+             (H[:, :, 1:, 2] + H[:, :, :-1, 2]) / 2]
+    return curl_to_faces(edges, 1.0)
+
+
+def post_warp(field: BasisField, theta: torch.Tensor, x: torch.Tensor, steps: int, grid: Grid,
+              solids: Solids | None = None, fraction: float = 1.0) -> torch.Tensor:
+    """D(x) for particles x (N, d) metres: RK4 along the grid-discretised V for ``fraction`` of unit time.
+
+    ``fraction`` < 1 is the attenuated warp of §5.1. V is evaluated once on
+    the grid (:func:`grid_velocity`) and interpolated at the particles, so
+    the cost is one grid's worth of basis evaluations plus a linear pass
+    over the particles per stage. With ``solids``, any particle the discrete
+    warp left inside a solid returns to where it started (V is tangent to
+    solids, so this only catches discretisation error).
+    """
+    u = [ua.to(x.dtype) * grid.dx for ua in grid_velocity(field, theta, grid)]      # m per unit time
     dt = fraction / steps
+    y = x
     for _ in range(steps):
-        k1 = field.velocity(y, theta)
-        k2 = field.velocity(y + 0.5 * dt * k1, theta)
-        k3 = field.velocity(y + 0.5 * dt * k2, theta)
-        k4 = field.velocity(y + dt * k3, theta)
+        k1 = g2p(grid, u, y)
+        k2 = g2p(grid, u, y + 0.5 * dt * k1)
+        k3 = g2p(grid, u, y + 0.5 * dt * k2)
+        k4 = g2p(grid, u, y + dt * k3)
         y = y + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    out = x.clone()
-    moved = y * h
-    if solids is not None and moved.shape[0]:
-        bad = solids.sdf(moved) < 0
-        moved = torch.where(bad[:, None], x[reach], moved)
-    out[reach] = moved
-    return out
+    if solids is not None and y.shape[0]:
+        y = torch.where((solids.sdf(y) < 0)[:, None], x, y)
+    return y

@@ -85,7 +85,7 @@ def mean_spacing(x: torch.Tensor) -> float:
 
 def warp(model: Model, params: EditParams, theta: torch.Tensor, x: torch.Tensor, fraction: float = 1.0) -> torch.Tensor:
     field = BasisField(model.solids, model.grid.dx, model.grid.dim, params.f0, params.epsilon)
-    return post_warp(field, theta, x, params.warp_steps, model.solids, fraction)
+    return post_warp(field, theta, x, params.warp_steps, model.grid, model.solids, fraction)
 
 
 def edit_keyframe(model: Model, x: torch.Tensor, controls: list[Control], params: EditParams,

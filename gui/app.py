@@ -1,0 +1,1180 @@
+"""The liquidctl editor window (Open3D gui): ``liquidctl gui [SEQ|SCENE] [--session PATH]``.
+
+Layout: the 3D view of the current frame (left), the side panel (tools,
+edit parameters, solve / accept, view toggles, progress), the timeline and
+the status line (bottom). Keys:
+
+====================  =========================================================
+C S B M D             camera (default) / free-surface, boundary, medial stroke / drag
+Enter                 solve (strokes and drags also solve when the mouse is released)
+A                     accept: blend and re-simulate (``liquidctl edit``), progress + cancel
+Ctrl+Z, Ctrl+Shift+Z  undo / redo (the edit in progress first, then accepted edits)
+Ctrl+S, Ctrl+O        save the session (``--session``; autosaved on accept) / open
+Space, ←/→, Home/End  play or pause / step / first or last frame
+G, F, Esc, Ctrl+Q     ghost of the parent frame / frame the domain / cancel / quit
+====================  =========================================================
+
+Camera tool: 3D — Open3D's orbit (left drag), pan (Ctrl/middle drag) and
+zoom (wheel); 2D — left drag pans, the wheel zooms. With a drawing tool a
+left drag draws, the wheel still zooms.
+
+Everything the panel changes goes into :class:`gui.state.EditorState`
+first; :meth:`Editor.apply_state` pushes the state into the widgets and the
+scene. Solves, frame loading and simulations run on worker threads
+(:class:`gui.jobs.Worker`) that reach the window only through
+``post_to_main_thread``. Set ``LIQUIDCTL_GUI_TRACE=FILE`` to get a JSON-lines
+trace of what the window did and when (the tests read it).
+"""
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import os
+import sys
+import threading
+import time
+import traceback
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+import open3d.visualization.gui as gui
+from open3d.visualization import rendering
+
+from liquidctl.render import default_camera
+
+from . import actions as act
+from . import scene_view as sv
+from . import state as S
+from .jobs import Worker
+
+log = logging.getLogger("liquidctl.gui")
+
+
+class Trace:
+    """JSON lines ``{"t": seconds since start, "event": ..., ...}`` when LIQUIDCTL_GUI_TRACE names a file."""
+
+    def __init__(self, path: str | None):
+        self.t0 = time.perf_counter()
+        self._f = open(path, "a", buffering=1) if path else None
+        self._lock = threading.Lock()
+
+    def __call__(self, event: str, **data) -> None:
+        if self._f is None:
+            return
+        rec = {"t": round(time.perf_counter() - self.t0, 4), "event": event, **data}
+        with self._lock:
+            self._f.write(json.dumps(rec, default=_json_default) + "\n")
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
+            self._f = None
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    return str(o)
+
+
+KEY_TOOLS = {gui.KeyName.C: "camera", gui.KeyName.S: "free_surface", gui.KeyName.B: "boundary",
+             gui.KeyName.M: "medial", gui.KeyName.D: "drag"}
+CTRL_KEYS = (gui.KeyName.LEFT_CONTROL, gui.KeyName.RIGHT_CONTROL)
+SHIFT_KEYS = (gui.KeyName.LEFT_SHIFT, gui.KeyName.RIGHT_SHIFT)
+ACCEPT_MODES = ("full", "preview", "keyframe")
+MENU_OPEN, MENU_SAVE, MENU_QUIT, MENU_UNDO, MENU_REDO, MENU_SOLVE, MENU_ACCEPT, MENU_GHOST, MENU_RESET = range(1, 10)
+SOLVE_DEBOUNCE_S = 0.25
+STALL_MS = 100.0
+
+
+class Editor:
+    def __init__(self, state: S.EditorState, trace: Trace, width: int = 1280, height: int = 800):
+        self.state = state
+        self.trace = trace
+        self.app = gui.Application.instance
+        self.closing = False
+        self.cancel_event = threading.Event()
+        self.solver = Worker("solve")
+        self.loader = Worker("load")
+        self.views: OrderedDict = OrderedDict()       # (sequence, frame) → actions.FrameView
+        self._prep: OrderedDict = OrderedDict()       # solver thread only: (sequence, frame) → Prepared
+        self.shown: dict = {}                         # scene layer → key of what it shows
+        self._layer_names: dict = {}                  # scene layer → geometry names
+        self._static_for = None
+        self._mats = None
+        self._ctrl = self._shift = False
+        self._dialog = False
+        self._view_size = None
+        self._cam2d = None
+        self._pan_from = None
+        self._solve_due = None
+        self._latest = None                           # (edit id, revision) of the newest solve
+        self._release_t = None
+        self._await_draw = []
+        self._last_tick = None
+        self.stalls = {"max_ms": 0.0, "max_busy_ms": 0.0, "count_over_100ms_busy": 0, "busy_ticks": 0}
+        self._play_next = 0.0
+        self._play_shown = None
+        self.play_intervals: list = []
+        self.preview_latency: list = []
+
+        self.window = self.app.create_window("liquidctl editor", width, height)
+        self.em = self.window.theme.font_size
+        self._build()
+        self.window.set_on_layout(self._on_layout)
+        self.window.set_on_key(self._on_key)
+        self.window.set_on_tick_event(self._on_tick)
+        self.window.set_on_close(self._on_close)
+        for mid, fn in ((MENU_OPEN, self.open_dialog), (MENU_SAVE, self.save), (MENU_QUIT, self.quit),
+                        (MENU_UNDO, self.undo), (MENU_REDO, self.redo), (MENU_SOLVE, self.request_solve),
+                        (MENU_ACCEPT, self.accept), (MENU_GHOST, lambda: self._toggle("ghost")),
+                        (MENU_RESET, self.reset_view)):
+            self.window.set_on_menu_item_activated(mid, fn)
+
+    # ------------------------------------------------------------------ widgets
+    def _build(self) -> None:
+        em = self.em
+        w = self.window
+        self.scene = gui.SceneWidget()
+        self.scene.scene = rendering.Open3DScene(w.renderer)
+        self.scene.scene.set_background(sv.background())
+        self.scene.scene.show_axes(False)
+        self.scene.scene.set_lighting(rendering.Open3DScene.LightingProfile.NO_SHADOWS,
+                                      np.array([-0.35, -1.0, -0.55], np.float32))
+        self.scene.set_on_mouse(self._on_mouse)
+        w.add_child(self.scene)
+
+        panel = gui.ScrollableVert(0.3 * em, gui.Margins(0.5 * em, 0.5 * em, 0.5 * em, 0.5 * em))
+        self.panel = panel
+        panel.add_child(gui.Label("Tool"))
+        grid = gui.VGrid(2, 0.25 * em)
+        self.tool_buttons = {}
+        for tool, key in S.TOOLS.items():
+            b = gui.Button(f"{S.TOOL_LABELS[tool]} ({key})")
+            b.toggleable = True
+            b.horizontal_padding_em = 0.3
+            b.set_on_clicked(lambda t=tool: self.set_tool(t))
+            self.tool_buttons[tool] = b
+            grid.add_child(b)
+        patch = gui.Button("Mesh patch (P)")
+        patch.enabled = False
+        patch.tooltip = "not built yet"
+        grid.add_child(patch)
+        panel.add_child(grid)
+
+        params = gui.CollapsableVert("Edit parameters", 0.25 * em, gui.Margins(0.25 * em, 0, 0, 0))
+        pgrid = gui.VGrid(2, 0.25 * em)
+        self.param_widgets = {}
+        for spec in S.PARAMS:
+            lab = gui.Label(spec.label)
+            lab.tooltip = spec.tip
+            s = gui.Slider(gui.Slider.INT if spec.integer else gui.Slider.DOUBLE)
+            s.set_limits(spec.lo, spec.hi)
+            s.tooltip = spec.tip
+            s.set_on_value_changed(lambda v, n=spec.name: self.set_param(n, v))
+            self.param_widgets[spec.name] = s
+            pgrid.add_child(lab)
+            pgrid.add_child(s)
+        params.add_child(pgrid)
+        self.ramp_label = gui.Label("")
+        params.add_child(self.ramp_label)
+        panel.add_child(params)
+
+        self.auto_solve = gui.Checkbox("Solve on mouse release")
+        self.auto_solve.set_on_checked(lambda c: self._toggle("auto_solve"))
+        panel.add_child(self.auto_solve)
+        row = gui.Horiz(0.25 * em)
+        row.add_child(gui.Label("Accept mode"))
+        self.mode_box = gui.Combobox()
+        for m in ACCEPT_MODES:
+            self.mode_box.add_item(m)
+        self.mode_box.set_on_selection_changed(self._on_mode)
+        row.add_child(self.mode_box)
+        panel.add_child(row)
+
+        bgrid = gui.VGrid(2, 0.25 * em)
+        self.buttons = {}
+        for name, label, fn in (("solve", "Solve (Enter)", self.request_solve), ("accept", "Accept (A)", self.accept),
+                                ("undo", "Undo (Ctrl+Z)", self.undo), ("redo", "Redo (Ctrl+Shift+Z)", self.redo),
+                                ("save", "Save (Ctrl+S)", self.save), ("open", "Open... (Ctrl+O)", self.open_dialog)):
+            b = gui.Button(label)
+            b.horizontal_padding_em = 0.3
+            b.set_on_clicked(fn)
+            self.buttons[name] = b
+            bgrid.add_child(b)
+        panel.add_child(bgrid)
+
+        view = gui.CollapsableVert("View", 0.25 * em, gui.Margins(0.25 * em, 0, 0, 0))
+        self.checks = {}
+        for name, label in (("ghost", "Ghost: parent frame (G)"), ("show_surface", "Liquid surface"),
+                            ("show_particles", "Particles")):
+            c = gui.Checkbox(label)
+            c.set_on_checked(lambda _c, n=name: self._toggle(n))
+            self.checks[name] = c
+            view.add_child(c)
+        reset = gui.Button("Frame the domain (F)")
+        reset.set_on_clicked(self.reset_view)
+        view.add_child(reset)
+        panel.add_child(view)
+
+        self.progress_label = gui.Label("")
+        self.progress = gui.ProgressBar()
+        self.cancel = gui.Button("Cancel (Esc)")
+        self.cancel.set_on_clicked(self.cancel_job)
+        for x in (self.progress_label, self.progress, self.cancel):
+            panel.add_child(x)
+        panel.add_child(gui.Label("Solve"))
+        self.report_label = gui.Label("")
+        panel.add_child(self.report_label)
+        panel.add_child(gui.Label("Accepted edits"))
+        self.edits_label = gui.Label("(none)")
+        panel.add_child(self.edits_label)
+        w.add_child(panel)
+
+        bar = gui.Vert(0.2 * em, gui.Margins(0.5 * em, 0.25 * em, 0.5 * em, 0.25 * em))
+        tl = gui.Horiz(0.25 * em)
+        self.timeline = {}
+        for name, label, fn in (("first", "|<", lambda: self.goto(0)), ("prev", "<", lambda: self.step(-1)),
+                                ("play", "Play", self.toggle_play), ("next", ">", lambda: self.step(1)),
+                                ("last", ">|", lambda: self.goto(10 ** 9))):
+            b = gui.Button(label)
+            b.horizontal_padding_em = 0.5
+            b.set_on_clicked(fn)
+            self.timeline[name] = b
+            tl.add_child(b)
+        self.slider = gui.Slider(gui.Slider.INT)
+        self.slider.set_limits(0, 1)
+        self.slider.set_on_value_changed(lambda v: self.goto(int(v)))
+        tl.add_child(self.slider)
+        self.frame_label = gui.Label("frame – / –")
+        tl.add_child(self.frame_label)
+        bar.add_child(tl)
+        self.status = gui.Label("")
+        bar.add_child(self.status)
+        self.bar = bar
+        w.add_child(bar)
+
+    def _on_layout(self, ctx) -> None:
+        r = self.window.content_rect
+        em = self.em
+        pw = int(min(max(22 * em, 0.25 * r.width), 0.45 * r.width))
+        bh = int(self.bar.calc_preferred_size(ctx, gui.Widget.Constraints()).height)
+        vw, vh = max(1, r.width - pw), max(1, r.height - bh)
+        self.scene.frame = gui.Rect(r.x, r.y, vw, vh)
+        self.bar.frame = gui.Rect(r.x, r.y + vh, vw, bh)
+        self.panel.frame = gui.Rect(r.x + vw, r.y, pw, r.height)
+        if self._view_size != (vw, vh):
+            first = self._view_size is None
+            self._view_size = (vw, vh)
+            if first or self.state.dim == 0:
+                self.reset_view()
+            else:
+                self._fit_projection()
+            self.trace("layout", window=[r.x, r.y, r.width, r.height], view=[r.x, r.y, vw, vh],
+                       panel=[r.x + vw, r.y, pw, r.height], bar=[r.x, r.y + vh, vw, bh])
+
+    # ------------------------------------------------------------------ camera
+    def camera(self):
+        """The view's camera as a liquidctl.render.Camera (pixels of the scene widget)."""
+        c = self.scene.scene.camera
+        f = self.scene.frame
+        centre = np.asarray(self.state.size or (1.0, 1.0), dtype=np.float64) / 2
+        if len(centre) == 2:
+            centre = np.append(centre, 0.0)
+        return act.camera_from_view(c.get_model_matrix(), c.get_projection_matrix(), f.width, f.height, centre)
+
+    def _near_far(self, dist: float) -> tuple[float, float]:
+        ext = float(np.linalg.norm(self.state.size)) if self.state.size else 1.0
+        return max(1e-4, 0.02 * min(dist, ext)), (dist + 4 * ext) * 2
+
+    def _fit_projection(self) -> None:
+        c = self.scene.scene.camera
+        f = self.scene.frame
+        if f.width < 2 or f.height < 2:
+            return
+        c.set_projection(c.get_field_of_view(), f.width / f.height, c.get_near(), c.get_far(),
+                         rendering.Camera.FovType.Vertical)
+        self._trace_view()
+
+    def reset_view(self) -> None:
+        """Frame the whole domain (liquidctl.render.default_camera for the view's size)."""
+        f = self.scene.frame
+        if f.width < 2 or f.height < 2:
+            return
+        st = self.state
+        dim = st.dim or 2
+        size = st.size or (1.0, 1.0)
+        cam = default_camera(dim, size, f.width, f.height)
+        eye, target, up = (np.asarray(v, np.float32) for v in (cam.eye, cam.target, cam.up))
+        dist = float(np.linalg.norm(eye - target))
+        near, far = self._near_far(dist)
+        if dim == 3:
+            import open3d as o3d
+
+            bounds = o3d.geometry.AxisAlignedBoundingBox(np.zeros(3), np.asarray(size, np.float64))
+            self.scene.setup_camera(cam.fov_deg, bounds, target)
+        self.scene.scene.camera.set_projection(cam.fov_deg, f.width / f.height, near, far,
+                                               rendering.Camera.FovType.Vertical)
+        self.scene.look_at(target, eye, up)
+        self.scene.scene.camera.look_at(target, eye, up)
+        if dim == 2:
+            self._cam2d = [float(target[0]), float(target[1]), dist]
+        self.scene.force_redraw()
+        self._trace_view()
+
+    def _set_cam2d(self) -> None:
+        cx, cy, dist = self._cam2d
+        f = self.scene.frame
+        near, far = self._near_far(dist)
+        c = self.scene.scene.camera
+        c.set_projection(c.get_field_of_view(), f.width / f.height, near, far, rendering.Camera.FovType.Vertical)
+        c.look_at(np.array([cx, cy, 0], np.float32), np.array([cx, cy, dist], np.float32),
+                  np.array([0, 1, 0], np.float32))
+        self.scene.force_redraw()
+
+    def _trace_view(self) -> None:
+        f = self.scene.frame
+        self.trace("view", frame=[f.x, f.y, f.width, f.height], camera=act.camera_dict(self.camera()))
+
+    # ------------------------------------------------------------------ state → window
+    def apply_state(self) -> None:
+        """Push the whole EditorState into the widgets and the 3D scene."""
+        st = self.state
+        if self.closing:
+            return
+        for tool, b in self.tool_buttons.items():
+            b.is_on = st.tool == tool
+        for spec in S.PARAMS:
+            s = self.param_widgets[spec.name]
+            v = st.params[spec.name]
+            cur = s.int_value if spec.integer else s.double_value
+            if cur != v:
+                if spec.integer:
+                    s.int_value = int(v)
+                else:
+                    s.double_value = float(v)
+        k = st.params["ramp_slope"]
+        self.ramp_label.text = "F(t) = %.2ft³ %+.2ft²" % (k - 2, 3 - k)
+        self.auto_solve.checked = st.auto_solve
+        self.mode_box.selected_index = ACCEPT_MODES.index(st.accept_mode)
+        for name, c in self.checks.items():
+            c.checked = bool(getattr(st, name))
+        e = st.edit
+        idle = st.busy is None
+        self.buttons["solve"].enabled = idle and e is not None and not e.drawing
+        self.buttons["accept"].enabled = idle and e is not None and e.solved
+        self.buttons["undo"].enabled = idle and (e is not None or bool(st.accepted))
+        self.buttons["redo"].enabled = idle and bool(st.redo)
+        self.buttons["save"].enabled = bool(S.session_edits(st))
+        n = max(st.n_frames, 1)
+        self.slider.set_limits(0, max(n - 1, 1))
+        if self.slider.int_value != st.frame:
+            self.slider.int_value = st.frame
+        self.frame_label.text = (f"frame {st.frame} / {st.n_frames - 1}" if st.loaded else "frame – / –") + \
+            ("" if st.complete or not st.loaded else " (simulating)")
+        self.timeline["play"].text = "Pause" if st.playing else "Play"
+        for b in self.timeline.values():
+            b.enabled = st.loaded
+        self.slider.enabled = st.loaded
+        self.progress_label.text = st.progress_text
+        self.progress.value = float(st.progress)
+        self.progress.visible = st.busy is not None
+        self.cancel.visible = st.busy is not None
+        self.progress_label.visible = st.busy is not None
+        rep = e.report if e is not None and e.report else None
+        self.report_label.text = S.plain(S.describe_report(rep)).replace(", ", "\n") if rep else "–"
+        self.edits_label.text = "\n".join(
+            f"{i + 1}. frame {a.edit['frame']} {a.edit['kind']}"
+            + (f" {a.edit.get('target', '')}".replace("_", " ") if a.edit["kind"] == "stroke" else "")
+            + f" -> {Path(a.sequence).name}" for i, a in enumerate(st.accepted)) or "(none)"
+        self.status.text = st.status
+        name = Path(st.sequence).name if st.sequence else "no sequence"
+        self.window.title = f"liquidctl editor - {name}"
+        self._apply_scene()
+        self.window.set_needs_layout()
+        self.window.post_redraw()
+
+    def _set_layer(self, layer: str, key, make) -> bool:
+        if self.shown.get(layer, "unset") == key:
+            return False
+        sc = self.scene.scene
+        for name in self._layer_names.get(layer, []):
+            if sc.has_geometry(name):
+                sc.remove_geometry(name)
+        names = []
+        if key is not None:
+            for i, (geom, mat) in enumerate(make()):
+                name = f"{layer}:{i}"
+                sc.add_geometry(name, geom, self._mats[mat])
+                names.append(name)
+        self._layer_names[layer] = names
+        self.shown[layer] = key
+        return True
+
+    def _apply_scene(self) -> None:
+        st = self.state
+        if not st.loaded:
+            return
+        dim, size = st.dim, st.size
+        changed = False
+        if self._static_for != st.root:
+            self._static_for = st.root
+            self._mats = sv.materials(dim, point_size=4.0 if dim == 2 else 2.5, line_width=4.0)
+            for layer in list(self.shown):
+                self._set_layer(layer, None, list)
+            proj = act.project(st.root)
+            from liquidctl.render_sequence import solid_mesh
+
+            sm = solid_mesh(proj.model)
+            self._set_layer("box", ("box", st.root), lambda: [(sv.box(dim, size), "box")])
+            self._set_layer("solid", ("solid", st.root),
+                            lambda: [] if sm is None else [(sv.solid(sm, dim, size), "solid")])
+            self.reset_view()
+            changed = True
+        f = st.frame
+        e = st.edit if st.edit is not None and st.edit.frame == f else None
+        base = (st.sequence, f)
+        toggles = (st.show_surface, st.show_particles)
+        if e is not None and e.solved and e.result is not None:
+            liquid_key, liquid = ("edit", e.id, e.solved_revision) + toggles, e.result
+            ghost_src = base
+        else:
+            liquid_key, liquid = base + toggles, self.view(*base)
+            ghost_src = (st.parent_sequence, f) if st.parent_sequence else None
+        if liquid is not None:
+            changed |= self._set_layer("liquid", liquid_key, lambda: sv.frame_geometry(liquid, dim, size, *toggles))
+        ghost = self.view(*ghost_src) if st.ghost and ghost_src else None
+        changed |= self._set_layer("ghost", None if ghost is None else ghost_src + toggles,
+                                   lambda: sv.frame_geometry(ghost, dim, size, *toggles, ghost=True))
+        pv = st.preview if e is not None else None
+        changed |= self._set_layer("preview", None if pv is None else ("preview", e.id, id(pv)),
+                                   lambda: [(sv.point_cloud(pv, dim, size, "preview", sv.PREVIEW_RGB), "preview")])
+        se = st.edit if st.edit is not None and st.edit.frame == f else None
+        if se is not None:
+            pts = [p for p in se.points if p is not None]
+            key = ("stroke", se.id, len(pts), se.drawing, se.solved_revision, id(se.lifted))
+            changed |= self._set_layer("stroke", key, lambda: self._stroke_geometry(se, pts))
+        else:
+            changed |= self._set_layer("stroke", None, list)
+        if changed:
+            self.scene.force_redraw()
+
+    def _stroke_geometry(self, e: S.PendingEdit, pts: list) -> list:
+        st = self.state
+        out = []
+        if len(pts) >= 2:
+            color = sv.STROKE_RGB["drag" if e.kind == "drag" else e.target]
+            if e.kind == "drag":
+                view_dir = self.camera().basis()[2]
+                out.append((sv.arrow(pts[0], pts[-1], st.dim, st.size, color, view_dir), "stroke"))
+            else:
+                out.append((sv.polyline(pts, st.dim, st.size, color), "stroke"))
+        if e.lifted is not None and st.dim == 3 and len(e.lifted):
+            out.append((sv.point_cloud(e.lifted, st.dim, st.size, "stroke", sv.LIFTED_RGB), "lifted"))
+        return out
+
+    # ------------------------------------------------------------------ frames (loader thread)
+    def view(self, seq: str | None, frame: int):
+        """The cached FrameView of (sequence, frame), or None after asking the loader for it."""
+        if seq is None:
+            return None
+        key = (seq, frame)
+        v = self.views.get(key)
+        if v is not None:
+            self.views.move_to_end(key)
+            return v
+        self.loader.submit("view", lambda: self._load(key, "view"))
+        return None
+
+    def prefetch(self, seq: str, frames) -> None:
+        keys = [(seq, f) for f in frames if (seq, f) not in self.views]
+        if keys:
+            self.loader.submit("prefetch", lambda: [self._load(k, "prefetch") for k in keys])
+
+    def _load(self, key, why: str) -> None:
+        if self.closing or key in self.views:
+            return
+        seq, frame = key
+        t0 = time.perf_counter()
+        try:
+            p = act.project(seq)
+            v = act.frame_view(p.model, p.frame_x(frame))
+        except Exception as err:                            # a torn or missing frame: say so, keep going
+            msg = act.describe_error(err)
+            self.post(lambda: S.say(self.state, f"Cannot show frame {frame}: {msg}"))
+            return
+        ms = (time.perf_counter() - t0) * 1e3
+
+        def done():
+            self.views[key] = v
+            while len(self.views) > 256:
+                self.views.popitem(last=False)
+            self.trace("frame_loaded", sequence=seq, frame=frame, ms=ms, why=why)
+        self.post(done)
+
+    # ------------------------------------------------------------------ posting
+    def post(self, fn) -> None:
+        """Run ``fn`` on the GUI thread, then apply the state (dropped once the window is closing)."""
+        if self.closing:
+            return
+
+        def run():
+            if self.closing:
+                return
+            t0 = time.perf_counter()
+            try:
+                fn()
+            except Exception as err:
+                log.error("internal error:\n%s", traceback.format_exc())
+                S.say(self.state, f"Internal error: {act.describe_error(err)}")
+            self.apply_state()
+            ms = (time.perf_counter() - t0) * 1e3
+            self.stalls["max_callback_ms"] = max(self.stalls.get("max_callback_ms", 0.0), ms)
+        self.app.post_to_main_thread(self.window, run)
+
+    def _say(self, msg: str) -> None:
+        S.say(self.state, msg)
+        log.info("%s", msg)
+        self.trace("status", text=msg)
+
+    def _after(self, ok: bool) -> None:
+        """Log the status of an action (a refusal included) and refresh the window."""
+        if self.state.messages and self.state.messages[-1] != getattr(self, "_logged", None):
+            self._logged = self.state.messages[-1]
+            log.info("%s", self._logged)
+            self.trace("status", text=self._logged, ok=bool(ok))
+        self.apply_state()
+
+    # ------------------------------------------------------------------ actions
+    def set_tool(self, tool: str) -> None:
+        self._after(S.set_tool(self.state, tool))
+        self.trace("tool", tool=tool)
+
+    def set_param(self, name: str, value) -> None:
+        if S.set_param(self.state, name, value):
+            self._solve_due = time.perf_counter() + SOLVE_DEBOUNCE_S
+        self.apply_state()
+
+    def _toggle(self, name: str) -> None:
+        self._after(S.toggle(self.state, name))
+
+    def _on_mode(self, text, index) -> None:
+        self.state.accept_mode = ACCEPT_MODES[int(index)]
+        self.apply_state()
+
+    def goto(self, i: int) -> None:
+        self.state.playing = False
+        S.set_frame(self.state, i)
+        self.apply_state()
+
+    def step(self, delta: int) -> None:
+        self.state.playing = False
+        S.step(self.state, delta)
+        self.apply_state()
+
+    def toggle_play(self) -> None:
+        ok = S.toggle_play(self.state)
+        if ok and self.state.playing:
+            self._play_next = 0.0
+            self._play_shown = None
+        self._after(ok)
+
+    def request_solve(self) -> None:
+        st = self.state
+        if not S.can_solve(st):
+            return self._after(False)
+        e = st.edit
+        if e.solved:
+            return self._after(S.refuse(st, "Already solved: " + S.describe_report(e.report)))
+        if e.solving and self._latest == (e.id, e.revision):
+            return self._after(S.refuse(st, "Solving…"))
+        self._solve_due = None
+        snap = copy.deepcopy(S.PendingEdit(e.kind, e.target, e.frame, e.camera, e.pixels, e.points, e.params,
+                                           False, e.id, e.revision))
+        seq, n = st.sequence, st.n_frames
+        self._latest = (e.id, e.revision)
+        S.solve_started(st)
+        self.trace("solve_submitted", edit=e.id, revision=e.revision)
+        self.solver.submit("solve", lambda: self._solve_job(seq, n, snap))
+        self._after(True)
+
+    def _prepared(self, seq: str, frame: int):
+        key = (seq, frame)
+        p = self._prep.get(key)
+        if p is None:
+            proj = act.project(seq)
+            p = act.prepare(proj.model, proj.frame_x(frame))
+            self._prep[key] = p
+            while len(self._prep) > 4:
+                self._prep.popitem(last=False)
+        return p
+
+    def _solve_job(self, seq: str, n_frames: int, snap: S.PendingEdit) -> None:
+        key = (snap.id, snap.revision)
+
+        def stale():
+            return self.closing or self._latest != key
+
+        if stale():
+            return
+        t0 = time.perf_counter()
+        try:
+            proj = act.project(seq)
+            prep = self._prepared(seq, snap.frame)
+            fin = act.finalize_edit(snap, proj.model, prep.frame, n_frames)
+
+            def on_preview(pts, rep):
+                dt = (time.perf_counter() - t0) * 1e3
+                self.post(lambda: self._on_preview(snap, pts, rep, dt))
+
+            out = act.solve(proj.model, prep, fin, on_preview=on_preview, stale=stale)
+            if out is None:
+                return
+            result = act.frame_view(proj.model, out.x) if out.x is not None else None
+        except act.GuiInputError as err:
+            msg = f"Cannot solve: {err}"
+            self.post(lambda: self._solve_failed(snap, msg))
+            return
+        except Exception as err:
+            log.error("solve failed:\n%s", traceback.format_exc())
+            msg = f"Solve error: {act.describe_error(err)}"
+            self.post(lambda: self._solve_failed(snap, msg))
+            return
+        total = (time.perf_counter() - t0) * 1e3
+        self.post(lambda: self._on_solved(snap, out, result, total))
+
+    def _on_preview(self, snap, pts, rep, dt_ms) -> None:
+        if S.solve_preview(self.state, snap.id, snap.revision, pts, rep):
+            since = (time.perf_counter() - self._release_t) * 1e3 if self._release_t else None
+            self._await_draw.append(("preview", since, snap.id))
+            self.trace("preview", edit=snap.id, revision=snap.revision, job_ms=dt_ms, since_release_ms=since,
+                       points=len(pts), report=rep)
+
+    def _on_solved(self, snap, out, result, total_ms) -> None:
+        ok = S.solve_finished(self.state, snap.id, snap.revision, out.solution, out.report, result,
+                              out.lifted, out.obj if out.solution is not None else None)
+        since = (time.perf_counter() - self._release_t) * 1e3 if self._release_t else None
+        self.trace("solved", edit=snap.id, revision=snap.revision, ok=ok, job_ms=total_ms, since_release_ms=since,
+                   report=out.report, stalls=dict(self.stalls))
+        self._after(ok)
+
+    def _solve_failed(self, snap, msg) -> None:
+        S.solve_failed(self.state, snap.id, snap.revision, msg)
+        self.trace("solve_failed", edit=snap.id, message=msg)
+        self._after(False)
+
+    def accept(self) -> None:
+        st = self.state
+        if not S.can_accept(st):
+            return self._after(False)
+        e = st.edit
+        obj, seq, n, mode = copy.deepcopy(e.session_edit), st.sequence, st.n_frames, st.accept_mode
+        out = act.new_out(st.work_dir, "edit")
+        edit = act.check_edit(obj, act.project(seq).model, n)
+        S.accept_started(st, act.progress_total(edit, n, mode))
+        self.cancel_event.clear()
+        self.trace("accept_started", edit=e.id, out=str(out), mode=mode)
+
+        def progress(done, total, stage):
+            self.post(lambda: self._progress(done / total, f"Accepting ({stage}): {done}/{total}"))
+
+        def job():
+            t0 = time.perf_counter()
+            try:
+                edit_json, rep = act.accept(seq, obj, n, out, mode, progress, self.cancel_event.is_set)
+            except act.Cancelled:
+                self.post(lambda: self._busy_ended("Accept cancelled; the edit is still in progress", "cancelled"))
+                return
+            except Exception as err:
+                log.error("accept failed:\n%s", traceback.format_exc())
+                msg = f"Accept failed: {act.describe_error(err)}"
+                self.post(lambda: self._busy_ended(msg, "failed"))
+                return
+            ms = (time.perf_counter() - t0) * 1e3
+            self.post(lambda: self._accepted(S.AcceptedEdit(edit_json, str(out), rep), ms))
+        self.solver.submit("accept", job)
+        self._after(True)
+
+    def _progress(self, value: float, text: str) -> None:
+        if self.state.busy:
+            self.state.progress, self.state.progress_text = value, text
+
+    def _busy_ended(self, msg: str, why: str) -> None:
+        S.busy_ended(self.state, msg)
+        self.trace("busy_ended", why=why, message=msg, stalls=dict(self.stalls))
+        self._after(False)
+
+    def _accepted(self, a: S.AcceptedEdit, ms: float) -> None:
+        S.accept_finished(self.state, a)
+        self.trace("accepted", sequence=a.sequence, ms=ms, report=a.report, stalls=dict(self.stalls))
+        self.autosave()
+        self._after(True)
+
+    def autosave(self) -> None:
+        st = self.state
+        if not st.session_path:
+            return
+        edits = S.session_edits(st, include_pending=False)
+        if not edits:
+            return
+        try:
+            act.save_session(st.session_path, edits, act.project(st.root).model, st.n_frames)
+            self.trace("autosaved", path=st.session_path, edits=len(edits))
+        except Exception as err:
+            self._say(f"Autosave failed: {act.describe_error(err)}")
+
+    def save(self) -> None:
+        st = self.state
+        if not st.loaded:
+            return self._after(S.refuse(st, "Nothing to save: no sequence loaded"))
+        edits = S.session_edits(st)
+        path = st.session_path or (str(Path(st.work_dir) / "session.json") if st.work_dir else None)
+        if path is None:
+            return self._after(S.refuse(st, "No session path"))
+        try:
+            act.save_session(path, edits, act.project(st.root).model, st.n_frames)
+        except act.GuiInputError as err:
+            return self._after(S.refuse(st, f"Not saved: {err}"))
+        except OSError as err:
+            return self._after(S.refuse(st, f"Not saved: {path}: {err.strerror}"))
+        pending = st.edit is not None and edits and edits[-1] is st.edit.session_edit
+        S.say(st, f"Saved {len(edits)} edit(s) to {path}" + (" (the last one not yet accepted)" if pending else ""))
+        self.trace("saved", path=path, edits=len(edits))
+        self._after(True)
+
+    def undo(self) -> None:
+        ok = S.undo(self.state)
+        self.trace("undo", ok=ok)
+        if ok:
+            self.autosave()
+        self._after(ok)
+
+    def redo(self) -> None:
+        ok = S.redo(self.state)
+        self.trace("redo", ok=ok)
+        if ok:
+            self.autosave()
+        self._after(ok)
+
+    def cancel_job(self) -> None:
+        if self.state.busy:
+            self.cancel_event.set()
+            self._say(f"Cancelling {self.state.busy}…")
+            self.apply_state()
+
+    def quit(self) -> None:
+        self.window.close()
+
+    # ------------------------------------------------------------------ opening / simulating / replaying
+    def open_sequence(self, path) -> bool:
+        try:
+            p = act.refresh(path)
+        except Exception as err:
+            return self._after(S.refuse(self.state, f"Not opened: {act.describe_error(err)}"))
+        m = p.seq.manifest
+        S.load_sequence(self.state, str(path), p.dim, p.size, p.seq.frames_written, float(m["fps"]),
+                        bool(m.get("complete")))
+        S.say(self.state, f"Opened {path}: {p.dim}D, {p.seq.frames_written} frames")
+        self.trace("opened", path=str(path))
+        self._after(True)
+        return True
+
+    def open_path(self, path: str) -> None:
+        """Ctrl+O: a sequence (its directory or manifest.json), a session (.json) for the open sequence,
+        or a scene (.toml) to simulate. Bad input leaves everything as it was."""
+        st = self.state
+        if st.busy:
+            return self._after(S.refuse(st, f"Busy ({st.busy}): wait or cancel"))
+        try:
+            kind, what = act.classify(path)
+        except Exception as err:
+            return self._after(S.refuse(st, f"Not opened: {act.describe_error(err)}"))
+        if kind == "sequence":
+            self.open_sequence(what)
+        elif kind == "scene":
+            self.simulate(what)
+        else:
+            if st.root is None:
+                return self._after(S.refuse(st, "Open the session's sequence first"))
+            try:
+                edits = act.read_session(what, st.root)
+            except act.GuiInputError as err:
+                return self._after(S.refuse(st, f"Not opened: {err}"))
+            self.replay(edits)
+
+    def open_dialog(self) -> None:
+        dlg = gui.FileDialog(gui.FileDialog.OPEN, "Open a sequence (manifest.json), session (.json) or scene (.toml)",
+                             self.window.theme)
+        dlg.add_filter(".json .toml", "Sequences, sessions, scenes")
+        dlg.add_filter("", "All files")
+
+        def close():
+            self._dialog = False
+            self.window.close_dialog()
+
+        def done(path):
+            close()
+            self.open_path(path)
+        dlg.set_on_cancel(close)
+        dlg.set_on_done(done)
+        self._dialog = True
+        self.window.show_dialog(dlg)
+
+    def simulate(self, scene) -> None:
+        st = self.state
+        out = Path(st.work_dir) / scene.name.replace("/", "_").replace(".toml", "")
+        if out.exists():
+            out = act.new_out(st.work_dir, out.name)
+        st.busy, st.progress, st.progress_text = "simulate", 0.0, f"Simulating {scene.name}: 0/{scene.frames}"
+        S.say(st, f"Simulating {scene.name} into {out} …")
+        self.cancel_event.clear()
+        self.trace("simulate_started", out=str(out), frames=scene.frames)
+
+        def progress(done, total):
+            def upd():
+                if self.state.root != str(out):
+                    self.open_sequence(str(out))
+                    self.state.busy = "simulate"
+                else:
+                    S.frames_grew(self.state, done, done >= total)
+                self._progress(done / total, f"Simulating {scene.name}: {done}/{total} frames")
+            self.post(upd)
+
+        def job():
+            t0 = time.perf_counter()
+            try:
+                act.simulate_scene(scene, out, progress, self.cancel_event.is_set)
+            except act.Cancelled:
+                self.post(lambda: self._busy_ended("Simulation cancelled; the frames so far are shown", "cancelled"))
+                return
+            except Exception as err:
+                log.error("simulation failed:\n%s", traceback.format_exc())
+                msg = f"Simulation failed: {act.describe_error(err)}"
+                self.post(lambda: self._busy_ended(msg, "failed"))
+                return
+            ms = (time.perf_counter() - t0) * 1e3
+
+            def done():
+                S.frames_grew(self.state, scene.frames, True)
+                S.busy_ended(self.state, f"Simulated {scene.name}: {scene.frames} frames in {ms / 1e3:.1f} s")
+                self.trace("simulated", out=str(out), ms=ms, stalls=dict(self.stalls))
+                self._after(True)
+            self.post(done)
+        self.solver.submit("simulate", job)
+        self._after(True)
+
+    def replay(self, edits) -> None:
+        """Apply a session's edits one after another (one new sequence each, so each can be undone)."""
+        st = self.state
+        root, work = st.root, st.work_dir
+        S.replay_started(st, len(edits))
+        self.cancel_event.clear()
+
+        def job():
+            cur = root
+            for i, e in enumerate(edits):
+                out = act.new_out(work, "edit")
+
+                def progress(done, total, stage, i=i):
+                    self.post(lambda: self._progress((i + done / total) / len(edits),
+                                                     f"Replaying edit {i + 1}/{len(edits)}: {done}/{total}"))
+                try:
+                    objs, rep = act.apply_edits(cur, [e], out, "full", progress, self.cancel_event.is_set)
+                except act.Cancelled:
+                    self.post(lambda: self._busy_ended("Replay cancelled", "cancelled"))
+                    return
+                except Exception as err:
+                    log.error("replay failed:\n%s", traceback.format_exc())
+                    msg = f"Replay failed at edit {i + 1}: {act.describe_error(err)}"
+                    self.post(lambda: self._busy_ended(msg, "failed"))
+                    return
+                a = S.AcceptedEdit(objs[0], str(out), rep["edits"][0])
+                self.post(lambda a=a: S.replay_added(self.state, a))
+                cur = out
+            self.post(lambda: self._busy_ended(f"Replayed {len(edits)} edit(s)", "replayed"))
+        self.solver.submit("replay", job)
+        self._after(True)
+
+    # ------------------------------------------------------------------ events
+    def _on_key(self, ev) -> bool:
+        K = gui.KeyName
+        down = ev.type == gui.KeyEvent.Type.DOWN
+        if ev.key in CTRL_KEYS:
+            self._ctrl = down
+            return False
+        if ev.key in SHIFT_KEYS:
+            self._shift = down
+            return False
+        if self._dialog or not down:
+            return False
+        key, ctrl, shift = ev.key, self._ctrl, self._shift
+        if ctrl:
+            if key == K.Z:
+                self.redo() if shift else self.undo()
+            elif key == K.Y:
+                self.redo()
+            elif key == K.S:
+                self.save()
+            elif key == K.O:
+                self.open_dialog()
+            elif key == K.Q:
+                self.quit()
+            else:
+                return False
+            return True
+        if ev.is_repeat and key not in (K.LEFT, K.RIGHT):
+            return True
+        if key in KEY_TOOLS:
+            self.set_tool(KEY_TOOLS[key])
+        elif key == K.P:
+            self._after(S.refuse(self.state, "Mesh patches (P) are not built yet"))
+        elif key == K.ENTER:
+            self.request_solve()
+        elif key == K.A:
+            self.accept()
+        elif key == K.SPACE:
+            self.toggle_play()
+        elif key == K.LEFT:
+            self.step(-1)
+        elif key == K.RIGHT:
+            self.step(1)
+        elif key == K.HOME:
+            self.goto(0)
+        elif key == K.END:
+            self.goto(10 ** 9)
+        elif key == K.G:
+            self._toggle("ghost")
+        elif key == K.F:
+            self.reset_view()
+        elif key == K.ESCAPE:
+            self.cancel_job()
+        else:
+            return False
+        return True
+
+    def _on_mouse(self, ev):
+        T = gui.MouseEvent.Type
+        R = gui.SceneWidget.EventCallbackResult
+        st = self.state
+        f = self.scene.frame
+        px = (float(ev.x - f.x), float(ev.y - f.y))
+        if st.dim == 2 and self._cam2d is not None and (st.tool == "camera" or ev.type == T.WHEEL):
+            return self._camera_2d(ev, px)
+        if st.tool == "camera" or ev.type == T.WHEEL:
+            return R.IGNORED
+        if ev.type == T.BUTTON_DOWN:
+            if not ev.is_button_down(gui.MouseButton.LEFT):
+                return R.CONSUMED
+            if not st.loaded:
+                self._after(S.refuse(st, f"{S.TOOL_LABELS[st.tool]}: no frame loaded"))
+                return R.CONSUMED
+            cam = self.camera()
+            world = act.pixels_to_world(cam, [px], st.dim, st.size)[0]
+            self._drawing = S.begin_edit(st, px, world, act.camera_dict(cam))
+            self._after(self._drawing)
+            if self._drawing:
+                self._cam_at_draw = cam
+                self.trace("stroke_begin", pixel=px, tool=st.tool, camera=act.camera_dict(cam))
+        elif ev.type == T.DRAG and getattr(self, "_drawing", False):
+            world = act.pixels_to_world(self._cam_at_draw, [px], st.dim, st.size)[0]
+            if S.extend_edit(st, px, world):
+                self._apply_scene()
+                self.window.post_redraw()
+        elif ev.type == T.BUTTON_UP and getattr(self, "_drawing", False):
+            self._drawing = False
+            world = act.pixels_to_world(self._cam_at_draw, [px], st.dim, st.size)[0]
+            ok = S.finish_edit(st, px, world)
+            self._release_t = time.perf_counter()
+            e = st.edit
+            self.trace("stroke_done", ok=ok, pixel=px, kind=e.kind if e else None,
+                       pixels=e.pixels if ok else None, points=e.points if ok else None,
+                       camera=e.camera if ok else None)
+            self._after(ok)
+            if ok and st.auto_solve:
+                self.request_solve()
+        return R.CONSUMED
+
+    def _camera_2d(self, ev, px):
+        T = gui.MouseEvent.Type
+        R = gui.SceneWidget.EventCallbackResult
+        if ev.type == T.WHEEL:
+            self._cam2d[2] *= 1.1 ** float(ev.wheel_dy)
+            self._set_cam2d()
+        elif ev.type == T.BUTTON_DOWN:
+            self._pan_from = px
+        elif ev.type == T.DRAG and self._pan_from is not None:
+            fpx = self.camera().focal_px
+            scale = self._cam2d[2] / fpx
+            self._cam2d[0] -= (px[0] - self._pan_from[0]) * scale
+            self._cam2d[1] += (px[1] - self._pan_from[1]) * scale
+            self._pan_from = px
+            self._set_cam2d()
+        elif ev.type == T.BUTTON_UP:
+            self._pan_from = None
+            self._trace_view()
+        return R.CONSUMED
+
+    def _on_tick(self) -> bool:
+        now = time.perf_counter()
+        st = self.state
+        if self._last_tick is not None:
+            gap = (now - self._last_tick) * 1e3
+            self.stalls["max_ms"] = max(self.stalls["max_ms"], gap)
+            working = st.busy is not None or (st.edit is not None and st.edit.solving)
+            if working:
+                self.stalls["busy_ticks"] += 1
+                self.stalls["max_busy_ms"] = max(self.stalls["max_busy_ms"], gap)
+                if gap > STALL_MS:
+                    self.stalls["count_over_100ms_busy"] += 1
+                    self.trace("stall", ms=gap, busy=st.busy, solving=bool(st.edit and st.edit.solving))
+        self._last_tick = now
+        for what, since, eid in self._await_draw:
+            drawn = (now - self._release_t) * 1e3 if self._release_t else None
+            self.preview_latency.append(drawn)
+            self.trace("preview_drawn", edit=eid, since_release_ms=drawn)
+        self._await_draw = []
+        redraw = False
+        if self._solve_due is not None and now >= self._solve_due:
+            self._solve_due = None
+            e = st.edit
+            if e is not None and not e.drawing and not e.solved:
+                self.request_solve()
+                redraw = True
+        if st.playing and st.loaded and now >= self._play_next:
+            nxt = (st.frame + 1) % st.n_frames
+            v = self.view(st.sequence, nxt)
+            self.prefetch(st.sequence, [(nxt + i) % st.n_frames for i in range(1, 4)])
+            if v is not None:
+                if self._play_shown is not None:
+                    self.play_intervals.append((now - self._play_shown) * 1e3)
+                    self.trace("play_frame", frame=nxt, interval_ms=self.play_intervals[-1])
+                self._play_shown = now
+                st.frame = nxt
+                self._play_next = now + 1.0 / max(st.fps, 1.0)
+                self.apply_state()
+                redraw = True
+        return redraw
+
+    def _on_close(self) -> bool:
+        self.closing = True
+        self.cancel_event.set()
+        self.trace("closing", busy=self.state.busy, solving=bool(self.state.edit and self.state.edit.solving))
+        return True
+
+    def shutdown(self, timeout: float = 30.0) -> None:
+        """After the window closed: stop the workers (a running solve finishes; long jobs were cancelled)."""
+        self.closing = True
+        self.cancel_event.set()
+        t0 = time.perf_counter()
+        ok = self.solver.stop(timeout) & self.loader.stop(5.0)
+        pl = self.play_intervals
+        self.trace("summary", workers_stopped=ok, shutdown_ms=(time.perf_counter() - t0) * 1e3,
+                   stalls=self.stalls, preview_latency_ms=self.preview_latency,
+                   play_interval_ms={"n": len(pl), "mean": float(np.mean(pl)) if pl else None,
+                                     "max": float(np.max(pl)) if pl else None})
+
+
+def _menu() -> None:
+    app = gui.Application.instance
+    if app.menubar is not None:
+        return
+    m = gui.Menu()
+    f = gui.Menu()
+    f.add_item("Open...  Ctrl+O", MENU_OPEN)
+    f.add_item("Save session  Ctrl+S", MENU_SAVE)
+    f.add_separator()
+    f.add_item("Quit  Ctrl+Q", MENU_QUIT)
+    e = gui.Menu()
+    e.add_item("Solve  Enter", MENU_SOLVE)
+    e.add_item("Accept  A", MENU_ACCEPT)
+    e.add_item("Undo  Ctrl+Z", MENU_UNDO)
+    e.add_item("Redo  Ctrl+Shift+Z", MENU_REDO)
+    v = gui.Menu()
+    v.add_item("Ghost  G", MENU_GHOST)
+    v.add_item("Frame the domain  F", MENU_RESET)
+    m.add_menu("File", f)
+    m.add_menu("Edit", e)
+    m.add_menu("View", v)
+    app.menubar = m
+
+
+def main(target: str | None = None, session_path: str | None = None) -> int:
+    """Open the editor on a sequence directory, or simulate a scene (name or .toml) first; blocks until the
+    window closes. Bad arguments raise SequenceError / SceneError / SessionError before any window opens."""
+    from liquidctl.session import load_session
+    from sim.sequence import SequenceError
+
+    if not logging.getLogger().handlers and not log.handlers:
+        h = logging.StreamHandler(sys.stderr)
+        h.setFormatter(logging.Formatter("liquidctl gui: %(message)s"))
+        log.addHandler(h)
+        log.setLevel(logging.INFO)
+        log.propagate = False
+    kind, what = (None, None) if target is None else act.classify(target)
+    if kind == "session":
+        raise SequenceError(target, "target", "a session needs its sequence: liquidctl gui SEQ --session FILE")
+    edits = None
+    if session_path and Path(session_path).exists():
+        if kind is None:
+            raise SequenceError(session_path, "session", "give the sequence the session applies to")
+        if kind == "sequence":
+            p = act.project(what)
+            model, n = p.model, p.seq.frames_written
+        else:
+            model, n = what.model(), what.frames
+        edits = load_session(session_path, model, n).edits
+    work = act.make_work_dir(session_path, "edits")
+    trace = Trace(os.environ.get("LIQUIDCTL_GUI_TRACE"))
+    state = S.EditorState(session_path=str(Path(session_path).resolve()) if session_path else None,
+                          work_dir=str(work))
+    app = gui.Application.instance
+    app.initialize()
+    _menu()
+    editor = Editor(state, trace)
+    log.info("work directory %s", work)
+    trace("started", work_dir=str(work), target=target, session=session_path)
+    if kind == "sequence":
+        editor.open_sequence(what)
+    elif kind == "scene":
+        editor.simulate(what)
+    else:
+        S.say(state, "Open a sequence or a scene with Ctrl+O")
+    if edits:
+        if kind == "sequence":
+            editor.replay(edits)
+        else:                                          # after the simulation (same worker, in order)
+            def later():
+                editor.replay(edits)
+            editor.solver.submit("replay-after-simulate", lambda: editor.post(later))
+    editor.apply_state()
+    app.run()
+    editor.shutdown()
+    trace("exit")
+    trace.close()
+    return 0
+
+
+def _cli(argv=None) -> int:
+    import argparse
+
+    from liquidctl.session import SessionError
+    from sim.scene import SceneError
+    from sim.sequence import SequenceError
+
+    ap = argparse.ArgumentParser(prog="python -m gui", description="The liquidctl editor (liquidctl gui).")
+    ap.add_argument("target", nargs="?")
+    ap.add_argument("--session")
+    a = ap.parse_args(argv)
+    try:
+        return main(a.target, a.session)
+    except (SequenceError, SceneError, SessionError) as e:
+        print(f"liquidctl gui: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(_cli())

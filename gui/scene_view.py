@@ -1,0 +1,136 @@
+"""Open3D geometry and materials for the editor's 3D view (no widgets here).
+
+Liquid surfaces and solids are ``open3d.t.geometry.TriangleMesh`` (the
+legacy mesh renders ~100x slower on lavapipe, see liquidctl.render), strokes
+``LineSet`` with the ``unlitLine`` shader. 2D scenes lie in the z = 0 plane,
+viewed from +z; each layer sits a little in front of the one below it.
+"""
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+from open3d.visualization import rendering
+
+from liquidctl.render import (BACKGROUND_RGB, BOX_RGB, PARTICLE_RGB, SOLID_RGB, SOLID_RGB_2D, WATER_RGB,
+                              WATER_RGB_2D, _as3, _tensor_mesh)
+
+STROKE_RGB = {"free_surface": (0.95, 0.15, 0.10), "boundary": (0.10, 0.70, 0.20),
+              "medial": (0.65, 0.20, 0.85), "drag": (1.0, 0.55, 0.0)}
+PREVIEW_RGB = (1.0, 0.50, 0.05)
+GHOST_RGB = (0.15, 0.15, 0.18)
+LIFTED_RGB = (0.95, 0.85, 0.10)
+
+#: z of each 2D layer, in units of the domain's largest extent
+LAYER_Z = {"liquid": 0.0, "ghost": 0.001, "particles": 0.002, "preview": 0.003, "solid": 0.004,
+           "stroke": 0.006, "box": 0.0}
+
+
+def background():
+    return [*BACKGROUND_RGB, 1.0]
+
+
+def materials(dim: int, point_size: float = 4.0, line_width: float = 3.0) -> dict:
+    def mat(shader, color, **kw):
+        m = rendering.MaterialRecord()
+        m.shader = shader
+        m.base_color = (*color, kw.pop("alpha", 1.0))
+        for k, v in kw.items():
+            setattr(m, k, v)
+        return m
+
+    lit = "defaultLit" if dim == 3 else "defaultUnlit"
+    water = mat(lit, WATER_RGB if dim == 3 else WATER_RGB_2D)
+    if dim == 3:
+        water.base_roughness, water.base_reflectance = 0.25, 0.6
+    return {
+        "water": water,
+        "ghost": mat("defaultLitTransparency" if dim == 3 else "defaultUnlitTransparency", GHOST_RGB, alpha=0.3),
+        "ghost_points": mat("defaultUnlit", (1.0, 1.0, 1.0), point_size=max(1.0, point_size - 1)),
+        "solid": mat(lit, SOLID_RGB if dim == 3 else SOLID_RGB_2D),
+        "points": mat("defaultUnlit", (1.0, 1.0, 1.0), point_size=point_size),
+        "preview": mat("defaultUnlit", (1.0, 1.0, 1.0), point_size=point_size + 3),
+        "lifted": mat("defaultUnlit", (1.0, 1.0, 1.0), point_size=point_size + 1),
+        "box": mat("unlitLine", BOX_RGB, line_width=1.5),
+        "stroke": mat("unlitLine", (1.0, 1.0, 1.0), line_width=line_width),
+    }
+
+
+def _z(points, dim: int, layer: str, size) -> np.ndarray:
+    p = _as3(np.asarray(points, dtype=np.float64))
+    if dim == 2:
+        p = p.copy()
+        p[:, 2] += LAYER_Z[layer] * float(max(size))
+    return p
+
+
+def point_cloud(x, dim: int, size, layer: str, color) -> o3d.geometry.PointCloud:
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(_z(x, dim, layer, size)))
+    pc.colors = o3d.utility.Vector3dVector(np.tile(np.asarray(color, np.float64), (len(pc.points), 1)))
+    return pc
+
+
+def surface(mesh, dim: int, size, layer: str = "liquid"):
+    verts, tris = mesh
+    return _tensor_mesh(_z(verts, dim, layer, size), tris)
+
+
+def polyline(points, dim: int, size, color, layer: str = "stroke") -> o3d.geometry.LineSet:
+    p = _z(points, dim, layer, size)
+    n = len(p)
+    lines = np.stack([np.arange(n - 1), np.arange(1, n)], 1) if n > 1 else np.zeros((0, 2), np.int32)
+    ls = o3d.geometry.LineSet(o3d.utility.Vector3dVector(p), o3d.utility.Vector2iVector(lines.astype(np.int32)))
+    ls.colors = o3d.utility.Vector3dVector(np.tile(np.asarray(color, np.float64), (max(len(lines), 0), 1)))
+    return ls
+
+
+def arrow(a, b, dim: int, size, color, view_dir=(0.0, 0.0, -1.0)) -> o3d.geometry.LineSet:
+    """A drag drawn as a shaft from a to b with a head at b (the head lies across the view)."""
+    pa, pb = _z([a], dim, "stroke", size)[0], _z([b], dim, "stroke", size)[0]
+    d = pb - pa
+    L = float(np.linalg.norm(d))
+    pts = [pa, pb]
+    if L > 1e-9:
+        d /= L
+        side = np.cross(d, np.asarray(view_dir, np.float64))
+        if np.linalg.norm(side) < 1e-9:
+            side = np.cross(d, [0.0, 1.0, 0.0])
+        side /= max(np.linalg.norm(side), 1e-12)
+        head = 0.25 * L
+        pts += [pb - head * d + 0.5 * head * side, pb - head * d - 0.5 * head * side]
+    lines = [[0, 1]] + ([[1, 2], [1, 3]] if len(pts) == 4 else [])
+    ls = o3d.geometry.LineSet(o3d.utility.Vector3dVector(np.asarray(pts)), o3d.utility.Vector2iVector(lines))
+    ls.colors = o3d.utility.Vector3dVector(np.tile(np.asarray(color, np.float64), (len(lines), 1)))
+    return ls
+
+
+def box(dim: int, size) -> o3d.geometry.LineSet:
+    s = np.asarray(size, dtype=np.float64)
+    if dim == 3:
+        corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], float) * s
+        edges = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]
+    else:
+        corners = np.array([[0, 0, 0], [s[0], 0, 0], [s[0], s[1], 0], [0, s[1], 0]], float)
+        edges = [(0, 1), (1, 2), (2, 3), (3, 0)]
+    ls = o3d.geometry.LineSet(o3d.utility.Vector3dVector(corners),
+                              o3d.utility.Vector2iVector(np.array(edges, np.int32)))
+    ls.colors = o3d.utility.Vector3dVector(np.tile(BOX_RGB, (len(edges), 1)))
+    return ls
+
+
+def solid(mesh, dim: int, size):
+    verts, tris = mesh
+    return _tensor_mesh(_z(verts, dim, "solid", size), np.asarray(tris, np.int32))
+
+
+def frame_geometry(view, dim: int, size, surface_on: bool, particles_on: bool, ghost: bool = False) -> list:
+    """[(geometry, material name)] of one frame's liquid (a gui.actions.FrameView)."""
+    if ghost:
+        if surface_on and view.mesh is not None:
+            return [(surface(view.mesh, dim, size, "ghost"), "ghost")]
+        return [(point_cloud(view.x, dim, size, "ghost", GHOST_RGB), "ghost_points")]
+    out = []
+    if surface_on and view.mesh is not None:
+        out.append((surface(view.mesh, dim, size, "liquid"), "water"))
+    if particles_on or view.mesh is None:
+        out.append((point_cloud(view.x, dim, size, "particles", PARTICLE_RGB), "points"))
+    return out

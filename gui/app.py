@@ -352,7 +352,7 @@ class Editor:
             s = self.param_widgets[spec.name]
             v = st.params[spec.name]
             cur = s.int_value if spec.integer else s.double_value
-            if cur != v:
+            if not np.isclose(cur, v, rtol=1e-5, atol=1e-9):
                 if spec.integer:
                     s.int_value = int(v)
                 else:

@@ -44,7 +44,8 @@ def materials(dim: int, point_size: float = 4.0, line_width: float = 3.0) -> dic
         water.base_roughness, water.base_reflectance = 0.25, 0.6
     return {
         "water": water,
-        "ghost": mat("defaultLitTransparency" if dim == 3 else "defaultUnlitTransparency", GHOST_RGB, alpha=0.3),
+        # (Open3D 0.20's defaultUnlitTransparency segfaults on add_geometry; the lit one works)
+        "ghost": mat("defaultLitTransparency", GHOST_RGB, alpha=0.35),
         "ghost_points": mat("defaultUnlit", (1.0, 1.0, 1.0), point_size=max(1.0, point_size - 1)),
         "solid": mat(lit, SOLID_RGB if dim == 3 else SOLID_RGB_2D),
         "points": mat("defaultUnlit", (1.0, 1.0, 1.0), point_size=point_size),

@@ -316,7 +316,7 @@ def set_param(state: EditorState, name: str, value) -> bool:
     if not np.isfinite(v):
         return refuse(state, f"{spec.label}: must be finite")
     v = min(max(v, spec.lo), spec.hi)
-    v = int(round(v)) if spec.integer else v
+    v = int(round(v)) if spec.integer else float(f"{v:.4g}")      # sliders hand back float32 values
     if state.params.get(name) == v:
         return False
     state.params[name] = v
@@ -445,8 +445,9 @@ def accept_finished(state: EditorState, accepted: AcceptedEdit) -> None:
     state.accepted.append(accepted)
     state.edit, state.preview, state.redo = None, None, []
     r = accepted.report
+    status = str(r.get("status", ""))
     say(state, f"Accepted the edit on frame {accepted.edit['frame']}: {accepted.sequence}"
-        + (f" ({r['status']})" if r.get("status") else ""))
+        + (f" ({status})" if status.startswith("failed") else ""))
 
 
 def busy_ended(state: EditorState, message: str) -> None:

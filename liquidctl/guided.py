@@ -53,12 +53,16 @@ class GhostForce:
     frame_dt: float
     c_shape: float = 500.0
     c_velocity: float = 20.0
+    tol: float = 1e-3
+    body: torch.Tensor | None = None
 
     def cell_force(self, state: State, model: Model, u) -> torch.Tensor:
         grid = model.grid
         h = grid.dx
         phi = levelset(model, state.x)
-        body = opening(phi, h, 3) < 0                       # main body: no forces on splashes
+        if self.body is None:       # main body (no forces on splashes), once per frame: it moves < a cell
+            self.body = opening(phi, h, 3) < 0
+        body = self.body
         fluid = (phi < 0) & ~model.solid_cells
         surface = fluid & ~torch.stack([shifted(fluid, a, k, fill=True) for a in range(grid.dim)
                                         for k in (-1, 1)]).all(0)
@@ -73,7 +77,7 @@ class GhostForce:
         vn = (vc * n).sum(-1)
         f_vel = self.c_velocity * (v_target - vn)[..., None] * n
         data = (f_shape + f_vel).movedim(-1, 0)             # (d, *shape)
-        f, _ = harmonic_extension(data, surface, fluid & body, model.solid_cells)
+        f, _ = harmonic_extension(data, surface, fluid & body, model.solid_cells, tol=self.tol)
         return f.movedim(0, -1) * (fluid & body)[..., None]
 
     def __call__(self, state: State, model: Model, u, dt: float):

@@ -6,8 +6,10 @@ its one-ring cotangent weights [Meyer et al. 2002] replace the uniform
 1/|N| weights of the Laplacian regulariser E_lap (eq. 9).
 
 Loading: pymeshlab reads the file; the mesh is cleaned (duplicate vertices
-merged, duplicate and zero-area faces removed, non-manifold edges and
-vertices repaired, unreferenced vertices dropped), moved into the world by
+merged, duplicate and zero-area faces removed, non-manifold edges repaired
+by dropping the faces that stick out of the surface there (fins), then
+pymeshlab's non-manifold edge and vertex repair, unreferenced vertices
+dropped), moved into the world by
 the 4×4 ``transform`` (world = T @ [v, 1]), and then remeshed isotropically
 to edge length ≈ h — after the transform, so the control points are about
 one cell apart in the world whatever the transform's scale.
@@ -43,6 +45,29 @@ def _transform(path, transform) -> np.ndarray:
     if abs(np.linalg.det(T[:3, :3])) < 1e-12:
         raise PatchError(path, "transform is singular (it flattens the patch)")
     return T
+
+
+def _drop_fins(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Faces F (F, 3) with non-manifold edges repaired: of the k > 2 faces on such an edge, the two
+    most nearly coplanar (largest |n_a · n_b|) stay and the others — fins sticking out of the
+    surface — go. (pymeshlab's own repair drops faces in file order, which can punch a hole in the
+    surface and keep the fin.)"""
+    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    face = np.tile(np.arange(len(F)), 3)
+    _, inv, count = np.unique(e, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    drop = np.zeros(len(F), dtype=bool)
+    for edge in np.nonzero(count > 2)[0]:
+        fs = face[inv == edge]
+        fs = fs[~drop[fs]]
+        if len(fs) <= 2:
+            continue
+        c = np.abs(n[fs] @ n[fs].T) - 2 * np.eye(len(fs))
+        a, b = np.unravel_index(np.argmax(c), c.shape)
+        drop[np.setdiff1d(fs, fs[[a, b]])] = True
+    return F[~drop]
 
 
 def _reason(e: Exception) -> str:
@@ -89,7 +114,13 @@ def load_patch(path, transform=None, h: float = 1.0, iterations: int = 10) -> tu
         ms.meshing_remove_duplicate_faces()
         ms.meshing_remove_null_faces()
         ms.meshing_remove_unreferenced_vertices()
-        ms.meshing_repair_non_manifold_edges()
+        m = ms.current_mesh()
+        V, F = m.vertex_matrix(), m.face_matrix()
+        kept = _drop_fins(V, F)
+        if len(kept) < len(F):
+            ms.add_mesh(pymeshlab.Mesh(vertex_matrix=V, face_matrix=kept), "patch")
+            ms.meshing_remove_unreferenced_vertices()
+        ms.meshing_repair_non_manifold_edges()          # whatever _drop_fins left
         ms.meshing_repair_non_manifold_vertices()
         ms.meshing_remove_unreferenced_vertices()
         if ms.current_mesh().face_number() == 0:

@@ -21,8 +21,6 @@ Writes bench/results/edit.json. Usage: python bench/edit_bench.py [--repeats 3]
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import statistics
 import sys
 import time
@@ -37,6 +35,7 @@ from liquidctl.controls import Control, basis_centres, neighbour_laplacian  # no
 from liquidctl.keyframe import EditParams, initial_theta, solve_controls, warp  # noqa: E402
 from liquidctl.objective import make_residual  # noqa: E402
 from liquidctl.preprocess import downsample, preprocess  # noqa: E402
+from sim.sequence import atomic_write_json  # noqa: E402
 from sim.scene import load_scene, seed_particles  # noqa: E402
 
 
@@ -134,11 +133,7 @@ def main(argv=None):
           f"preprocess (full frame) {preprocess_ms:.0f} ms")
     print(f"  post-warp: preview {small.shape[0]}: {warps['preview']:.0f} ms, {tenth.shape[0]}: {warps['tenth']:.0f} ms, "
           f"{full.shape[0]}: {warps['full']:.0f} ms")
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(result, f, indent=2)
-    os.replace(tmp, args.out)
+    atomic_write_json(Path(args.out), result)
     print(f"wrote {args.out}")
 
 

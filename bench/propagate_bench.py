@@ -7,8 +7,6 @@ Writes bench/results/propagate.json. Usage: python bench/propagate_bench.py [--s
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
 import tempfile
 import time
@@ -19,6 +17,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from liquidctl.edit import edit_sequence, sequence_model  # noqa: E402
 from liquidctl.session import parse_session  # noqa: E402
 from liquidctl.simulate import frame_state, simulate  # noqa: E402
+from sim.sequence import atomic_write_json  # noqa: E402
 from sim.flip import advance_to  # noqa: E402
 from sim.scene import load_scene  # noqa: E402
 from sim.sequence import Sequence  # noqa: E402
@@ -67,10 +66,7 @@ def main(argv=None):
           f"({result['preview_over_plain']:.2f}x); guided re-simulation {rep['guided_ms_per_frame']:.0f} ms/frame "
           f"({result['guided_over_plain']:.2f}x); guided keyframe {rep['guided_distance_to_keyframe']:.2f} cells "
           f"from the edit (parent {rep['parent_distance_to_keyframe']:.2f})")
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    with open(args.out + ".tmp", "w") as f:
-        json.dump(result, f, indent=2)
-    os.replace(args.out + ".tmp", args.out)
+    atomic_write_json(Path(args.out), result)
 
 
 if __name__ == "__main__":

@@ -16,8 +16,6 @@ Usage: python bench/sim_bench.py [--steps N] [--cases 2d128,3d64,3d128] [--no-ph
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import statistics
 import sys
 import time
@@ -28,6 +26,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from sim.sequence import atomic_write_json  # noqa: E402
 from sim.flip import step  # noqa: E402
 from sim.scene import load_scene, seed_particles  # noqa: E402
 
@@ -112,11 +111,7 @@ def main(argv=None):
               f"{statistics.median(o['pressure_iterations']):6.0f} "
               f"{pf_s:>14s} {sp_s:>8s} "
               f"{row['ours_over_floor']:14.0f}x")
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(results, f, indent=2)
-    os.replace(tmp, args.out)
+    atomic_write_json(Path(args.out), results)
     print(f"wrote {args.out}")
 
 

@@ -6,6 +6,7 @@ with one line and exit code 2.
 """
 from __future__ import annotations
 
+import itertools
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -251,7 +252,6 @@ def seed_particles(scene: Scene, device="cpu", dtype=torch.float32) -> State:
     cells = grid.cell_centers(dtype=torch.float64).reshape(-1, d) - 0.5 * grid.dx
     sub = round(ppc ** (1 / d))
     if sub ** d == ppc:
-        import itertools
         offs = torch.tensor(list(itertools.product(range(sub), repeat=d)), dtype=torch.float64)
         jitter = torch.rand((cells.shape[0], ppc, d), generator=gen, dtype=torch.float64)
         local = (offs[None] + jitter) / sub

@@ -160,10 +160,11 @@ class BasisField:
         dHRdth = dHdth.permute(0, 2, 1, 3).contiguous()                               # (Q, c, N, k)
         near = self.near_solid(y).nonzero().squeeze(1)
         if near.numel():                                  # the ramp only acts within ε of a solid
-            yn = y[near]
-            M = self.ramp_matrix(yn)                                                  # (q, c, c)
-            dM = torch.stack([(self.ramp_matrix(yn + delta * eye_d[a]) - self.ramp_matrix(yn - delta * eye_d[a]))
-                              / (2 * delta) for a in range(d)], dim=1)                # (q, d, c, c)
+            yn = y[near].double()                         # the difference quotient needs float64
+            e64 = eye_d.double()
+            M = self.ramp_matrix(yn).to(y.dtype)                                      # (q, c, c)
+            dM = torch.stack([(self.ramp_matrix(yn + delta * e64[a]) - self.ramp_matrix(yn - delta * e64[a]))
+                              / (2 * delta) for a in range(d)], dim=1).to(y.dtype)    # (q, d, c, c)
             HR[near] = (M @ Hs[near][:, :, None])[..., 0]
             dHRdy[near] = torch.einsum("qij,qjd->qid", M, dHRdy[near]) + torch.einsum("qdij,qj->qid", dM, Hs[near])
             dHRdth[near] = torch.einsum("qij,qjnk->qink", M, dHRdth[near])

@@ -68,7 +68,8 @@ def post_warp(field: BasisField, theta: torch.Tensor, x: torch.Tensor, steps: in
     warp left inside a solid returns to where it started (V is tangent to
     solids, so this only catches discretisation error).
     """
-    u = [ua.to(x.dtype) * grid.dx for ua in grid_velocity(field, theta, grid)]      # m per unit time
+    # V on the grid in float64 whatever θ's dtype, so a replay from JSON reproduces the solve bit for bit
+    u = [ua.to(x.dtype) * grid.dx for ua in grid_velocity(field, theta.double(), grid)]   # m per unit time
     dt = fraction / steps
     y = x
     for _ in range(steps):

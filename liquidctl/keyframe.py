@@ -63,7 +63,7 @@ class KeyframeResult:
 
 def solve_controls(model: Model, frame: Frame, controls: list[Control], params: EditParams):
     """Optimise the bases for ``controls`` on a preprocessed frame: (θ, LMReport)."""
-    dt = torch.float64
+    dt = torch.float32     # the residual and Jacobian; LM solves its normal equations in float64
     field = BasisField(model.solids, model.grid.dx, model.grid.dim, params.f0, params.epsilon)
     controls = [Control(c.kind, c.points.to(dt), c.target, None if c.source is None else c.source.to(dt),
                         None if c.laplacian is None else c.laplacian.to(dt),

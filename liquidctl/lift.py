@@ -140,7 +140,7 @@ def ray_scene(model, frame) -> RayScene:
     from .render_sequence import solid_mesh
 
     if model.grid.dim != 3:
-        raise ValueError("lifting screen input needs a 3D scene; 2D strokes are given as world points")
+        raise LiftError("camera", "screen input (pixels + camera) needs a 3D scene; give 2D strokes as world points")
     phi = frame.phi.detach().cpu().double().numpy()
     return RayScene({LIQUID: _surface_mesh_3d(phi, model.grid.dx), SOLID: solid_mesh(model)})
 
@@ -194,30 +194,28 @@ class LiftedStroke:
 
 
 def _ray_features(model, frame, scene: RayScene, o, d, target: str, reach: float, step: float = 0.25):
-    """Per ray: its closest salient feature depth (m), NaN where none; also the ray's usable span."""
+    """Per ray: its closest salient feature depth (m), NaN where none (module docstring).
+
+    D_X is sampled every ``step`` cells along the part of each ray inside the domain and in
+    front of the first solid it hits.
+    """
     h = model.grid.dx
     size = np.array(model.grid.size, dtype=np.float64)
     t_hit, name = first_hit(scene, o, d)
-    solid = name == SOLID
-    liquid_t = np.where(name == LIQUID, t_hit, np.inf)
+    feats = np.where(name == LIQUID, t_hit, np.inf)
     lo, hi = _box_span(o, d, size)
-    hi = np.where(solid, np.minimum(hi, t_hit), hi)                  # solids occlude what lies behind
-    dist = frame.distance[target]
-    feats = np.full(len(o), np.nan)
-    for r in range(len(o)):
-        t_first = liquid_t[r]
-        if hi[r] > lo[r]:
-            n = max(2, int(np.ceil((hi[r] - lo[r]) / (step * h))) + 1)
-            t = np.linspace(lo[r], hi[r], n)
-            D = sample_trilinear(dist, (o[r] + t[:, None] * d[r]) / h)
-            left = np.r_[np.inf, D[:-1]]
-            right = np.r_[D[1:], np.inf]
-            minima = np.nonzero((D <= left) & (D <= right) & (D < reach))[0]
-            if len(minima):
-                t_first = min(t_first, float(t[minima[0]]))
-        if np.isfinite(t_first):
-            feats[r] = t_first
-    return feats, lo, hi
+    hi = np.where(name == SOLID, np.minimum(hi, t_hit), hi)           # solids occlude what lies behind
+    span = np.clip(hi - lo, 0.0, None)
+    if span.max() > 0:
+        n = max(2, int(np.ceil(span.max() / (step * h))) + 1)
+        t = lo[:, None] + np.linspace(0.0, 1.0, n)[None] * span[:, None]   # (M, n), ≤ step apart
+        D = sample_trilinear(frame.distance[target], (o[:, None] + t[..., None] * d[:, None]) / h)
+        pad = np.full((len(o), 1), np.inf)
+        left, right = np.c_[pad, D[:, :-1]], np.c_[D[:, 1:], pad]
+        minimum = (D <= left) & (D <= right) & (D < reach) & (span[:, None] > 0)
+        first = np.where(minimum.any(1), t[np.arange(len(o)), minimum.argmax(1)], np.inf)
+        feats = np.minimum(feats, first)
+    return np.where(np.isfinite(feats), feats, np.nan)
 
 
 def lift_curve(camera: Camera, pixels, model, frame, target: str = "free_surface", *,
@@ -238,7 +236,7 @@ def lift_curve(camera: Camera, pixels, model, frame, target: str = "free_surface
     scene = scene if scene is not None else ray_scene(model, frame)
     h = model.grid.dx
     o, d = rays(camera, px)
-    feats, lo, hi = _ray_features(model, frame, scene, o, d, target, reach)
+    feats = _ray_features(model, frame, scene, o, d, target, reach)
     ok = np.isfinite(feats)
     if not ok.any():
         raise LiftError(field, f"no ray of the stroke hits the liquid or passes within {reach:g} cells of "

@@ -42,8 +42,9 @@ def levenberg_marquardt(fun, theta0: torch.Tensor, max_iter: int = 100, gtol: fl
     """
     t0 = time.perf_counter()
     shape = theta0.shape
-    theta = theta0.reshape(-1).clone()
-    r, J = fun(theta.view(shape), True)
+    work = theta0.dtype                      # the residual's dtype; the normal equations are float64
+    theta = theta0.reshape(-1).double()
+    r, J = (t.double() for t in fun(theta.view(shape).to(work), True))
     E = float(r @ r)
     rep = LMReport(objective_before=E)
     lam, nu = lam0, 2.0
@@ -60,7 +61,7 @@ def levenberg_marquardt(fun, theta0: torch.Tensor, max_iter: int = 100, gtol: fl
         diag = torch.maximum(diag, diag.max() * 1e-6 + 1e-12)
         while True:
             step = torch.linalg.solve(A + lam * torch.diag(diag), -g)
-            r_new, _ = fun((theta + step).view(shape), False)
+            r_new = fun((theta + step).view(shape).to(work), False)[0].double()
             E_new = float(r_new @ r_new)
             predicted = float(-(2 * g @ step) - step @ A @ step)
             if E_new < E and predicted > 0:
@@ -78,7 +79,7 @@ def levenberg_marquardt(fun, theta0: torch.Tensor, max_iter: int = 100, gtol: fl
             break
         theta = theta + step
         dE = E - E_new
-        r, J = fun(theta.view(shape), True)
+        r, J = (t.double() for t in fun(theta.view(shape).to(work), True))
         E = float(r @ r)
         if dE < ftol * max(E, 1e-30) or E < etol * rep.objective_before:
             status = "converged"
@@ -91,4 +92,4 @@ def levenberg_marquardt(fun, theta0: torch.Tensor, max_iter: int = 100, gtol: fl
     rep.objective_after = E
     rep.status = status if status != "max_iter" or rep.gradient_norm >= gtol else "gradient"
     rep.solve_ms = (time.perf_counter() - t0) * 1e3
-    return theta.view(shape), rep
+    return theta.view(shape).to(work), rep

@@ -5,14 +5,14 @@ take the shape of. Its vertices become the control particles L of eq. 2 and
 its one-ring cotangent weights [Meyer et al. 2002] replace the uniform
 1/|N| weights of the Laplacian regulariser E_lap (eq. 9).
 
-Loading: pymeshlab reads the file; the mesh is cleaned (duplicate vertices
+Loading: pymeshlab reads the file; the mesh is moved into the world by the
+4×4 ``transform`` (world = T @ [v, 1]) and cleaned (duplicate vertices
 merged, duplicate and zero-area faces removed, non-manifold edges repaired
 by dropping the faces that stick out of the surface there (fins), then
 pymeshlab's non-manifold edge and vertex repair, unreferenced vertices
-dropped), moved into the world by
-the 4×4 ``transform`` (world = T @ [v, 1]), and then remeshed isotropically
-to edge length ≈ h — after the transform, so the control points are about
-one cell apart in the world whatever the transform's scale.
+dropped), then remeshed isotropically to edge length ≈ h — after the
+transform, so the control points are about one cell apart in the world
+whatever the transform's scale.
 """
 from __future__ import annotations
 
@@ -110,6 +110,7 @@ def load_patch(path, transform=None, h: float = 1.0, iterations: int = 10) -> tu
     if not np.isfinite(m.vertex_matrix()).all():
         raise PatchError(path, "has non-finite vertex coordinates")
     try:
+        ms.set_matrix(transformmatrix=T)                 # into the world first: the fin test looks at angles there
         ms.meshing_remove_duplicate_vertices()
         ms.meshing_remove_duplicate_faces()
         ms.meshing_remove_null_faces()
@@ -125,7 +126,6 @@ def load_patch(path, transform=None, h: float = 1.0, iterations: int = 10) -> tu
         ms.meshing_remove_unreferenced_vertices()
         if ms.current_mesh().face_number() == 0:
             raise PatchError(path, "no faces left after removing degenerate and duplicate ones")
-        ms.set_matrix(transformmatrix=T)
         ms.meshing_isotropic_explicit_remeshing(targetlen=pymeshlab.PureValue(float(h)), iterations=int(iterations))
         ms.meshing_remove_unreferenced_vertices()
     except PatchError:

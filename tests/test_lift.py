@@ -161,8 +161,7 @@ def test_screen_stroke_pulls_the_tank_surface_up(tank):
     assert L.control.kind == "stroke" and L.control.weights is not None
     assert L.control.laplacian.shape == (L.control.points.shape[0],) * 2
     before = float(nearest(L.curve, x / h).mean())
-    # 5 RK4 post-warp steps instead of 20: the same volume change to 1e-5 here, a quarter of the time
-    res = edit_keyframe(m, x, [L.control], EditParams(warp_steps=5), frame=fr)
+    res = edit_keyframe(m, x, [L.control], EditParams(), frame=fr)
     after = float(nearest(L.curve, res.x / h).mean())
     print(f"\nlift {t_lift * 1e3:.0f} ms for {len(px)} pixels -> {L.control.points.shape[0]} control points; "
           f"solve {res.report['solve_ms']:.0f} ms ({res.report['iterations']} it), warp {res.report['warp_ms']:.0f} ms; "
@@ -181,18 +180,19 @@ def test_width_and_alpha_set_the_band(tank):
     probe = x[S & (x[:, 1] > 0.4 - 1.5 * h) & ((x[:, 0] - 0.5).abs() < h)]   # the top, across all depths
 
     def band(width, alpha):
-        """Displacement-weighted mean depth offset (cells) of the moved surface from the lifted curve."""
+        """Half-maximum width: the farthest depth offset (cells) from the lifted curve at which the
+        surface moves by at least half its largest displacement."""
         L = lift.lift_stroke_detail(SIDE, px, m, fr, "free_surface", width, alpha, scene=rs)
         p = EditParams(width=width, depth_alpha=alpha)
         theta, _ = solve_controls(m, fr, [L.control], p)
         d = (warp(m, p, theta, probe) - probe).norm(dim=1)
         off = (probe[:, 2] / h - L.curve[:, 2].mean()).abs()
-        return float((d * off).sum() / d.sum())
+        return float(off[d >= 0.5 * d.max()].max())
 
     narrow, wide, sharp = band(2.0, 1.0), band(6.0, 1.0), band(6.0, 4.0)
-    print(f"\nband (cells): W=2 {narrow:.2f}, W=6 {wide:.2f}, W=6 alpha=4 {sharp:.2f}")
-    assert wide > narrow + 0.5
-    assert sharp < wide - 0.5
+    print(f"\nhalf-maximum band (cells): W=2 {narrow:.2f}, W=6 {wide:.2f}, W=6 alpha=4 {sharp:.2f}")
+    assert wide >= narrow + 1.0
+    assert sharp <= wide - 1.0
 
 
 def test_patch_weights_fall_off_with_depth(tank):

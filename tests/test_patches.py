@@ -184,8 +184,7 @@ def test_patch_shapes_the_surface(tank, tmp_path):
     ctl = patch_control(V, F, H)
     assert ctl.kind == "patch" and torch.allclose(ctl.points, torch.as_tensor(V) / H)
     before = surface_distance(m, x, V)
-    # 5 RK4 post-warp steps instead of 20 to keep the test fast (as in tests/test_lift.py)
-    res = edit_keyframe(m, x, [ctl], EditParams(warp_steps=5), frame=fr)
+    res = edit_keyframe(m, x, [ctl], EditParams(), frame=fr)
     after = surface_distance(m, res.x, V)
     print(f"\npatch {len(V)} vertices: surface distance {before[0]:.2f} -> {after[0]:.2f} cells "
           f"(nearest particle {before[1]:.2f} -> {after[1]:.2f}); {res.report['iterations']} it, "
@@ -200,31 +199,31 @@ def test_dirty_mesh_is_cleaned_and_still_shapes_the_surface(tank, tmp_path):
     soup = V0[F0].reshape(-1, 3)                      # every triangle with its own copies of its corners
     Fs = np.arange(len(soup)).reshape(-1, 3)
     b, c = V0[1], V0[3]                               # an interior edge of the dome, shared by two triangles…
-    fin = np.array([b, c, [-0.5, 2.0, -0.5]])         # …and a third triangle on it: a non-manifold edge
+    fin = np.array([b, c, [-0.5, 2.5, -0.5]])         # …and a third, upright one on it: a non-manifold edge
     extra = np.array([[0, 0, 1], [0, 1, 2]])          # a degenerate face and a duplicate face
     Vd = np.concatenate([soup, fin])
     Fd = np.concatenate([Fs, len(soup) + np.arange(3)[None], extra])
     path = write_obj(tmp_path / "dirty.obj", Vd, Fd)
     assert edges(Fs)[1].max() == 1 and len(Vd) > len(np.unique(Vd, axis=0))   # as written, no edge is shared
-    V, F = load_patch(path, placement(), H)
+    V, F = load_patch(path, placement(amp=1.5), H)
     e, count = edges(F)
     assert count.max() <= 2                                              # manifold after clean-up
     assert len(np.unique(V.round(9), axis=0)) == len(V)                 # no duplicate vertices
     assert len(np.unique(np.sort(F, 1), axis=0)) == len(F)               # no duplicate faces
     length = np.linalg.norm(V[e[:, 0]] - V[e[:, 1]], axis=1)
     assert length.max() < 2.5 * H and abs(length.mean() / H - 1) < 0.2  # the huge triangles are gone
-    assert V[:, 1].max() < 0.4 + 4.2 * H                                 # the fin (2 x amp above) is gone…
+    assert V[:, 1].max() < 0.4 + 2.6 * H                                 # the fin (4.75 cells up) is gone…
     assert len(V) > 80                                                  # …and not the dome under it
-    res = edit_keyframe(m, x, [patch_control(V, F, H)], EditParams(warp_steps=5), frame=fr)
+    res = edit_keyframe(m, x, [patch_control(V, F, H)], EditParams(), frame=fr)
     after = surface_distance(m, res.x, V)
     assert after[0] <= 1.0 and after[1] <= 1.0, after
 
 
 def test_time_a_1500_vertex_patch_solve(tank, tmp_path):
     m, x, fr = tank
-    # the dome remeshed at h/4.5: a patch of ~1500 control points (this tank has no room for
+    # the dome remeshed at h/4.7: a patch of ~1500 control points (this tank has no room for
     # a 1500-vertex patch at spacing h); the time per LM iteration scales with the vertex count
-    V, F = load_patch(write_obj(tmp_path / "dome.obj", *dome(9)), placement(), H / 4.5)
+    V, F = load_patch(write_obj(tmp_path / "dome.obj", *dome(9)), placement(), H / 4.7)
     ctl = patch_control(V, F, H)
     t0 = time.perf_counter()
     theta, rep = solve_controls(m, fr, [ctl], EditParams())
@@ -233,4 +232,4 @@ def test_time_a_1500_vertex_patch_solve(tank, tmp_path):
     print(f"\n{len(V)}-vertex patch: solve {dt:.2f} s, {r['iterations']} iterations "
           f"({dt / max(1, r['iterations']) * 1e3:.0f} ms each), objective {r['objective_before']:.1f} -> "
           f"{r['objective_after']:.1f}, {r['status']}")
-    assert len(V) >= 1400 and r["objective_after"] < r["objective_before"]
+    assert len(V) >= 1450 and r["objective_after"] < r["objective_before"]

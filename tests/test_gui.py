@@ -1,0 +1,524 @@
+"""The Open3D editor (gui/): its state and actions without a window, then the real window under Xvfb.
+
+The window tests start their own Xvfb, open ``python -m gui SEQ --session S``
+on a tiny tank, drive it with xdotool (keys, mouse drags) and check what it
+did through the saved session, the sequences it wrote, screenshots
+(``import -window``) and the JSON-lines trace it writes when
+LIQUIDCTL_GUI_TRACE is set. Timings are printed (run with ``-s``), not
+asserted. With LIQUIDCTL_GUI_DOCS=1 the screenshots are copied to docs/gui_*.png.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from liquidctl.render import Camera, default_camera, project
+from liquidctl.simulate import simulate
+from sim.scene import load_scene
+from sim.sequence import Sequence
+
+from gui import actions as act
+from gui import state as S
+
+ROOT = Path(__file__).resolve().parents[1]
+PY = sys.executable
+
+
+@pytest.fixture(scope="module")
+def tank(tmp_path_factory):
+    out = tmp_path_factory.mktemp("gui") / "tank"
+    simulate(load_scene("tank2d").with_resolution(24).with_frames(3), out)
+    return out
+
+
+def loaded_state(tank) -> S.EditorState:
+    p = act.project(tank)
+    st = S.EditorState(work_dir=str(tank.parent))
+    S.load_sequence(st, str(tank), p.dim, p.size, p.seq.frames_written, 30.0, True)
+    return st
+
+
+def draw(st, cam, world_pts, tool="free_surface"):
+    """Draw a stroke through world points (2D) as the mouse would: pixels via project, points via the GUI."""
+    S.set_tool(st, tool)
+    px = project(cam, np.c_[np.asarray(world_pts, float), np.zeros(len(world_pts))])
+    pts = act.pixels_to_world(cam, px, st.dim, st.size)
+    assert S.begin_edit(st, px[0], pts[0], act.camera_dict(cam))
+    for p, w in zip(px[1:], pts[1:]):
+        S.extend_edit(st, p, w)
+    return S.finish_edit(st)
+
+
+# ============================================================================ state, no window
+def test_tools_and_bad_input_leave_state_untouched(tank):
+    st = S.EditorState()
+    before = (st.tool, st.edit, st.frame)
+    assert not S.begin_edit(S.EditorState(tool="free_surface"), (1, 1), (0.1, 0.1), None)
+    assert not S.toggle_play(st) and "No sequence" in st.status
+    assert not S.can_solve(st) and "Nothing to solve" in st.status
+    assert not S.set_tool(st, "lasso") and (st.tool, st.edit, st.frame) == before
+    st = loaded_state(tank)
+    assert S.set_tool(st, "free_surface") and st.tool == "free_surface"
+    # a click without movement is no stroke: refused, nothing left behind
+    assert S.begin_edit(st, (10, 10), (0.2, 0.5), None)
+    assert not S.finish_edit(st) and st.edit is None and "too short" in st.status
+    # a stroke replaced by a bad one comes back
+    cam = default_camera(2, st.size, 400, 300)
+    assert draw(st, cam, [[0.3, 0.5], [0.5, 0.55]])
+    good = st.edit
+    assert S.begin_edit(st, (5, 5), (0.1, 0.1), None) and st.edit is not good
+    assert not S.finish_edit(st) and st.edit is good
+    assert not S.can_accept(st) and "Solve" in st.status
+
+
+def test_params_undo_redo_and_session_order(tank):
+    st = loaded_state(tank)
+    cam = default_camera(2, st.size, 400, 300)
+    assert draw(st, cam, [[0.3, 0.5], [0.5, 0.55], [0.7, 0.5]])
+    e = st.edit
+    rev = e.revision
+    assert S.set_param(st, "f0", 0.8) and e.params["f0"] == 0.8 and e.revision == rev + 1
+    assert not S.set_param(st, "f0", 0.8)                               # unchanged: no re-solve
+    assert S.set_param(st, "n_bases", 7.6) and e.params["n_bases"] == 8
+    S.set_param(st, "w_r", 99.0)
+    assert st.params["w_r"] == S._SPEC["w_r"].hi                         # clamped to the slider range
+    assert not S.set_param(st, "f0", float("nan")) and st.params["f0"] == 0.8
+    assert S.param_overrides({**S.default_params(), "window": 30, "f0": 0.8}, 2) == {"window": 2, "f0": 0.8}
+    assert S.param_overrides(S.default_params(), 0) == {}
+    # undo: the edit in progress first, then accepted edits; redo brings them back in order
+    S.solve_finished(st, e.id, e.revision, {"theta": [[0.0]], "report": {}}, {"iterations": 3}, None, None,
+                     {"frame": 2, "kind": "stroke"})
+    assert e.solved and S.session_edits(st) == [{"frame": 2, "kind": "stroke"}]
+    st.accepted.append(S.AcceptedEdit({"frame": 1, "kind": "drag"}, "/seq/a"))
+    assert st.sequence == "/seq/a" and st.parent_sequence == str(tank)
+    assert S.undo(st) and st.edit is None and st.sequence == "/seq/a"
+    assert S.undo(st) and st.accepted == [] and st.sequence == str(tank)
+    assert not S.undo(st) and "Nothing to undo" in st.status
+    assert S.redo(st) and st.sequence == "/seq/a"
+    assert S.redo(st) and st.edit is e and not S.redo(st)
+    # edits go in frame order: an edit before the last accepted frame cannot be accepted
+    st.accepted[-1].edit["frame"] = 2
+    e.frame = 1
+    assert not S.can_accept(st) and "frame order" in st.status
+    # stale solve results are ignored
+    assert not S.solve_preview(st, e.id, e.revision - 1, np.zeros((1, 2)), {})
+
+
+def test_camera_and_pixel_mapping_match_the_renderer():
+    cam = Camera((1.7, 1.4, 2.6), (0.5, 0.4, 0.45), (0, 1, 0), 40.0, 640, 360)
+    world = np.array([[0.2, 0.3, 0.5], [0.9, 0.1, 0.2], [0.5, 0.5, 0.5]])
+    px = project(cam, world)
+    o, d = act.pixel_rays(cam, px)
+    back = o + ((world - o) * d).sum(1, keepdims=True) * d                 # closest point on each ray
+    assert np.allclose(back, world, atol=1e-9)
+    on_plane = act.pixels_to_world(cam, px, 3, (1.0, 1.0, 1.0))
+    assert np.allclose(project(cam, on_plane), px, atol=1e-6)
+    assert np.allclose((on_plane - 0.5) @ cam.basis()[2], 0, atol=1e-9)   # the plane through the centre
+    cam2 = default_camera(2, (2.0, 1.0), 500, 300)
+    xy = np.array([[0.3, 0.2], [1.7, 0.9]])
+    assert np.allclose(act.pixels_to_world(cam2, project(cam2, np.c_[xy, [0, 0]]), 2, (2.0, 1.0)), xy)
+    # the SceneWidget's matrices (OpenGL camera-to-world, projection) back to a Camera
+    right, up, fwd = cam.basis()
+    M = np.eye(4)
+    M[:3, 0], M[:3, 1], M[:3, 2], M[:3, 3] = right, up, -fwd, cam.eye
+    P = np.zeros((4, 4))
+    P[1, 1] = 1 / np.tan(np.radians(cam.fov_deg) / 2)
+    P[0, 0] = P[1, 1] * cam.height / cam.width
+    got = act.camera_from_view(M, P, cam.width, cam.height, cam.target)
+    assert np.allclose(project(got, world), px, atol=1e-6)
+
+
+def test_solve_save_accept_and_replay_match_liquidctl_edit(tank, tmp_path):
+    st = loaded_state(tank)
+    st.frame = 2
+    p = act.project(tank)
+    cam = default_camera(2, st.size, 400, 300)
+    assert draw(st, cam, [[0.3, 0.5], [0.5, 0.56], [0.7, 0.5]])
+    e = st.edit
+    prep = act.prepare(p.model, p.frame_x(2))
+    fin = act.finalize_edit(e, p.model, prep.frame, st.n_frames)
+    assert fin.obj["kind"] == "stroke" and len(fin.obj["points"]) == len(e.points)
+    previews = []
+    out = act.solve(p.model, prep, fin, on_preview=lambda pts, rep: previews.append(pts))
+    assert out.solution is not None and out.report["objective_after"] < out.report["objective_before"]
+    assert previews and previews[0].shape == tuple(prep.preview.shape)
+    assert out.x.shape == prep.x.shape and np.abs(out.x - prep.x.numpy()).max() > 0.01
+    S.solve_finished(st, e.id, e.revision, out.solution, out.report, None, None, out.obj)
+    path = act.save_session(tmp_path / "s.json", S.session_edits(st), p.model, st.n_frames)
+    saved = json.loads(path.read_text())["edits"][0]
+    assert saved["solution"]["theta"] == out.solution["theta"]
+    # accepting = liquidctl edit of that one edit; replaying the saved file gives the same frames
+    S.accept_started(st, 1)
+    edit_json, rep = act.accept(str(tank), out.obj, st.n_frames, tmp_path / "ed", "keyframe")
+    assert rep["status"] == "replayed"
+    ed = Sequence.open(tmp_path / "ed")
+    assert np.array_equal(ed.read_frame(2)["x"], out.x.astype(np.float32))
+    edits = act.read_session(path, tank)
+    act.apply_edits(tank, edits, tmp_path / "again", "keyframe")
+    assert np.array_equal(Sequence.open(tmp_path / "again").read_frame(2)["x"], ed.read_frame(2)["x"])
+    # bad input: messages, no exceptions escaping as tracebacks
+    with pytest.raises(act.GuiInputError, match="outside the domain|nothing to save"):
+        act.save_session(tmp_path / "bad.json", [dict(out.obj, points=[[5.0, 5.0], [6.0, 6.0]])], p.model, 3)
+    (tmp_path / "junk.json").write_text("{not json")
+    with pytest.raises(act.GuiInputError, match="malformed JSON"):
+        act.read_session(tmp_path / "junk.json", tank)
+    with pytest.raises(ValueError, match="not a liquidctl sequence|no such|unknown scene"):
+        act.classify(str(tmp_path))
+
+
+def test_work_dirs_never_reuse_user_paths(tmp_path):
+    s = tmp_path / "my.json"
+    a = act.make_work_dir(str(s))
+    b = act.make_work_dir(str(s))
+    assert a != b and a.parent == tmp_path and a.name.startswith("my.gui") and b.exists()
+    (a / "edit-001").mkdir()
+    assert act.new_out(a, "edit").name == "edit-002"
+
+
+def test_3d_strokes_are_lifted_onto_the_liquid(tmp_path):
+    lift = act.lift_module()
+    if lift is None:
+        pytest.skip("liquidctl.lift not available")
+    seq = tmp_path / "t3"
+    simulate(load_scene("tank3d").with_resolution(12).with_frames(1), seq)
+    p = act.project(seq)
+    cam = default_camera(3, p.size, 320, 240)
+    prep = act.prepare(p.model, p.frame_x(0))
+    # a stroke along the surface's front edge, drawn a little above it
+    world = np.array([[0.25, 0.45, 0.9], [0.5, 0.47, 0.9], [0.75, 0.45, 0.9]])
+    px = project(cam, world)
+    e = S.PendingEdit("stroke", "free_surface", 0, act.camera_dict(cam),
+                      pixels=px.tolist(), points=act.pixels_to_world(cam, px, 3, p.size).tolist())
+    fin = act.finalize_edit(e, p.model, prep.frame, 1)
+    assert fin.controls[0].points.shape[1] == 3 and fin.lifted is not None
+    cells = fin.lifted / p.model.grid.dx
+    d = lift.sample_trilinear(prep.frame.distance["free_surface"], cells)
+    print(f"\n3D stroke: lifted control points {np.median(d):.2f} cells (median) from the free surface")
+    assert np.median(d) < 1.5
+    edit = act.check_edit(fin.obj, p.model, 1)                          # what the session will hold
+    assert edit.kind == "stroke" and ("pixels" in fin.obj or len(fin.obj["points"][0]) == 3)
+
+
+# ============================================================================ the real window
+def _have_display_tools() -> bool:
+    return all(shutil.which(t) for t in ("Xvfb", "xdotool", "import"))
+
+
+needs_x = pytest.mark.skipif(not _have_display_tools(), reason="needs Xvfb, xdotool and imagemagick")
+
+
+@pytest.fixture(scope="module")
+def xvfb():
+    r, w = os.pipe()
+    proc = subprocess.Popen(["Xvfb", "-displayfd", str(w), "-screen", "0", "1280x800x24", "-nolisten", "tcp"],
+                            pass_fds=(w,), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    os.close(w)
+    num = b""
+    while not num.endswith(b"\n"):
+        ch = os.read(r, 1)
+        if not ch:
+            break
+        num += ch
+    os.close(r)
+    if not num.strip():
+        proc.kill()
+        pytest.skip("Xvfb did not start")
+    yield f":{num.decode().strip()}"
+    proc.terminate()
+    proc.wait(10)
+
+
+class Window:
+    """A running editor process, its trace, and xdotool on its window."""
+
+    def __init__(self, display, args, tmp, name="gui"):
+        self.env = dict(os.environ, DISPLAY=display, LIQUIDCTL_GUI_TRACE=str(tmp / f"{name}.trace.jsonl"))
+        self.trace_path = Path(self.env["LIQUIDCTL_GUI_TRACE"])
+        self.err_path = tmp / f"{name}.stderr"
+        self.proc = subprocess.Popen([PY, "-m", "gui", *map(str, args)], cwd=ROOT, env=self.env,
+                                     stdout=subprocess.DEVNULL, stderr=open(self.err_path, "w"))
+        self.seen = 0
+        self.wid = None
+        t0 = time.time()
+        while time.time() - t0 < 60 and self.wid is None:
+            r = self.xdo("search", "--name", "liquidctl editor", check=False)
+            if r.stdout.strip():
+                self.wid = r.stdout.split()[0]
+            elif self.proc.poll() is not None:
+                raise AssertionError(f"editor exited: {self.err_path.read_text()[-2000:]}")
+            else:
+                time.sleep(0.3)
+        assert self.wid, "no editor window"
+        self.layout = self.wait("layout")
+
+    def xdo(self, *args, check=True):
+        return subprocess.run(["xdotool", *args], env=self.env, capture_output=True, text=True, check=check)
+
+    def events(self):
+        if not self.trace_path.exists():
+            return []
+        return [json.loads(line) for line in self.trace_path.read_text().splitlines() if line.strip()]
+
+    def wait(self, event, pred=lambda e: True, timeout=90.0, new=True):
+        """The next trace event named ``event`` (after the last one waited for) that satisfies ``pred``."""
+        t0 = time.time()
+        while time.time() - t0 < timeout:
+            evs = self.events()
+            for i in range(self.seen if new else 0, len(evs)):
+                if evs[i]["event"] == event and pred(evs[i]):
+                    self.seen = i + 1
+                    return evs[i]
+            if self.proc.poll() is not None:
+                raise AssertionError(f"editor exited while waiting for {event}: {self.err_path.read_text()[-3000:]}")
+            time.sleep(0.1)
+        raise AssertionError(f"timed out waiting for {event}; last events: {self.events()[-5:]}")
+
+    def key(self, *keys):
+        for k in keys:
+            mods = k.split("+")[:-1]
+            base = k.split("+")[-1]
+            for m in mods:
+                self.xdo("keydown", "--window", self.wid, m)
+            self.xdo("key", "--window", self.wid, base)
+            for m in reversed(mods):
+                self.xdo("keyup", "--window", self.wid, m)
+            time.sleep(0.15)
+
+    def drag(self, pts):
+        """Press at pts[0], move through the rest, release (window pixel coordinates)."""
+        cmd = ["mousemove", "--window", self.wid, str(pts[0][0]), str(pts[0][1]), "mousedown", "1"]
+        for x, y in pts[1:]:
+            cmd += ["sleep", "0.03", "mousemove", "--window", self.wid, str(x), str(y)]
+        cmd += ["sleep", "0.05", "mouseup", "1"]
+        self.xdo(*cmd)
+
+    def shot(self, path=None) -> np.ndarray:
+        """The window as an (H, W, 3) uint8 array (ImageMagick's import, read as PPM)."""
+        time.sleep(0.8)                                            # let the window draw what it was told
+        raw = subprocess.run(["import", "-window", self.wid, "-depth", "8", "ppm:-"], env=self.env, capture_output=True,
+                             check=True).stdout
+        img = _ppm(raw)
+        if path is not None:
+            subprocess.run(["import", "-window", self.wid, str(path)], env=self.env, check=True)
+        return img
+
+    def close(self, timeout=60):
+        try:
+            return self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            raise
+
+
+def _ppm(raw: bytes) -> np.ndarray:
+    parts, pos = [], 0
+    while len(parts) < 4:
+        while raw[pos:pos + 1].isspace():
+            pos += 1
+        if raw[pos:pos + 1] == b"#":
+            pos = raw.index(b"\n", pos) + 1
+            continue
+        end = pos
+        while not raw[end:end + 1].isspace():
+            end += 1
+        parts.append(raw[pos:end])
+        pos = end
+    w, h = int(parts[1]), int(parts[2])
+    assert parts[0] == b"P6" and int(parts[3]) == 255, parts
+    return np.frombuffer(raw[pos + 1:pos + 1 + w * h * 3], np.uint8).reshape(h, w, 3)
+
+
+def world_to_window(win: Window, cam: Camera, pts) -> list:
+    vx, vy = win.layout["view"][:2]
+    px = project(cam, np.c_[np.asarray(pts, float), np.zeros(len(pts))])
+    return [(int(round(vx + u)), int(round(vy + v))) for u, v in px]
+
+
+def polyline_through(targets, steps=5):
+    t = np.asarray(targets, float)
+    out = [t[0]]
+    for a, b in zip(t[:-1], t[1:]):
+        out += [a + (b - a) * s for s in np.linspace(0, 1, steps + 1)[1:]]
+    return np.array(out)
+
+
+def changed(a, b, cam, win, box, threshold=40) -> float:
+    """Fraction of the pixels inside a world box (x0, y0, x1, y1) that differ between two shots."""
+    (x0, y0), (x1, y1) = world_to_window(win, cam, [box[:2], box[2:]])
+    sub = np.abs(a[y1:y0, x0:x1].astype(int) - b[y1:y0, x0:x1].astype(int)).sum(-1)
+    return float((sub > threshold).mean())
+
+
+def keep(shots: dict) -> None:
+    if os.environ.get("LIQUIDCTL_GUI_DOCS"):
+        for name, path in shots.items():
+            shutil.copy(path, ROOT / "docs" / f"gui_{name}.png")
+
+
+@needs_x
+def test_window_stroke_drag_undo_accept_and_close(tank, tmp_path, xvfb):
+    session = tmp_path / "session.json"
+    win = Window(xvfb, [tank, "--session", session], tmp_path)
+    vx, vy, vw, vh = win.layout["view"]
+    cam = default_camera(2, (1.0, 1.0), vw, vh)                   # the editor opens on this view
+    view = win.wait("view", new=False)
+    assert np.allclose(view["camera"]["eye"], cam.eye, atol=1e-5) and view["camera"]["width"] == vw
+    win.key("End")
+    win.wait("frame_loaded", lambda e: e["frame"] == 2)
+    shots = {}
+    before = win.shot(tmp_path / "before.png")
+
+    # S, a stroke above the surface (y ≈ 0.40), Enter → a solved edit; Ctrl+S writes it
+    targets = [[0.3, 0.5], [0.5, 0.57], [0.7, 0.5]]
+    win.key("s")
+    expected = polyline_through(targets)
+    win.drag(world_to_window(win, cam, expected))
+    done = win.wait("stroke_done")
+    assert done["ok"] and done["kind"] == "stroke"
+    win.key("Return")
+    first = win.wait("preview")
+    solved = win.wait("solved")
+    assert solved["ok"], solved
+    stroked = win.shot(tmp_path / "stroke.png")
+    shots["stroke"] = tmp_path / "stroke.png"
+    win.key("ctrl+s")
+    win.wait("saved")
+    edit = json.loads(session.read_text())["edits"][0]
+    assert edit["kind"] == "stroke" and edit["target"] == "free_surface" and edit["frame"] == 2
+    assert edit["solution"]["theta"] and edit["solution"]["report"]["objective_after"] < \
+        edit["solution"]["report"]["objective_before"]
+    pts = np.asarray(edit["points"])
+    px_m = 1.0 / cam.focal_px * np.linalg.norm(np.subtract(cam.eye, cam.target))   # metres per pixel
+    seg = [(a, b) for a, b in zip(expected[:-1], expected[1:])]
+
+    def dist(p):
+        return min(np.linalg.norm(p - (a + np.clip(np.dot(p - a, b - a) / np.dot(b - a, b - a), 0, 1) * (b - a)))
+                   for a, b in seg)
+    assert max(dist(p) for p in pts) < 1.5 * px_m                     # every point where the mouse went
+    assert np.linalg.norm(pts[0] - targets[0]) < 1.5 * px_m and np.linalg.norm(pts[-1] - targets[-1]) < 1.5 * px_m
+    # the screenshot: the surface rose under the stroke, the air far above and the deep liquid did not change
+    under = changed(before, stroked, cam, win, (0.4, 0.42, 0.6, 0.49))
+    far = changed(before, stroked, cam, win, (0.05, 0.85, 0.95, 0.97))
+    deep = changed(before, stroked, cam, win, (0.05, 0.02, 0.25, 0.1), threshold=120)
+    print(f"\nstroke: changed under {under:.2f}, far above {far:.3f}, deep {deep:.3f}")
+    assert under > 0.3 and far < 0.01 and deep < 0.2
+
+    # A: blend + re-simulate into a new sequence; the session autosaves
+    win.key("a")
+    acc = win.wait("accepted", timeout=180)
+    win.wait("autosaved")
+    out = Path(acc["sequence"])
+    assert Sequence.open(out).manifest["parent"] == str(tank.resolve())
+    assert json.loads(session.read_text())["edits"][0]["solution"]["theta"] == edit["solution"]["theta"]
+    accepted = win.shot(tmp_path / "accepted.png")
+    shots["accepted"] = tmp_path / "accepted.png"
+    win.key("g")
+    win.shot(tmp_path / "ghost.png")
+    shots["ghost"] = tmp_path / "ghost.png"
+    win.key("g")
+
+    # D: drag liquid up; Ctrl+Z restores the frame; Ctrl+Z again undoes the accepted edit; redo
+    win.key("d")
+    win.drag(world_to_window(win, cam, polyline_through([[0.5, 0.3], [0.5, 0.5]], 4)))
+    assert win.wait("stroke_done")["kind"] == "drag"
+    assert win.wait("solved")["ok"]
+    dragged = win.shot(tmp_path / "drag.png")
+    shots["drag"] = tmp_path / "drag.png"
+    win.key("ctrl+z")
+    win.wait("undo")
+    undone = win.shot()
+    moved = changed(accepted, dragged, cam, win, (0.35, 0.3, 0.65, 0.55))
+    back = changed(accepted, undone, cam, win, (0.0, 0.0, 1.0, 1.0))
+    print(f"drag: changed {moved:.2f}; after Ctrl+Z {back:.4f} of the view differs from before the drag")
+    assert moved > 0.05 and back < 0.005
+    win.key("ctrl+z")
+    win.wait("undo")
+    assert changed(before, win.shot(), cam, win, (0.0, 0.0, 1.0, 1.0)) < 0.005
+    win.key("ctrl+shift+z")
+    win.wait("redo")
+    assert changed(accepted, win.shot(), cam, win, (0.0, 0.0, 1.0, 1.0)) < 0.005
+
+    # the saved session replays with `liquidctl edit` to the very frames the window accepted
+    from liquidctl.cli import main as cli
+
+    assert cli(["edit", str(tank), str(session), "--out", str(tmp_path / "replayed")]) == 0
+    for k in range(3):
+        assert np.array_equal(Sequence.open(tmp_path / "replayed").read_frame(k)["x"],
+                              Sequence.open(out).read_frame(k)["x"])
+
+    # playback
+    win.key("space")
+    time.sleep(2.0)
+    win.key("space")
+    plays = [e["interval_ms"] for e in win.events() if e["event"] == "play_frame"]
+
+    # resizing keeps the layout: view, side panel and timeline tile the window
+    win.xdo("windowsize", win.wid, "1000", "640")
+    lay = win.wait("layout", lambda e: e["window"][2] == 1000)
+    x, y, w, h = lay["window"]
+    v, p, b = lay["view"], lay["panel"], lay["bar"]
+    assert v[0] == x and v[2] + p[2] == w and p[0] == v[0] + v[2] and v[3] + b[3] == h and b[1] == v[1] + v[3]
+    assert min(v[2], v[3], p[2], b[3]) > 50
+
+    # closing while a solve runs exits cleanly
+    win.key("s")
+    cam = Camera(**win.wait("view", lambda e: e["frame"][2] == v[2], new=False)["camera"])
+    win.layout = lay
+    win.drag(world_to_window(win, cam, polyline_through([[0.2, 0.55], [0.45, 0.6]], 4)))
+    win.wait("solve_submitted")
+    win.key("ctrl+q")
+    assert win.close() == 0
+    err = win.err_path.read_text()
+    assert "Traceback" not in err and "Fatal" not in err and "Segmentation" not in err
+    evs = win.events()
+    closing = [e for e in evs if e["event"] == "closing"][-1]
+    summary = [e for e in evs if e["event"] == "summary"][-1]
+    assert closing["solving"] and summary["workers_stopped"] and evs[-1]["event"] == "exit"
+
+    keep(shots)
+    st = summary["stalls"]
+    print(f"mouse release -> first preview drawn: {first['since_release_ms']:.0f} ms "
+          f"(solve {solved['report']['solve_ms']:.0f} ms, {solved['report']['iterations']} iterations, "
+          f"{first['points']} preview particles); release -> full frame warped: {solved['since_release_ms']:.0f} ms")
+    if plays:
+        print(f"playback: {len(plays)} frames, frame time median {np.median(plays):.0f} ms, max {max(plays):.0f} ms")
+    print(f"longest UI stall while a solve/accept ran: {st['max_busy_ms']:.0f} ms "
+          f"({st['count_over_100ms_busy']} ticks over 100 ms of {st['busy_ticks']}); "
+          f"longest main-thread callback {st.get('max_callback_ms', 0):.0f} ms; "
+          f"shutdown with a solve running {summary['shutdown_ms']:.0f} ms")
+
+
+@needs_x
+def test_window_simulates_a_scene_first(tmp_path, xvfb):
+    scene = tmp_path / "tiny.toml"
+    scene.write_text((ROOT / "sim" / "scenes" / "tank2d.toml").read_text()
+                     .replace("resolution = 32", "resolution = 16").replace("frames = 60", "frames = 3"))
+    win = Window(xvfb, [scene], tmp_path, "scene")
+    started = win.wait("simulate_started", new=False)
+    assert win.wait("status", lambda e: "Simulating" in e["text"], new=False)
+    done = win.wait("simulated", timeout=120)
+    out = Path(started["out"])
+    assert Sequence.open(out, require_complete=True).frames_written == 3
+    assert out.parent == Path(win.wait("started", new=False)["work_dir"])      # never the user's files
+    win.key("ctrl+q")
+    assert win.close() == 0
+    print(f"\nsimulated in the window: {done['ms']:.0f} ms, longest UI stall meanwhile "
+          f"{done['stalls']['max_busy_ms']:.0f} ms")
+
+
+def test_bad_targets_exit_2_with_one_line(tmp_path):
+    for target in (tmp_path, tmp_path / "nope.toml", "no-such-scene"):
+        r = subprocess.run([PY, "-m", "gui", str(target)], cwd=ROOT, capture_output=True, text=True,
+                           env=dict(os.environ, DISPLAY=""), timeout=120)
+        assert r.returncode == 2, r.stderr
+        lines = [ln for ln in r.stderr.splitlines() if ln.startswith("liquidctl gui: error")]
+        assert len(lines) == 1 and "Traceback" not in r.stderr

@@ -389,12 +389,16 @@ def solve(model, prep: Prepared, fin: Finalized, on_preview=None, stale=lambda: 
         on_preview(warp(model, params, theta, prep.preview).detach().numpy(), dict(rep))
     if stale():
         return None
-    res = edit_keyframe(model, prep.x, fin.controls, params, theta=theta)
+    solution = {"theta": theta.tolist(), "report": {k: rep[k] for k in SOLUTION_REPORT}}
+    # the replay's own path (liquidctl.edit.apply_edit): θ rebuilt from the session's numbers, so the
+    # frame shown is bit for bit the keyframe `liquidctl edit` writes (torch's CPU kernels can round
+    # differently for another tensor holding the same values)
+    replay_theta = torch.tensor(solution["theta"], dtype=torch.float64)
+    res = edit_keyframe(model, prep.x, fin.controls, params, theta=replay_theta)
     rep.update({k: v for k, v in res.report.items() if k != "status"})
     if not bool(torch.isfinite(res.x).all()):
         rep["status"] = "failed: the warp left the domain"
         return SolveOutcome(fin.obj, None, rep, None, fin.lifted)
-    solution = {"theta": theta.tolist(), "report": {k: rep[k] for k in SOLUTION_REPORT}}
     return SolveOutcome(dict(fin.obj, solution=solution), solution, rep, res.x.detach().numpy(), fin.lifted)
 
 

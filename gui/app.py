@@ -89,6 +89,7 @@ ACCEPT_MODES = ("full", "preview", "keyframe")
 MENU_OPEN, MENU_SAVE, MENU_QUIT, MENU_UNDO, MENU_REDO, MENU_SOLVE, MENU_ACCEPT, MENU_GHOST, MENU_RESET = range(1, 10)
 SOLVE_DEBOUNCE_S = 0.25
 STALL_MS = 100.0
+REDRAW_FOR_S, REDRAW_EVERY_S = 0.4, 0.1
 
 
 class Editor:
@@ -116,6 +117,7 @@ class Editor:
         self._release_t = None
         self._await_draw = []
         self._last_tick = None
+        self._redraw_until = self._last_redraw = 0.0
         self.stalls = {"max_ms": 0.0, "max_busy_ms": 0.0, "count_over_100ms_busy": 0, "busy_ticks": 0}
         self._play_next = 0.0
         self._play_shown = None
@@ -397,6 +399,9 @@ class Editor:
         self._apply_scene()
         self.window.set_needs_layout()
         self.window.post_redraw()
+        # A redraw can be dropped: Filament skips frames while it thinks the (CPU-emulated) GPU is
+        # behind, and nothing asks again. So the tick keeps redrawing for a moment after every change.
+        self._redraw_until = time.perf_counter() + REDRAW_FOR_S
 
     def _set_layer(self, layer: str, key, make) -> bool:
         if self.shown.get(layer, "unset") == key:
@@ -826,7 +831,7 @@ class Editor:
 
     def simulate(self, scene) -> None:
         st = self.state
-        out = Path(st.work_dir) / scene.name.replace("/", "_").replace(".toml", "")
+        out = Path(st.work_dir) / Path(scene.name).stem
         if out.exists():
             out = act.new_out(st.work_dir, out.name)
         st.busy, st.progress, st.progress_text = "simulate", 0.0, f"Simulating {scene.name}: 0/{scene.frames}"
@@ -1023,6 +1028,8 @@ class Editor:
         st = self.state
         if self._last_tick is not None:
             gap = (now - self._last_tick) * 1e3
+            if os.environ.get("LIQUIDCTL_GUI_DEBUG") and gap > 100:
+                self.trace("gap", ms=gap, last_tick_ms=getattr(self, "_tick_ms", None))
             self.stalls["max_ms"] = max(self.stalls["max_ms"], gap)
             working = st.busy is not None or (st.edit is not None and st.edit.solving)
             if working:
@@ -1037,7 +1044,9 @@ class Editor:
             self.preview_latency.append(drawn)
             self.trace("preview_drawn", edit=eid, since_release_ms=drawn)
         self._await_draw = []
-        redraw = False
+        redraw = now < self._redraw_until and now - self._last_redraw >= REDRAW_EVERY_S
+        if redraw:
+            self._last_redraw = now
         if self._solve_due is not None and now >= self._solve_due:
             self._solve_due = None
             e = st.edit
@@ -1057,6 +1066,9 @@ class Editor:
                 self._play_next = now + 1.0 / max(st.fps, 1.0)
                 self.apply_state()
                 redraw = True
+        self._tick_ms = (time.perf_counter() - now) * 1e3
+        if redraw and os.environ.get("LIQUIDCTL_GUI_DEBUG"):
+            self.trace("tick_redraw", frame=st.frame, status=st.status[:40])
         return redraw
 
     def _on_close(self) -> bool:
@@ -1102,6 +1114,25 @@ def _menu() -> None:
     app.menubar = m
 
 
+def _warm_up() -> None:
+    """Import what the workers need before the window opens: loading extension modules holds the
+    GIL, which would freeze the window the first time a solve runs. On a machine with few cores,
+    leave one for drawing the window (torch's pool is shared by the solve and the simulation)."""
+    import importlib
+
+    import torch
+
+    for m in ("liquidctl.keyframe", "liquidctl.preprocess", "liquidctl.edit", "liquidctl.lift",
+              "liquidctl.render_sequence", "scipy.spatial", "skimage.measure", "embreex.rtcore_scene"):
+        try:
+            importlib.import_module(m)
+        except ImportError:
+            pass
+    cores = os.cpu_count() or 1
+    if cores <= 4 and torch.get_num_threads() >= cores > 1:
+        torch.set_num_threads(cores - 1)
+
+
 def main(target: str | None = None, session_path: str | None = None) -> int:
     """Open the editor on a sequence directory, or simulate a scene (name or .toml) first; blocks until the
     window closes. Bad arguments raise SequenceError / SceneError / SessionError before any window opens."""
@@ -1127,6 +1158,7 @@ def main(target: str | None = None, session_path: str | None = None) -> int:
         else:
             model, n = what.model(), what.frames
         edits = load_session(session_path, model, n).edits
+    _warm_up()
     work = act.make_work_dir(session_path, "edits")
     trace = Trace(os.environ.get("LIQUIDCTL_GUI_TRACE"))
     state = S.EditorState(session_path=str(Path(session_path).resolve()) if session_path else None,

@@ -25,19 +25,39 @@ from . import controls as ctl
 from .guided import GhostForce, levelset
 from .keyframe import edit_keyframe
 from .propagate import blend_window, window_start
-from .session import Edit, Session
+from .preprocess import preprocess
+from .session import Edit, Session, SessionError
 
 MODES = ("keyframe", "preview", "full")
 
 
-def controls_for(edit: Edit, h: float) -> list[ctl.Control]:
-    """World-space edit → control particles in cells."""
+def controls_for(edit: Edit, model, frame, index: int, source: str) -> list[ctl.Control]:
+    """An edit → control particles in cells: world points directly, screen input lifted (§4), patches loaded."""
+    from .lift import LiftError, lift_drag, lift_stroke, ray_scene
+    from .patches import PatchError, load_patch, patch_control
+    from .render import Camera
+
+    h = model.grid.dx
+    w = f"edits[{index}]"
+    try:
+        if edit.kind == "patch":
+            V, F = load_patch(edit.mesh, np.array(edit.transform, dtype=np.float64), h)
+            return [patch_control(V, F, h, edit.target)]
+        if edit.camera is not None:
+            cam = Camera(**edit.camera)
+            scene = ray_scene(model, frame)
+            if edit.kind == "stroke":
+                return [lift_stroke(cam, np.array(edit.pixels, dtype=np.float64), model, frame, edit.target,
+                                    edit.params.width, edit.params.depth_alpha, scene=scene)]
+            return [ctl.drag(*lift_drag(cam, edit.source, edit.dest, model, frame, scene=scene))]
+    except LiftError as e:
+        raise SessionError(source, f"{w}.{e.field}", e.message) from None
+    except PatchError as e:
+        raise SessionError(source, f"{w}.mesh", e.message) from None
     if edit.kind == "stroke":
         return [ctl.stroke(torch.tensor(edit.points, dtype=torch.float64) / h, edit.target)]
-    if edit.kind == "drag":
-        return [ctl.drag(torch.tensor(edit.source, dtype=torch.float64) / h,
-                         torch.tensor(edit.dest, dtype=torch.float64) / h)]
-    raise ValueError(f"unsupported edit kind {edit.kind!r}")
+    return [ctl.drag(torch.tensor(edit.source, dtype=torch.float64) / h,
+                     torch.tensor(edit.dest, dtype=torch.float64) / h)]
 
 
 def sequence_model(seq: Sequence):
@@ -47,15 +67,23 @@ def sequence_model(seq: Sequence):
     return scene, scene.model()
 
 
-def apply_edit(model, x: torch.Tensor, edit: Edit):
-    """One edit on frame particles x (N, d) m → (new x, report dict, solution dict or None)."""
-    h = model.grid.dx
-    theta = None
+def apply_edit(model, x: torch.Tensor, edit: Edit, index: int = 0, source: str = "<session>"):
+    """One edit on frame particles x (N, d) m → (new x, report dict, solution dict or None).
+
+    A solved edit replays from its θ: no preprocessing, lifting or solve.
+    """
     if edit.solution is not None:
         theta = torch.tensor(edit.solution["theta"], dtype=torch.float64)
-    res = edit_keyframe(model, x, controls_for(edit, h), edit.params, theta=theta)
+        res = edit_keyframe(model, x, [], edit.params, theta=theta)
+    else:
+        t0 = time.perf_counter()
+        frame = preprocess(model, x)
+        controls = controls_for(edit, model, frame, index, source)
+        lift_ms = (time.perf_counter() - t0) * 1e3
+        res = edit_keyframe(model, x, controls, edit.params, frame=frame)
+        res.report["preprocess_and_lift_ms"] = lift_ms
     rep = res.report
-    if theta is None:
+    if edit.solution is None:
         ok = (torch.isfinite(res.x).all() and rep["objective_after"] < rep["objective_before"] * (1 - 1e-6))
         if not ok:
             rep["status"] = "failed: the solve did not reduce the objective; keyframe left unedited"
@@ -172,7 +200,7 @@ def edit_sequence(seq: Sequence, session: Session, out: Path, mode: str = "full"
         for i, e in enumerate(session.edits):
             t0 = time.perf_counter()
             x, v = frames.read(e.frame)
-            x_new, rep, sol = apply_edit(model, x, e)
+            x_new, rep, sol = apply_edit(model, x, e, i, session.source)
             rep = dict(rep, edit=i, frame=e.frame, kind=e.kind)
             if sol is not None:
                 e.solution = sol

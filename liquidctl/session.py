@@ -38,15 +38,21 @@ class Edit:
     kind: str
     params: EditParams
     target: str | None = None
-    points: list | None = None
-    source: list | None = None          # drag "from"
+    points: list | None = None          # stroke: world points
+    pixels: list | None = None          # stroke: screen points, with ``camera``
+    camera: dict | None = None          # eye, target, up, fov_deg, width, height
+    source: list | None = None          # drag "from" (world point, or pixel with ``camera``)
     dest: list | None = None            # drag "to"
+    mesh: str | None = None             # patch: mesh file (resolved against the session's folder)
+    transform: list | None = None       # patch: 4×4 placement
     solution: dict | None = None
     raw: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
         """The edit as the user wrote it, plus its solution (which records every parameter it used)."""
         out = dict(self.raw)
+        if self.mesh is not None:
+            out["mesh"] = self.mesh             # resolved, so the saved session works from its new folder
         if self.solution is not None:
             out["solution"] = dict(self.solution, params=self.params.as_dict())
         return out
@@ -83,6 +89,42 @@ def _points(src, where, value, dim, model: Model | None, min_count: int):
         if bool(inside.any()):
             i = int(inside.nonzero()[0])
             raise SessionError(src, f"{where}[{i}]", f"{value[i]} is inside a solid")
+    return value
+
+
+def _camera(src, where, cam) -> dict:
+    if not isinstance(cam, dict):
+        raise SessionError(src, where, "must be an object with eye, target, up, fov_deg, width, height")
+    out = {}
+    for key in ("eye", "target", "up"):
+        v = cam.get(key)
+        if (not isinstance(v, list) or len(v) != 3 or
+                not all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in v)):
+            raise SessionError(src, f"{where}.{key}", f"must be 3 finite numbers, got {v!r}")
+        out[key] = [float(c) for c in v]
+    fov = cam.get("fov_deg", 45.0)
+    if isinstance(fov, bool) or not isinstance(fov, (int, float)) or not 0 < fov < 180:
+        raise SessionError(src, f"{where}.fov_deg", f"must be in (0, 180), got {fov!r}")
+    out["fov_deg"] = float(fov)
+    for key in ("width", "height"):
+        v = cam.get(key)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise SessionError(src, f"{where}.{key}", f"must be a positive integer, got {v!r}")
+        out[key] = v
+    if math.dist(out["eye"], out["target"]) == 0:
+        raise SessionError(src, f"{where}.eye", "must differ from target")
+    return out
+
+
+def _pixels(src, where, value, cam: dict, min_count: int) -> list:
+    if not isinstance(value, list) or len(value) < min_count:
+        raise SessionError(src, where, f"needs at least {min_count} pixel(s) [u, v]")
+    for i, p in enumerate(value):
+        if (not isinstance(p, list) or len(p) != 2 or
+                not all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in p)):
+            raise SessionError(src, f"{where}[{i}]", f"must be [u, v], got {p!r}")
+        if not (0 <= p[0] <= cam["width"] - 1 and 0 <= p[1] <= cam["height"] - 1):
+            raise SessionError(src, f"{where}[{i}]", f"{p} is outside the {cam['width']}x{cam['height']} image")
     return value
 
 
@@ -147,11 +189,15 @@ def parse_session(obj, source: str = "<session>", model: Model | None = None, n_
                 raise SessionError(src, f"{w}.target", f"must be one of {', '.join(TARGETS)}, got {e.get('target')!r}")
             edit.target = e["target"]
             if "pixels" in e:
-                raise SessionError(src, f"{w}.pixels", "screen strokes (pixels + camera) need 3D lifting, which is not built yet; give world \"points\"")
-            if "points" not in e:
-                raise SessionError(src, f"{w}.points", "missing")
-            edit.points = _points(src, f"{w}.points", e["points"], d, model, 2)
-            if dim is not None:
+                if d != 3:
+                    raise SessionError(src, f"{w}.pixels", "screen strokes are for 3D scenes; give world \"points\" in 2D")
+                edit.camera = _camera(src, f"{w}.camera", e.get("camera"))
+                edit.pixels = _pixels(src, f"{w}.pixels", e["pixels"], edit.camera, 2)
+            elif "points" not in e:
+                raise SessionError(src, f"{w}.points", "missing (give world \"points\", or \"pixels\" and \"camera\")")
+            else:
+                edit.points = _points(src, f"{w}.points", e["points"], d, model, 2)
+            if dim is not None and edit.points is not None:
                 p = torch.tensor(edit.points, dtype=torch.float64)
                 if float((p[1:] - p[:-1]).norm(dim=1).sum()) <= 0:
                     raise SessionError(src, f"{w}.points", "the stroke has zero length")
@@ -159,12 +205,35 @@ def parse_session(obj, source: str = "<session>", model: Model | None = None, n_
             for key in ("from", "to"):
                 if key not in e:
                     raise SessionError(src, f"{w}.{key}", "missing")
-                if isinstance(e[key], dict):
-                    raise SessionError(src, f"{w}.{key}", "screen drags (pixels + camera) need 3D lifting, which is not built yet; give a world point")
-            edit.source = _points(src, f"{w}.from", [e["from"]], d, model, 1)[0]
-            edit.dest = _points(src, f"{w}.to", [e["to"]], d, model, 1)[0]
+            if "camera" in e:             # screen drag: from/to are pixels
+                if d != 3:
+                    raise SessionError(src, f"{w}.camera", "screen drags are for 3D scenes; give world points in 2D")
+                edit.camera = _camera(src, f"{w}.camera", e["camera"])
+                edit.source = _pixels(src, f"{w}.from", [e["from"]], edit.camera, 1)[0]
+                edit.dest = _pixels(src, f"{w}.to", [e["to"]], edit.camera, 1)[0]
+            else:
+                edit.source = _points(src, f"{w}.from", [e["from"]], d, model, 1)[0]
+                edit.dest = _points(src, f"{w}.to", [e["to"]], d, model, 1)[0]
         else:
-            raise SessionError(src, f"{w}.kind", "mesh patch edits are not built yet")
+            if d != 3:
+                raise SessionError(src, f"{w}.kind", "mesh patches are for 3D scenes")
+            mesh = e.get("mesh")
+            if not isinstance(mesh, str) or not mesh:
+                raise SessionError(src, f"{w}.mesh", "must name an OBJ, PLY or STL file")
+            path = Path(mesh) if Path(mesh).is_absolute() else Path(src).parent / mesh
+            if not path.is_file() and e.get("solution") is None:      # a solved patch replays from θ alone
+                raise SessionError(src, f"{w}.mesh", f"no such file: {path}")
+            edit.mesh = str(path)
+            T = e.get("transform", [[1.0 if i == j else 0.0 for j in range(4)] for i in range(4)])
+            if (not isinstance(T, list) or len(T) != 4 or
+                    not all(isinstance(r, list) and len(r) == 4 and
+                            all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in r)
+                            for r in T)):
+                raise SessionError(src, f"{w}.transform", "must be a 4x4 matrix of finite numbers")
+            edit.transform = T
+            edit.target = e.get("target", "free_surface")
+            if edit.target not in TARGETS:
+                raise SessionError(src, f"{w}.target", f"must be one of {', '.join(TARGETS)}")
         sol = e.get("solution")
         if sol is not None:
             th = sol.get("theta") if isinstance(sol, dict) else None

@@ -120,3 +120,64 @@ def test_failed_solve_is_reported_and_frame_left_alone(tmp_path):
     rep = json.loads((tmp_path / "o" / "report.json").read_text())["edits"][0]
     assert rep["status"].startswith("failed")
     assert (tmp_path / "o" / "frames" / "000001.npz").read_bytes() == (out / "frames" / "000001.npz").read_bytes()
+
+
+@pytest.fixture(scope="module")
+def tank3d_seq(tmp_path_factory):
+    out = tmp_path_factory.mktemp("seq3") / "tank3d"
+    simulate(load_scene("tank3d").with_resolution(20).with_frames(2), out)
+    return out
+
+
+CAMERA = {"eye": [0.5, 0.9, 2.4], "target": [0.5, 0.4, 0.5], "up": [0.0, 1.0, 0.0], "fov_deg": 40.0,
+          "width": 320, "height": 240}
+
+
+def pixels_of(points):
+    from liquidctl.render import Camera, project
+    return project(Camera(**CAMERA), np.array(points, dtype=np.float64)).tolist()
+
+
+def test_screen_stroke_drag_and_patch_edits(tank3d_seq, tmp_path):
+    stroke_px = pixels_of([[0.3, 0.47, 0.6], [0.4, 0.55, 0.6], [0.5, 0.58, 0.6], [0.6, 0.55, 0.6], [0.7, 0.47, 0.6]])
+    drag_px = pixels_of([[0.25, 0.4, 0.9], [0.25, 0.5, 0.9]])
+    # a small square patch (two triangles, remeshed to the grid spacing) just above the surface
+    (tmp_path / "patch.obj").write_text("v 0.35 0.47 0.35\nv 0.65 0.47 0.35\nv 0.65 0.47 0.65\nv 0.35 0.47 0.65\n"
+                                        "f 1 2 3\nf 1 3 4\n")
+    edits = [{"frame": 1, "kind": "stroke", "target": "free_surface", "pixels": stroke_px, "camera": CAMERA},
+             {"frame": 1, "kind": "drag", "camera": CAMERA, "from": drag_px[0], "to": drag_px[1]},
+             {"frame": 1, "kind": "patch", "mesh": "patch.obj"}]
+    sess = write(tmp_path, {"version": 1, "edits": edits})
+    rc, out, err = cli("edit", tank3d_seq, sess, "--out", tmp_path / "ed", "--keyframe-only")
+    assert rc == 0, err
+    report = json.loads((tmp_path / "ed" / "report.json").read_text())["edits"]
+    assert [r["kind"] for r in report] == ["stroke", "drag", "patch"]
+    assert all(r["objective_after"] < r["objective_before"] for r in report), report
+    a = Sequence.open(tank3d_seq).read_frame(1)["x"]
+    b = Sequence.open(tmp_path / "ed").read_frame(1)["x"]
+    assert a.shape == b.shape and np.abs(a - b).max() > 0.05
+    rc, _, err = cli("edit", tank3d_seq, tmp_path / "ed" / "session.json", "--out", tmp_path / "re", "--keyframe-only")
+    assert rc == 0, err
+    assert (tmp_path / "ed" / "frames" / "000001.npz").read_bytes() == (tmp_path / "re" / "frames" / "000001.npz").read_bytes()
+
+
+BAD_3D = {
+    "pixel outside": ({"frame": 1, "kind": "stroke", "target": "free_surface", "pixels": [[10, 10], [500, 10]],
+                       "camera": CAMERA}, "edits[0].pixels[1]"),
+    "no camera": ({"frame": 1, "kind": "stroke", "target": "free_surface", "pixels": [[10, 10], [50, 10]]},
+                  "edits[0].camera"),
+    "no mesh file": ({"frame": 1, "kind": "patch", "mesh": "missing.obj"}, "edits[0].mesh"),
+    "not a mesh": ({"frame": 1, "kind": "patch", "mesh": "notes.obj"}, "edits[0].mesh"),
+    "misses the liquid": ({"frame": 1, "kind": "drag", "camera": CAMERA, "from": [5, 5], "to": [6, 6]}, "edits[0].from"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_3D))
+def test_bad_3d_edits_exit_2(tank3d_seq, tmp_path, case):
+    (tmp_path / "notes.obj").write_text("this is not a mesh\n")
+    edit, where = BAD_3D[case]
+    sess = write(tmp_path, {"version": 1, "edits": [edit]})
+    rc, _, err = cli("edit", tank3d_seq, sess, "--out", tmp_path / "o", "--keyframe-only")
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and where in lines[0], err
+    assert not (tmp_path / "o").exists()

@@ -86,6 +86,23 @@ def main(argv=None):
     warps = {name: statistics.median(timed_warp(x) for _ in range(2))
              for name, x in (("preview", small), ("tenth", tenth), ("full", full))}
 
+    # lifting a screen stroke (§4) on the same frame: ray scene once per frame, then per stroke
+    from liquidctl.lift import lift_stroke, ray_scene
+    from liquidctl.render import Camera, project
+    cam = Camera(eye=(0.5, 0.9, 2.4), target=(0.5, 0.4, 0.5), up=(0.0, 1.0, 0.0), fov_deg=40.0, width=960, height=540)
+    t = torch.linspace(0.3, 0.7, 40, dtype=torch.float64)
+    curve = torch.stack([t, 0.4 + 4 * scene.dx * torch.sin(torch.pi * (t - 0.3) / 0.4), torch.full_like(t, 0.5)], 1)
+    pixels = project(cam, curve.numpy())
+    t0 = time.perf_counter()
+    rs = ray_scene(model, frame)
+    ray_scene_ms = (time.perf_counter() - t0) * 1e3
+    lifts = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        lifted = lift_stroke(cam, pixels, model, frame, "free_surface", params.width, params.depth_alpha, scene=rs)
+        lifts.append((time.perf_counter() - t0) * 1e3)
+    lift_ms = statistics.median(lifts)
+
     # baseline: scipy least_squares, finite-difference Jacobian, same residual
     field = BasisField(model.solids, model.grid.dx, 3, params.f0, params.epsilon)
     fun = make_residual(field, {k: v.double() for k, v in frame.distance.items()}, [ctl],
@@ -115,7 +132,9 @@ def main(argv=None):
                  "iterations": rep.iterations, "ms_per_iteration": ours_per_iter,
                  "objective_before": rep.objective_before, "objective_after": rep.objective_after,
                  "gradient_norm": rep.gradient_norm, "status": rep.status,
-                 "warp_ms": warps, "solve_ms_tenth_frame": rep_tenth.solve_ms},
+                 "warp_ms": warps, "solve_ms_tenth_frame": rep_tenth.solve_ms,
+                 "lift_ms_per_stroke": lift_ms, "ray_scene_ms_per_frame": ray_scene_ms,
+                 "lifted_control_samples": int(lifted.points.shape[0])},
         "scipy_least_squares_fd": {"seconds": scipy_s, "iterations": scipy_iters, "ms_per_iteration": scipy_per_iter,
                                    "objective_after": scipy_obj, "residual_evaluations": calls["n"]},
         "speedup_per_iteration": scipy_per_iter / ours_per_iter,
@@ -131,6 +150,8 @@ def main(argv=None):
     print(f"  speed-up per iteration {result['speedup_per_iteration']:.0f}x")
     print(f"  solve with {full.shape[0]} particles {med:.0f} ms, with {tenth.shape[0]} {rep_tenth.solve_ms:.0f} ms; "
           f"preprocess (full frame) {preprocess_ms:.0f} ms")
+    print(f"  lifting a 40-pixel screen stroke: {lift_ms:.0f} ms per stroke (+{ray_scene_ms:.0f} ms ray scene per frame), "
+          f"{lifted.points.shape[0]} control samples")
     print(f"  post-warp: preview {small.shape[0]}: {warps['preview']:.0f} ms, {tenth.shape[0]}: {warps['tenth']:.0f} ms, "
           f"{full.shape[0]}: {warps['full']:.0f} ms")
     atomic_write_json(Path(args.out), result)

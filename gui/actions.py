@@ -250,10 +250,46 @@ def lift_module():
     return lift if hasattr(lift, "lift_stroke") and hasattr(lift, "lift_drag") else None
 
 
+def controls(edit, model, frame, source: str = "edit") -> list:
+    """The edit's control particles, as ``liquidctl edit`` builds them (:func:`liquidctl.edit.controls_for`:
+    world points directly, screen input lifted with liquidctl.lift). Raises GuiInputError."""
+    import inspect
+
+    from liquidctl.edit import controls_for
+    from liquidctl.session import SessionError
+
+    lift = lift_module()
+    errors = (SessionError, ValueError) + ((lift.LiftError,) if lift is not None else ())
+    try:
+        if "h" in inspect.signature(controls_for).parameters:        # the world-points-only version
+            return controls_for(edit, model.grid.dx)
+        return controls_for(edit, model, frame, 0, source)
+    except errors as err:
+        where = getattr(err, "where", getattr(err, "field", ""))
+        msg = getattr(err, "message", str(err))
+        raise GuiInputError(f"{where.replace('edits[0].', '')}: {msg}" if where else msg) from None
+
+
+def screen_object(e: PendingEdit) -> dict:
+    """The session JSON of a 3D edit as drawn on the screen: ``pixels`` (or ``from``/``to`` pixels) + ``camera``."""
+    cam = dict(e.camera)
+    px = np.asarray([p for p in e.pixels if p is not None], dtype=np.float64)
+    px = np.clip(px, 0, [cam["width"] - 1, cam["height"] - 1]).round(3)
+    obj = {"frame": int(e.frame), "kind": e.kind, "camera": cam}
+    if e.kind == "stroke":
+        obj.update(target=e.target, pixels=px.tolist())
+    else:
+        obj.update({"from": px[0].tolist(), "to": px[-1].tolist()})
+    params = param_overrides(e.params, e.frame)
+    if params:
+        obj["params"] = params
+    return obj
+
+
 @dataclass
 class Finalized:
     """An edit ready to solve: its session JSON, the parsed Edit, its controls, and the
-    control points (world metres, (P, 3) or (P, 2)) to draw."""
+    control points (world metres, (P, d)) to draw, or None."""
 
     obj: dict
     edit: object
@@ -262,55 +298,59 @@ class Finalized:
 
 
 def finalize_edit(e: PendingEdit, model, frame, n_frames: int) -> Finalized:
-    """Turn the drawn edit into session JSON and controls (liquidctl.edit.controls_for / liquidctl.lift).
+    """Turn the drawn edit into session JSON and its controls.
 
-    2D: the world points as drawn. 3D with liquidctl.lift: a drag is lifted to
-    world points (``lift_drag``); a stroke is kept as ``pixels`` + ``camera``
-    when the session format accepts that, lifted with ``lift_stroke`` (patch of
-    width W, depth fall-off α), otherwise as the lifted 3D curve (world points).
-    3D without liquidctl.lift: the points on the plane through the domain centre
-    facing the camera (:func:`pixels_to_world`).
+    2D: the world points as drawn. 3D: the screen form (``pixels`` + ``camera``)
+    when the session format takes it, lifted by ``liquidctl edit``'s own
+    code; else, with liquidctl.lift, lifted here and stored as world points
+    (the curve for a stroke, the two ends for a drag); without liquidctl.lift,
+    the points on the plane through the domain centre facing the camera
+    (:func:`pixels_to_world`).
     """
-    from liquidctl.edit import controls_for
-
     h = model.grid.dx
-    size = model.grid.size
-    obj = drop_in_solids(edit_object(e, size), model)
-    lift = lift_module() if model.grid.dim == 3 and e.camera else None
-    lifted = None
-    if lift is not None:
-        cam = Camera(**e.camera)
-        px = [p for p in e.pixels if p is not None]
+    obj = drop_in_solids(edit_object(e, model.grid.size), model)
+    if model.grid.dim == 3 and e.camera:
+        screen = screen_object(e)
         try:
-            if e.kind == "drag":
-                src, dst = lift.lift_drag(cam, px[0], px[-1], model, frame)
-                obj = dict(obj, **{"from": (src * h).tolist(), "to": (dst * h).tolist()})
-                obj.pop("pixels", None)
-            else:
-                from liquidctl.session import SessionError, parse_params
-
-                try:
-                    params = parse_params("edit", "params", obj.get("params"))
-                except SessionError as err:
-                    raise GuiInputError(f"{err.where}: {err.message}") from None
-                detail = lift.lift_stroke_detail(cam, px, model, frame, e.target, params.width,
-                                                 params.depth_alpha)
-                screen = {k: v for k, v in obj.items() if k != "points"}
-                screen.update(pixels=[[round(u, 3), round(v, 3)] for u, v in px], camera=dict(e.camera))
-                try:
-                    edit = check_edit(screen, model, n_frames)
-                except GuiInputError:            # the session cannot hold screen strokes yet
-                    curve = (detail.curve.numpy() * h).round(6)
-                    obj = dict(obj, points=curve.tolist())
+            edit = check_edit(screen, model, n_frames)
+        except GuiInputError:
+            edit = None                              # this session format cannot hold screen input
+        if edit is not None:
+            ctrls = controls(edit, model, frame)
+            return Finalized(screen, edit, ctrls, ctrls[0].points.numpy() * h)
+        lift = lift_module()
+        if lift is not None:
+            cam = Camera(**e.camera)
+            px = [p for p in e.pixels if p is not None]
+            try:
+                if e.kind == "drag":
+                    src, dst = lift.lift_drag(cam, px[0], px[-1], model, frame)
+                    obj = dict(obj, **{"from": (src.numpy() * h).round(6).tolist(),
+                                       "to": (dst.numpy() * h).round(6).tolist()})
                 else:
-                    ctrl = detail.control
-                    return Finalized(screen, edit, [ctrl], ctrl.points.numpy() * h)
-        except lift.LiftError as err:
-            raise GuiInputError(f"{err.field}: {err.message}") from None
+                    from liquidctl.session import SessionError, parse_params
+
+                    try:
+                        params = parse_params("edit", "params", obj.get("params"))
+                    except SessionError as err:
+                        raise GuiInputError(f"{err.where}: {err.message}") from None
+                    detail = lift.lift_stroke_detail(cam, px, model, frame, e.target, params.width,
+                                                     params.depth_alpha)
+                    obj = drop_in_solids(dict(obj, points=clip_inside(detail.curve.numpy() * h,
+                                                                      model.grid.size).round(6).tolist()), model)
+            except lift.LiftError as err:
+                raise GuiInputError(f"{err.field}: {err.message}") from None
     edit = check_edit(obj, model, n_frames)
-    ctrls = controls_for(edit, h)
+    ctrls = controls(edit, model, frame)
     lifted = ctrls[0].points.numpy() * h if model.grid.dim == 3 else None
     return Finalized(obj, edit, ctrls, lifted)
+
+
+def clip_inside(points: np.ndarray, size) -> np.ndarray:
+    """The points of a curve that lie inside the domain box."""
+    p = np.asarray(points, dtype=np.float64)
+    inside = ((p >= 0) & (p <= np.asarray(size, dtype=np.float64))).all(1)
+    return p[inside]
 
 
 # ----------------------------------------------------------------------------- frames for display

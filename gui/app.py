@@ -27,7 +27,6 @@ trace of what the window did and when (the tests read it).
 """
 from __future__ import annotations
 
-import copy
 import json
 import logging
 import os
@@ -48,6 +47,8 @@ from . import actions as act
 from . import scene_view as sv
 from . import state as S
 from .jobs import Worker
+from .tasks import Jobs
+from .widgets import ACCEPT_MODES, Panel
 
 log = logging.getLogger("liquidctl.gui")
 
@@ -85,14 +86,14 @@ KEY_TOOLS = {gui.KeyName.C: "camera", gui.KeyName.S: "free_surface", gui.KeyName
              gui.KeyName.M: "medial", gui.KeyName.D: "drag"}
 CTRL_KEYS = (gui.KeyName.LEFT_CONTROL, gui.KeyName.RIGHT_CONTROL)
 SHIFT_KEYS = (gui.KeyName.LEFT_SHIFT, gui.KeyName.RIGHT_SHIFT)
-ACCEPT_MODES = ("full", "preview", "keyframe")
 MENU_OPEN, MENU_SAVE, MENU_QUIT, MENU_UNDO, MENU_REDO, MENU_SOLVE, MENU_ACCEPT, MENU_GHOST, MENU_RESET = range(1, 10)
 SOLVE_DEBOUNCE_S = 0.25
 STALL_MS = 100.0
+STARTUP_S = 1.5            # stalls are not counted while the window starts (Filament compiles its shaders)
 REDRAW_FOR_S, REDRAW_EVERY_S = 0.4, 0.1
 
 
-class Editor:
+class Editor(Jobs):
     def __init__(self, state: S.EditorState, trace: Trace, width: int = 1280, height: int = 800):
         self.state = state
         self.trace = trace
@@ -116,7 +117,8 @@ class Editor:
         self._latest = None                           # (edit id, revision) of the newest solve
         self._release_t = None
         self._await_draw = []
-        self._last_tick = None
+        self._last_tick = self._first_tick = None
+        self._view_wanted = None
         self._redraw_until = self._last_redraw = 0.0
         self.stalls = {"max_ms": 0.0, "max_busy_ms": 0.0, "count_over_100ms_busy": 0, "busy_ticks": 0}
         self._play_next = 0.0
@@ -133,7 +135,7 @@ class Editor:
         self.window.set_on_close(self._on_close)
         for mid, fn in ((MENU_OPEN, self.open_dialog), (MENU_SAVE, self.save), (MENU_QUIT, self.quit),
                         (MENU_UNDO, self.undo), (MENU_REDO, self.redo), (MENU_SOLVE, self.request_solve),
-                        (MENU_ACCEPT, self.accept), (MENU_GHOST, lambda: self._toggle("ghost")),
+                        (MENU_ACCEPT, self.accept), (MENU_GHOST, lambda: self.toggle("ghost")),
                         (MENU_RESET, self.reset_view)):
             self.window.set_on_menu_item_activated(mid, fn)
 
@@ -150,115 +152,8 @@ class Editor:
         self.scene.set_on_mouse(self._on_mouse)
         w.add_child(self.scene)
 
-        panel = gui.ScrollableVert(0.3 * em, gui.Margins(0.5 * em, 0.5 * em, 0.5 * em, 0.5 * em))
-        self.panel = panel
-        panel.add_child(gui.Label("Tool"))
-        grid = gui.VGrid(2, 0.25 * em)
-        self.tool_buttons = {}
-        for tool, key in S.TOOLS.items():
-            b = gui.Button(f"{S.TOOL_LABELS[tool]} ({key})")
-            b.toggleable = True
-            b.horizontal_padding_em = 0.3
-            b.set_on_clicked(lambda t=tool: self.set_tool(t))
-            self.tool_buttons[tool] = b
-            grid.add_child(b)
-        patch = gui.Button("Mesh patch (P)")
-        patch.enabled = False
-        patch.tooltip = "not built yet"
-        grid.add_child(patch)
-        panel.add_child(grid)
-
-        params = gui.CollapsableVert("Edit parameters", 0.25 * em, gui.Margins(0.25 * em, 0, 0, 0))
-        pgrid = gui.VGrid(2, 0.25 * em)
-        self.param_widgets = {}
-        for spec in S.PARAMS:
-            lab = gui.Label(spec.label)
-            lab.tooltip = spec.tip
-            s = gui.Slider(gui.Slider.INT if spec.integer else gui.Slider.DOUBLE)
-            s.set_limits(spec.lo, spec.hi)
-            s.tooltip = spec.tip
-            s.set_on_value_changed(lambda v, n=spec.name: self.set_param(n, v))
-            self.param_widgets[spec.name] = s
-            pgrid.add_child(lab)
-            pgrid.add_child(s)
-        params.add_child(pgrid)
-        self.ramp_label = gui.Label("")
-        params.add_child(self.ramp_label)
-        panel.add_child(params)
-
-        self.auto_solve = gui.Checkbox("Solve on mouse release")
-        self.auto_solve.set_on_checked(lambda c: self._toggle("auto_solve"))
-        panel.add_child(self.auto_solve)
-        row = gui.Horiz(0.25 * em)
-        row.add_child(gui.Label("Accept mode"))
-        self.mode_box = gui.Combobox()
-        for m in ACCEPT_MODES:
-            self.mode_box.add_item(m)
-        self.mode_box.set_on_selection_changed(self._on_mode)
-        row.add_child(self.mode_box)
-        panel.add_child(row)
-
-        bgrid = gui.VGrid(2, 0.25 * em)
-        self.buttons = {}
-        for name, label, fn in (("solve", "Solve (Enter)", self.request_solve), ("accept", "Accept (A)", self.accept),
-                                ("undo", "Undo (Ctrl+Z)", self.undo), ("redo", "Redo (Ctrl+Shift+Z)", self.redo),
-                                ("save", "Save (Ctrl+S)", self.save), ("open", "Open... (Ctrl+O)", self.open_dialog)):
-            b = gui.Button(label)
-            b.horizontal_padding_em = 0.3
-            b.set_on_clicked(fn)
-            self.buttons[name] = b
-            bgrid.add_child(b)
-        panel.add_child(bgrid)
-
-        view = gui.CollapsableVert("View", 0.25 * em, gui.Margins(0.25 * em, 0, 0, 0))
-        self.checks = {}
-        for name, label in (("ghost", "Ghost: parent frame (G)"), ("show_surface", "Liquid surface"),
-                            ("show_particles", "Particles")):
-            c = gui.Checkbox(label)
-            c.set_on_checked(lambda _c, n=name: self._toggle(n))
-            self.checks[name] = c
-            view.add_child(c)
-        reset = gui.Button("Frame the domain (F)")
-        reset.set_on_clicked(self.reset_view)
-        view.add_child(reset)
-        panel.add_child(view)
-
-        self.progress_label = gui.Label("")
-        self.progress = gui.ProgressBar()
-        self.cancel = gui.Button("Cancel (Esc)")
-        self.cancel.set_on_clicked(self.cancel_job)
-        for x in (self.progress_label, self.progress, self.cancel):
-            panel.add_child(x)
-        panel.add_child(gui.Label("Solve"))
-        self.report_label = gui.Label("")
-        panel.add_child(self.report_label)
-        panel.add_child(gui.Label("Accepted edits"))
-        self.edits_label = gui.Label("(none)")
-        panel.add_child(self.edits_label)
-        w.add_child(panel)
-
-        bar = gui.Vert(0.2 * em, gui.Margins(0.5 * em, 0.25 * em, 0.5 * em, 0.25 * em))
-        tl = gui.Horiz(0.25 * em)
-        self.timeline = {}
-        for name, label, fn in (("first", "|<", lambda: self.goto(0)), ("prev", "<", lambda: self.step(-1)),
-                                ("play", "Play", self.toggle_play), ("next", ">", lambda: self.step(1)),
-                                ("last", ">|", lambda: self.goto(10 ** 9))):
-            b = gui.Button(label)
-            b.horizontal_padding_em = 0.5
-            b.set_on_clicked(fn)
-            self.timeline[name] = b
-            tl.add_child(b)
-        self.slider = gui.Slider(gui.Slider.INT)
-        self.slider.set_limits(0, 1)
-        self.slider.set_on_value_changed(lambda v: self.goto(int(v)))
-        tl.add_child(self.slider)
-        self.frame_label = gui.Label("frame – / –")
-        tl.add_child(self.frame_label)
-        bar.add_child(tl)
-        self.status = gui.Label("")
-        bar.add_child(self.status)
-        self.bar = bar
-        w.add_child(bar)
+        self.widgets = Panel(w, self, em)
+        self.panel, self.bar = self.widgets.panel, self.widgets.bar
 
     def _on_layout(self, ctx) -> None:
         r = self.window.content_rect
@@ -348,52 +243,7 @@ class Editor:
         st = self.state
         if self.closing:
             return
-        for tool, b in self.tool_buttons.items():
-            b.is_on = st.tool == tool
-        for spec in S.PARAMS:
-            s = self.param_widgets[spec.name]
-            v = st.params[spec.name]
-            cur = s.int_value if spec.integer else s.double_value
-            if not np.isclose(cur, v, rtol=1e-5, atol=1e-9):
-                if spec.integer:
-                    s.int_value = int(v)
-                else:
-                    s.double_value = float(v)
-        k = st.params["ramp_slope"]
-        self.ramp_label.text = "F(t) = %.2ft³ %+.2ft²" % (k - 2, 3 - k)
-        self.auto_solve.checked = st.auto_solve
-        self.mode_box.selected_index = ACCEPT_MODES.index(st.accept_mode)
-        for name, c in self.checks.items():
-            c.checked = bool(getattr(st, name))
-        e = st.edit
-        idle = st.busy is None
-        self.buttons["solve"].enabled = idle and e is not None and not e.drawing
-        self.buttons["accept"].enabled = idle and e is not None and e.solved
-        self.buttons["undo"].enabled = idle and (e is not None or bool(st.accepted))
-        self.buttons["redo"].enabled = idle and bool(st.redo)
-        self.buttons["save"].enabled = bool(S.session_edits(st))
-        n = max(st.n_frames, 1)
-        self.slider.set_limits(0, max(n - 1, 1))
-        if self.slider.int_value != st.frame:
-            self.slider.int_value = st.frame
-        self.frame_label.text = (f"frame {st.frame} / {st.n_frames - 1}" if st.loaded else "frame – / –") + \
-            ("" if st.complete or not st.loaded else " (simulating)")
-        self.timeline["play"].text = "Pause" if st.playing else "Play"
-        for b in self.timeline.values():
-            b.enabled = st.loaded
-        self.slider.enabled = st.loaded
-        self.progress_label.text = st.progress_text
-        self.progress.value = float(st.progress)
-        self.progress.visible = st.busy is not None
-        self.cancel.visible = st.busy is not None
-        self.progress_label.visible = st.busy is not None
-        rep = e.report if e is not None and e.report else None
-        self.report_label.text = S.plain(S.describe_report(rep)).replace(", ", "\n") if rep else "–"
-        self.edits_label.text = "\n".join(
-            f"{i + 1}. frame {a.edit['frame']} {a.edit['kind']}"
-            + (f" {a.edit.get('target', '')}".replace("_", " ") if a.edit["kind"] == "stroke" else "")
-            + f" -> {Path(a.sequence).name}" for i, a in enumerate(st.accepted)) or "(none)"
-        self.status.text = st.status
+        self.widgets.update(st)
         name = Path(st.sequence).name if st.sequence else "no sequence"
         self.window.title = f"liquidctl editor - {name}"
         self._apply_scene()
@@ -492,12 +342,15 @@ class Editor:
         if v is not None:
             self.views.move_to_end(key)
             return v
+        if self._view_wanted == key and self.loader.pending("view"):
+            return None                                   # already on its way
+        self._view_wanted = key
         self.loader.submit("view", lambda: self._load(key, "view"))
         return None
 
     def prefetch(self, seq: str, frames) -> None:
         keys = [(seq, f) for f in frames if (seq, f) not in self.views]
-        if keys:
+        if keys and not self.loader.pending("prefetch"):
             self.loader.submit("prefetch", lambda: [self._load(k, "prefetch") for k in keys])
 
     def _load(self, key, why: str) -> None:
@@ -558,16 +411,26 @@ class Editor:
     def set_tool(self, tool: str) -> None:
         self._after(S.set_tool(self.state, tool))
         self.trace("tool", tool=tool)
+        self.prepare_ahead()
+
+    def prepare_ahead(self) -> None:
+        """With a drawing tool on a paused frame, preprocess it (§4) before the stroke ends, so the first
+        preview waits only for the solve."""
+        st = self.state
+        if st.tool == "camera" or not st.loaded or st.playing or st.busy:
+            return
+        seq, frame = st.sequence, st.frame
+        self.solver.submit("prepare", lambda: None if self.closing else self._prepared(seq, frame))
 
     def set_param(self, name: str, value) -> None:
         if S.set_param(self.state, name, value):
             self._solve_due = time.perf_counter() + SOLVE_DEBOUNCE_S
         self.apply_state()
 
-    def _toggle(self, name: str) -> None:
+    def toggle(self, name: str) -> None:
         self._after(S.toggle(self.state, name))
 
-    def _on_mode(self, text, index) -> None:
+    def set_accept_mode(self, text, index) -> None:
         self.state.accept_mode = ACCEPT_MODES[int(index)]
         self.apply_state()
 
@@ -575,11 +438,13 @@ class Editor:
         self.state.playing = False
         S.set_frame(self.state, i)
         self.apply_state()
+        self.prepare_ahead()
 
     def step(self, delta: int) -> None:
         self.state.playing = False
         S.step(self.state, delta)
         self.apply_state()
+        self.prepare_ahead()
 
     def toggle_play(self) -> None:
         ok = S.toggle_play(self.state)
@@ -587,137 +452,7 @@ class Editor:
             self._play_next = 0.0
             self._play_shown = None
         self._after(ok)
-
-    def request_solve(self) -> None:
-        st = self.state
-        if not S.can_solve(st):
-            return self._after(False)
-        e = st.edit
-        if e.solved:
-            return self._after(S.refuse(st, "Already solved: " + S.describe_report(e.report)))
-        if e.solving and self._latest == (e.id, e.revision):
-            return self._after(S.refuse(st, "Solving…"))
-        self._solve_due = None
-        snap = copy.deepcopy(S.PendingEdit(e.kind, e.target, e.frame, e.camera, e.pixels, e.points, e.params,
-                                           False, e.id, e.revision))
-        seq, n = st.sequence, st.n_frames
-        self._latest = (e.id, e.revision)
-        S.solve_started(st)
-        self.trace("solve_submitted", edit=e.id, revision=e.revision)
-        self.solver.submit("solve", lambda: self._solve_job(seq, n, snap))
-        self._after(True)
-
-    def _prepared(self, seq: str, frame: int):
-        key = (seq, frame)
-        p = self._prep.get(key)
-        if p is None:
-            proj = act.project(seq)
-            p = act.prepare(proj.model, proj.frame_x(frame))
-            self._prep[key] = p
-            while len(self._prep) > 4:
-                self._prep.popitem(last=False)
-        return p
-
-    def _solve_job(self, seq: str, n_frames: int, snap: S.PendingEdit) -> None:
-        key = (snap.id, snap.revision)
-
-        def stale():
-            return self.closing or self._latest != key
-
-        if stale():
-            return
-        t0 = time.perf_counter()
-        try:
-            proj = act.project(seq)
-            prep = self._prepared(seq, snap.frame)
-            fin = act.finalize_edit(snap, proj.model, prep.frame, n_frames)
-
-            def on_preview(pts, rep):
-                dt = (time.perf_counter() - t0) * 1e3
-                self.post(lambda: self._on_preview(snap, pts, rep, dt))
-
-            out = act.solve(proj.model, prep, fin, on_preview=on_preview, stale=stale)
-            if out is None:
-                return
-            result = act.frame_view(proj.model, out.x) if out.x is not None else None
-        except act.GuiInputError as err:
-            msg = f"Cannot solve: {err}"
-            self.post(lambda: self._solve_failed(snap, msg))
-            return
-        except Exception as err:
-            log.error("solve failed:\n%s", traceback.format_exc())
-            msg = f"Solve error: {act.describe_error(err)}"
-            self.post(lambda: self._solve_failed(snap, msg))
-            return
-        total = (time.perf_counter() - t0) * 1e3
-        self.post(lambda: self._on_solved(snap, out, result, total))
-
-    def _on_preview(self, snap, pts, rep, dt_ms) -> None:
-        if S.solve_preview(self.state, snap.id, snap.revision, pts, rep):
-            since = (time.perf_counter() - self._release_t) * 1e3 if self._release_t else None
-            self._await_draw.append(("preview", since, snap.id))
-            self.trace("preview", edit=snap.id, revision=snap.revision, job_ms=dt_ms, since_release_ms=since,
-                       points=len(pts), report=rep)
-
-    def _on_solved(self, snap, out, result, total_ms) -> None:
-        ok = S.solve_finished(self.state, snap.id, snap.revision, out.solution, out.report, result,
-                              out.lifted, out.obj if out.solution is not None else None)
-        since = (time.perf_counter() - self._release_t) * 1e3 if self._release_t else None
-        self.trace("solved", edit=snap.id, revision=snap.revision, ok=ok, job_ms=total_ms, since_release_ms=since,
-                   report=out.report, stalls=dict(self.stalls))
-        self._after(ok)
-
-    def _solve_failed(self, snap, msg) -> None:
-        S.solve_failed(self.state, snap.id, snap.revision, msg)
-        self.trace("solve_failed", edit=snap.id, message=msg)
-        self._after(False)
-
-    def accept(self) -> None:
-        st = self.state
-        if not S.can_accept(st):
-            return self._after(False)
-        e = st.edit
-        obj, seq, n, mode = copy.deepcopy(e.session_edit), st.sequence, st.n_frames, st.accept_mode
-        out = act.new_out(st.work_dir, "edit")
-        edit = act.check_edit(obj, act.project(seq).model, n)
-        S.accept_started(st, act.progress_total(edit, n, mode))
-        self.cancel_event.clear()
-        self.trace("accept_started", edit=e.id, out=str(out), mode=mode)
-
-        def progress(done, total, stage):
-            self.post(lambda: self._progress(done / total, f"Accepting ({stage}): {done}/{total}"))
-
-        def job():
-            t0 = time.perf_counter()
-            try:
-                edit_json, rep = act.accept(seq, obj, n, out, mode, progress, self.cancel_event.is_set)
-            except act.Cancelled:
-                self.post(lambda: self._busy_ended("Accept cancelled; the edit is still in progress", "cancelled"))
-                return
-            except Exception as err:
-                log.error("accept failed:\n%s", traceback.format_exc())
-                msg = f"Accept failed: {act.describe_error(err)}"
-                self.post(lambda: self._busy_ended(msg, "failed"))
-                return
-            ms = (time.perf_counter() - t0) * 1e3
-            self.post(lambda: self._accepted(S.AcceptedEdit(edit_json, str(out), rep), ms))
-        self.solver.submit("accept", job)
-        self._after(True)
-
-    def _progress(self, value: float, text: str) -> None:
-        if self.state.busy:
-            self.state.progress, self.state.progress_text = value, text
-
-    def _busy_ended(self, msg: str, why: str) -> None:
-        S.busy_ended(self.state, msg)
-        self.trace("busy_ended", why=why, message=msg, stalls=dict(self.stalls))
-        self._after(False)
-
-    def _accepted(self, a: S.AcceptedEdit, ms: float) -> None:
-        S.accept_finished(self.state, a)
-        self.trace("accepted", sequence=a.sequence, ms=ms, report=a.report, stalls=dict(self.stalls))
-        self.autosave()
-        self._after(True)
+        self.prepare_ahead()
 
     def autosave(self) -> None:
         st = self.state
@@ -817,94 +552,18 @@ class Editor:
         dlg.add_filter(".json .toml", "Sequences, sessions, scenes")
         dlg.add_filter("", "All files")
 
-        def close():
-            self._dialog = False
-            self.window.close_dialog()
-
         def done(path):
-            close()
+            self._close_dialog()
             self.open_path(path)
-        dlg.set_on_cancel(close)
+        dlg.set_on_cancel(self._close_dialog)
         dlg.set_on_done(done)
         self._dialog = True
         self.window.show_dialog(dlg)
 
-    def simulate(self, scene) -> None:
-        st = self.state
-        out = Path(st.work_dir) / Path(scene.name).stem
-        if out.exists():
-            out = act.new_out(st.work_dir, out.name)
-        st.busy, st.progress, st.progress_text = "simulate", 0.0, f"Simulating {scene.name}: 0/{scene.frames}"
-        S.say(st, f"Simulating {scene.name} into {out} …")
-        self.cancel_event.clear()
-        self.trace("simulate_started", out=str(out), frames=scene.frames)
+    def _close_dialog(self) -> None:
+        self._dialog = False
+        self.window.close_dialog()
 
-        def progress(done, total):
-            def upd():
-                if self.state.root != str(out):
-                    self.open_sequence(str(out))
-                    self.state.busy = "simulate"
-                else:
-                    S.frames_grew(self.state, done, done >= total)
-                self._progress(done / total, f"Simulating {scene.name}: {done}/{total} frames")
-            self.post(upd)
-
-        def job():
-            t0 = time.perf_counter()
-            try:
-                act.simulate_scene(scene, out, progress, self.cancel_event.is_set)
-            except act.Cancelled:
-                self.post(lambda: self._busy_ended("Simulation cancelled; the frames so far are shown", "cancelled"))
-                return
-            except Exception as err:
-                log.error("simulation failed:\n%s", traceback.format_exc())
-                msg = f"Simulation failed: {act.describe_error(err)}"
-                self.post(lambda: self._busy_ended(msg, "failed"))
-                return
-            ms = (time.perf_counter() - t0) * 1e3
-
-            def done():
-                S.frames_grew(self.state, scene.frames, True)
-                S.busy_ended(self.state, f"Simulated {scene.name}: {scene.frames} frames in {ms / 1e3:.1f} s")
-                self.trace("simulated", out=str(out), ms=ms, stalls=dict(self.stalls))
-                self._after(True)
-            self.post(done)
-        self.solver.submit("simulate", job)
-        self._after(True)
-
-    def replay(self, edits) -> None:
-        """Apply a session's edits one after another (one new sequence each, so each can be undone)."""
-        st = self.state
-        root, work = st.root, st.work_dir
-        S.replay_started(st, len(edits))
-        self.cancel_event.clear()
-
-        def job():
-            cur = root
-            for i, e in enumerate(edits):
-                out = act.new_out(work, "edit")
-
-                def progress(done, total, stage, i=i):
-                    self.post(lambda: self._progress((i + done / total) / len(edits),
-                                                     f"Replaying edit {i + 1}/{len(edits)}: {done}/{total}"))
-                try:
-                    objs, rep = act.apply_edits(cur, [e], out, "full", progress, self.cancel_event.is_set)
-                except act.Cancelled:
-                    self.post(lambda: self._busy_ended("Replay cancelled", "cancelled"))
-                    return
-                except Exception as err:
-                    log.error("replay failed:\n%s", traceback.format_exc())
-                    msg = f"Replay failed at edit {i + 1}: {act.describe_error(err)}"
-                    self.post(lambda: self._busy_ended(msg, "failed"))
-                    return
-                a = S.AcceptedEdit(objs[0], str(out), rep["edits"][0])
-                self.post(lambda a=a: S.replay_added(self.state, a))
-                cur = out
-            self.post(lambda: self._busy_ended(f"Replayed {len(edits)} edit(s)", "replayed"))
-        self.solver.submit("replay", job)
-        self._after(True)
-
-    # ------------------------------------------------------------------ events
     def _on_key(self, ev) -> bool:
         K = gui.KeyName
         down = ev.type == gui.KeyEvent.Type.DOWN
@@ -914,9 +573,17 @@ class Editor:
         if ev.key in SHIFT_KEYS:
             self._shift = down
             return False
-        if self._dialog or not down:
+        if not down:
             return False
         key, ctrl, shift = ev.key, self._ctrl, self._shift
+        if self._dialog:                              # keys belong to the dialog, except quit / close it
+            if ctrl and key == K.Q:
+                self.quit()
+                return True
+            if key == K.ESCAPE:
+                self._close_dialog()
+                return True
+            return False
         if ctrl:
             if key == K.Z:
                 self.redo() if shift else self.undo()
@@ -952,7 +619,7 @@ class Editor:
         elif key == K.END:
             self.goto(10 ** 9)
         elif key == K.G:
-            self._toggle("ghost")
+            self.toggle("ghost")
         elif key == K.F:
             self.reset_view()
         elif key == K.ESCAPE:
@@ -1026,7 +693,9 @@ class Editor:
     def _on_tick(self) -> bool:
         now = time.perf_counter()
         st = self.state
-        if self._last_tick is not None:
+        if self._first_tick is None:
+            self._first_tick = now
+        if self._last_tick is not None and now - self._first_tick > STARTUP_S:
             gap = (now - self._last_tick) * 1e3
             if os.environ.get("LIQUIDCTL_GUI_DEBUG") and gap > 100:
                 self.trace("gap", ms=gap, last_tick_ms=getattr(self, "_tick_ms", None))
@@ -1135,7 +804,8 @@ def _warm_up() -> None:
 
 def main(target: str | None = None, session_path: str | None = None) -> int:
     """Open the editor on a sequence directory, or simulate a scene (name or .toml) first; blocks until the
-    window closes. Bad arguments raise SequenceError / SceneError / SessionError before any window opens."""
+    window closes and returns 0. Bad arguments raise SequenceError / SceneError / SessionError (and
+    liquidctl.cli.InputError when there is no display) before any window opens."""
     from liquidctl.session import load_session
     from sim.sequence import SequenceError
 
@@ -1158,6 +828,11 @@ def main(target: str | None = None, session_path: str | None = None) -> int:
         else:
             model, n = what.model(), what.frames
         edits = load_session(session_path, model, n).edits
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        from liquidctl.cli import InputError
+
+        raise InputError("gui: no display (DISPLAY is not set); run it under X, or headless with "
+                         "xvfb-run -a -s '-screen 0 1280x800x24' liquidctl gui ...")
     _warm_up()
     work = act.make_work_dir(session_path, "edits")
     trace = Trace(os.environ.get("LIQUIDCTL_GUI_TRACE"))
@@ -1185,6 +860,10 @@ def main(target: str | None = None, session_path: str | None = None) -> int:
     editor.apply_state()
     app.run()
     editor.shutdown()
+    try:
+        work.rmdir()                                   # only when nothing was written there
+    except OSError:
+        pass
     trace("exit")
     trace.close()
     return 0
@@ -1193,6 +872,7 @@ def main(target: str | None = None, session_path: str | None = None) -> int:
 def _cli(argv=None) -> int:
     import argparse
 
+    from liquidctl.cli import InputError
     from liquidctl.session import SessionError
     from sim.scene import SceneError
     from sim.sequence import SequenceError
@@ -1203,7 +883,7 @@ def _cli(argv=None) -> int:
     a = ap.parse_args(argv)
     try:
         return main(a.target, a.session)
-    except (SequenceError, SceneError, SessionError) as e:
+    except (SequenceError, SceneError, SessionError, InputError) as e:
         print(f"liquidctl gui: error: {e}", file=sys.stderr)
         return 2
 

@@ -1,12 +1,14 @@
 """A background worker: one thread, jobs run in order, a queued job is replaced by a newer one of the same key.
 
-Solves and simulations run here so the window never waits on them; a job
+Solves and simulations run here so the window never waits on them (the thread
+runs at a lower priority, so drawing the window goes first); a job
 reports back by posting a function to the GUI thread (the editor wraps
 ``gui.Application.instance.post_to_main_thread``). No Open3D in this module.
 """
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import traceback
 from collections import OrderedDict
@@ -15,8 +17,9 @@ log = logging.getLogger("liquidctl.gui")
 
 
 class Worker:
-    def __init__(self, name: str):
+    def __init__(self, name: str, nice: int = 10):
         self.name = name
+        self.nice = nice
         self._jobs: OrderedDict = OrderedDict()
         self._cv = threading.Condition()
         self._stop = False
@@ -47,6 +50,12 @@ class Worker:
             return not self._jobs and self.running is None
 
     def _loop(self) -> None:
+        # A lower scheduling priority for this thread only (Linux schedules threads as tasks): on a
+        # machine with few cores the window's drawing then goes first and the solve takes what is left.
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.nice)
+        except (AttributeError, OSError):
+            pass
         while True:
             with self._cv:
                 while not self._jobs and not self._stop:

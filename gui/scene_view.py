@@ -11,8 +11,17 @@ import numpy as np
 import open3d as o3d
 from open3d.visualization import rendering
 
-from liquidctl.render import (BACKGROUND_RGB, BOX_RGB, PARTICLE_RGB, SOLID_RGB, SOLID_RGB_2D, WATER_RGB,
-                              WATER_RGB_2D, _as3, _tensor_mesh)
+from liquidctl.render import (
+    BACKGROUND_RGB,
+    BOX_RGB,
+    PARTICLE_RGB,
+    SOLID_RGB,
+    SOLID_RGB_2D,
+    WATER_RGB,
+    WATER_RGB_2D,
+    _as3,
+    _tensor_mesh,
+)
 
 STROKE_RGB = {"free_surface": (0.95, 0.15, 0.10), "boundary": (0.10, 0.70, 0.20),
               "medial": (0.65, 0.20, 0.85), "drag": (1.0, 0.55, 0.0)}

@@ -187,6 +187,7 @@ def load_sequence(state: EditorState, path: str, dim: int, size, n_frames: int, 
     state.frame = min(state.frame, max(0, state.n_frames - 1))
     state.edit, state.preview, state.playing = None, None, False
     state.accepted, state.redo = [], []
+    state.show_particles = state.dim == 2          # in 3D the surface hides them and they cost drawing time
 
 
 def frames_grew(state: EditorState, n_frames: int, complete: bool) -> None:

@@ -1,0 +1,240 @@
+"""The editor's long jobs: solving an edit, accepting it, simulating a scene, replaying a session.
+
+Each runs on a :class:`gui.jobs.Worker` thread and calls liquidctl through
+:mod:`gui.actions`; it reports back only by posting a function to the GUI
+thread (:meth:`gui.app.Editor.post`), which changes the EditorState through
+:mod:`gui.state` and then applies it. A solve that a newer one superseded
+(the edit or a parameter changed meanwhile) stops at its next check and
+posts nothing; the state functions ignore results for an older revision.
+"""
+from __future__ import annotations
+
+import copy
+import logging
+import time
+import traceback
+from pathlib import Path
+
+from . import actions as act
+from . import state as S
+
+log = logging.getLogger("liquidctl.gui")
+
+
+class Jobs:
+    """Mixed into :class:`gui.app.Editor` (uses its state, workers, post, trace and _after)."""
+
+    def request_solve(self) -> None:
+        st = self.state
+        if not S.can_solve(st):
+            return self._after(False)
+        e = st.edit
+        if e.solved:
+            return self._after(S.refuse(st, "Already solved: " + S.describe_report(e.report)))
+        if e.solving and self._latest == (e.id, e.revision):
+            return self._after(S.refuse(st, "Solving…"))
+        self._solve_due = None
+        snap = copy.deepcopy(S.PendingEdit(e.kind, e.target, e.frame, e.camera, e.pixels, e.points, e.params,
+                                           False, e.id, e.revision))
+        seq, n = st.sequence, st.n_frames
+        self._latest = (e.id, e.revision)
+        S.solve_started(st)
+        self.trace("solve_submitted", edit=e.id, revision=e.revision)
+        self.solver.submit("solve", lambda: self._solve_job(seq, n, snap))
+        self._after(True)
+
+    def _prepared(self, seq: str, frame: int):
+        key = (seq, frame)
+        p = self._prep.get(key)
+        if p is None:
+            proj = act.project(seq)
+            p = act.prepare(proj.model, proj.frame_x(frame))
+            self._prep[key] = p
+            while len(self._prep) > 4:
+                self._prep.popitem(last=False)
+        return p
+
+    def _solve_job(self, seq: str, n_frames: int, snap: S.PendingEdit) -> None:
+        key = (snap.id, snap.revision)
+
+        def stale():
+            return self.closing or self._latest != key
+
+        if stale():
+            return
+        t0 = time.perf_counter()
+        try:
+            proj = act.project(seq)
+            prep = self._prepared(seq, snap.frame)
+            t1 = time.perf_counter()
+            fin = act.finalize_edit(snap, proj.model, prep.frame, n_frames)
+            t2 = time.perf_counter()
+            parts = {"prepare_ms": (t1 - t0) * 1e3, "controls_ms": (t2 - t1) * 1e3}
+
+            def on_preview(pts, rep):
+                dt = (time.perf_counter() - t0) * 1e3
+                rep = dict(rep, **parts)
+                self.post(lambda: self._on_preview(snap, pts, rep, dt))
+
+            out = act.solve(proj.model, prep, fin, on_preview=on_preview, stale=stale)
+            if out is None:
+                return
+            result = act.frame_view(proj.model, out.x) if out.x is not None else None
+        except act.GuiInputError as err:
+            msg = f"Cannot solve: {err}"
+            self.post(lambda: self._solve_failed(snap, msg))
+            return
+        except Exception as err:
+            log.error("solve failed:\n%s", traceback.format_exc())
+            msg = f"Solve error: {act.describe_error(err)}"
+            self.post(lambda: self._solve_failed(snap, msg))
+            return
+        total = (time.perf_counter() - t0) * 1e3
+        self.post(lambda: self._on_solved(snap, out, result, total))
+
+    def _on_preview(self, snap, pts, rep, dt_ms) -> None:
+        if S.solve_preview(self.state, snap.id, snap.revision, pts, rep):
+            since = (time.perf_counter() - self._release_t) * 1e3 if self._release_t else None
+            self._await_draw.append(("preview", since, snap.id))
+            self.trace("preview", edit=snap.id, revision=snap.revision, job_ms=dt_ms, since_release_ms=since,
+                       points=len(pts), report=rep)
+
+    def _on_solved(self, snap, out, result, total_ms) -> None:
+        ok = S.solve_finished(self.state, snap.id, snap.revision, out.solution, out.report, result,
+                              out.lifted, out.obj if out.solution is not None else None)
+        since = (time.perf_counter() - self._release_t) * 1e3 if self._release_t else None
+        self.trace("solved", edit=snap.id, revision=snap.revision, ok=ok, job_ms=total_ms, since_release_ms=since,
+                   report=out.report, stalls=dict(self.stalls))
+        self._after(ok)
+
+    def _solve_failed(self, snap, msg) -> None:
+        S.solve_failed(self.state, snap.id, snap.revision, msg)
+        self.trace("solve_failed", edit=snap.id, message=msg)
+        self._after(False)
+
+    def accept(self) -> None:
+        st = self.state
+        if not S.can_accept(st):
+            return self._after(False)
+        e = st.edit
+        obj, seq, n, mode = copy.deepcopy(e.session_edit), st.sequence, st.n_frames, st.accept_mode
+        out = act.new_out(st.work_dir, "edit")
+        try:
+            edit = act.check_edit(obj, act.project(seq).model, n)
+        except act.GuiInputError as err:
+            return self._after(S.refuse(st, f"Cannot accept: {err}"))
+        S.accept_started(st, act.progress_total(edit, n, mode))
+        self.cancel_event.clear()
+        self.trace("accept_started", edit=e.id, out=str(out), mode=mode)
+
+        def progress(done, total, stage):
+            self.post(lambda: self._progress(done / total, f"Accepting ({stage}): {done}/{total}"))
+
+        def job():
+            t0 = time.perf_counter()
+            try:
+                edit_json, rep = act.accept(seq, obj, n, out, mode, progress, self.cancel_event.is_set)
+            except act.Cancelled:
+                self.post(lambda: self._busy_ended("Accept cancelled; the edit is still in progress", "cancelled"))
+                return
+            except Exception as err:
+                log.error("accept failed:\n%s", traceback.format_exc())
+                msg = f"Accept failed: {act.describe_error(err)}"
+                self.post(lambda: self._busy_ended(msg, "failed"))
+                return
+            ms = (time.perf_counter() - t0) * 1e3
+            self.post(lambda: self._accepted(S.AcceptedEdit(edit_json, str(out), rep), ms))
+        self.solver.submit("accept", job)
+        self._after(True)
+
+    def _progress(self, value: float, text: str) -> None:
+        if self.state.busy:
+            self.state.progress, self.state.progress_text = value, text
+
+    def _busy_ended(self, msg: str, why: str) -> None:
+        S.busy_ended(self.state, msg)
+        self.trace("busy_ended", why=why, message=msg, stalls=dict(self.stalls))
+        self._after(False)
+
+    def _accepted(self, a: S.AcceptedEdit, ms: float) -> None:
+        S.accept_finished(self.state, a)
+        self.trace("accepted", sequence=a.sequence, ms=ms, report=a.report, stalls=dict(self.stalls))
+        self.autosave()
+        self._after(True)
+
+    def simulate(self, scene) -> None:
+        st = self.state
+        out = Path(st.work_dir) / Path(scene.name).stem
+        if out.exists():
+            out = act.new_out(st.work_dir, out.name)
+        st.busy, st.progress, st.progress_text = "simulate", 0.0, f"Simulating {scene.name}: 0/{scene.frames}"
+        S.say(st, f"Simulating {scene.name} into {out} …")
+        self.cancel_event.clear()
+        self.trace("simulate_started", out=str(out), frames=scene.frames)
+
+        def progress(done, total):
+            def upd():
+                if self.state.root != str(out):
+                    self.open_sequence(str(out))
+                    self.state.busy = "simulate"
+                else:
+                    S.frames_grew(self.state, done, done >= total)
+                self._progress(done / total, f"Simulating {scene.name}: {done}/{total} frames")
+            self.post(upd)
+
+        def job():
+            t0 = time.perf_counter()
+            try:
+                act.simulate_scene(scene, out, progress, self.cancel_event.is_set)
+            except act.Cancelled:
+                self.post(lambda: self._busy_ended("Simulation cancelled; the frames so far are shown", "cancelled"))
+                return
+            except Exception as err:
+                log.error("simulation failed:\n%s", traceback.format_exc())
+                msg = f"Simulation failed: {act.describe_error(err)}"
+                self.post(lambda: self._busy_ended(msg, "failed"))
+                return
+            ms = (time.perf_counter() - t0) * 1e3
+
+            def done():
+                S.frames_grew(self.state, scene.frames, True)
+                S.busy_ended(self.state, f"Simulated {scene.name}: {scene.frames} frames in {ms / 1e3:.1f} s")
+                self.trace("simulated", out=str(out), ms=ms, stalls=dict(self.stalls))
+                self._after(True)
+            self.post(done)
+        self.solver.submit("simulate", job)
+        self._after(True)
+
+    def replay(self, edits) -> None:
+        """Apply a session's edits one after another (one new sequence each, so each can be undone)."""
+        st = self.state
+        root, work = st.root, st.work_dir
+        S.replay_started(st, len(edits))
+        self.cancel_event.clear()
+
+        def job():
+            cur = root
+            for i, e in enumerate(edits):
+                out = act.new_out(work, "edit")
+
+                def progress(done, total, stage, i=i):
+                    self.post(lambda: self._progress((i + done / total) / len(edits),
+                                                     f"Replaying edit {i + 1}/{len(edits)}: {done}/{total}"))
+                try:
+                    objs, rep = act.apply_edits(cur, [e], out, "full", progress, self.cancel_event.is_set)
+                except act.Cancelled:
+                    self.post(lambda: self._busy_ended("Replay cancelled", "cancelled"))
+                    return
+                except Exception as err:
+                    log.error("replay failed:\n%s", traceback.format_exc())
+                    msg = f"Replay failed at edit {i + 1}: {act.describe_error(err)}"
+                    self.post(lambda msg=msg: self._busy_ended(msg, "failed"))
+                    return
+                a = S.AcceptedEdit(objs[0], str(out), rep["edits"][0])
+                self.post(lambda a=a: S.replay_added(self.state, a))
+                cur = out
+            self.post(lambda: self._busy_ended(f"Replayed {len(edits)} edit(s)", "replayed"))
+        self.solver.submit("replay", job)
+        self._after(True)
+
+    # ------------------------------------------------------------------ events

@@ -81,7 +81,7 @@ def apply_edit(model, x: torch.Tensor, edit: Edit, index: int = 0, source: str =
         controls = controls_for(edit, model, frame, index, source)
         lift_ms = (time.perf_counter() - t0) * 1e3
         res = edit_keyframe(model, x, controls, edit.params, frame=frame)
-        res.report["preprocess_and_lift_ms"] = lift_ms
+        res.report["preprocess_ms"] = lift_ms          # preprocessing + lifting / patch loading
     rep = res.report
     if edit.solution is None:
         ok = (torch.isfinite(res.x).all() and rep["objective_after"] < rep["objective_before"] * (1 - 1e-6))

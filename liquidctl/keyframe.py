@@ -91,13 +91,16 @@ def warp(model: Model, params: EditParams, theta: torch.Tensor, x: torch.Tensor,
 def edit_keyframe(model: Model, x: torch.Tensor, controls: list[Control], params: EditParams,
                   theta: torch.Tensor | None = None, frame: Frame | None = None) -> KeyframeResult:
     """Algorithm 1 on frame particles x (N, d) m. With ``theta`` given the solve is skipped (replay)."""
-    t0 = time.perf_counter()
     if theta is None:
-        frame = frame if frame is not None else preprocess(model, x)
-        t1 = time.perf_counter()
+        preprocess_ms = None
+        if frame is None:                 # callers that preprocess (and lift) themselves report that time
+            t0 = time.perf_counter()
+            frame = preprocess(model, x)
+            preprocess_ms = (time.perf_counter() - t0) * 1e3
         theta, rep = solve_controls(model, frame, controls, params)
         solve = rep.as_dict()
-        solve["preprocess_ms"] = (t1 - t0) * 1e3
+        if preprocess_ms is not None:
+            solve["preprocess_ms"] = preprocess_ms
     else:
         solve = {"status": "replayed"}
     t2 = time.perf_counter()

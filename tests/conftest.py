@@ -12,3 +12,13 @@ def device(request):
     if dev.startswith("cuda") and not torch.cuda.is_available():
         pytest.skip("CUDA not available")
     return torch.device(dev)
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """One torch thread for a module of many small solves: on the shared 2-core machine every small op
+    costs milliseconds of thread synchronisation with 2 threads (exp of 2,700 doubles: 8 ms vs 8 µs)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -14,15 +14,7 @@ from liquidctl.render import Camera, project
 from sim.scene import parse_scene, seed_particles
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    # On the shared 2-core test machine every small torch op costs ~8 ms of thread
-    # synchronisation with 2 threads (measured: exp of 2,700 doubles 8 ms vs 8 µs with 1),
-    # which makes these solves 5-10x slower. Restored afterwards.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def scene_from(text):

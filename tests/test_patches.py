@@ -15,13 +15,7 @@ from sim.levelset import particle_levelset, redistance
 from sim.scene import parse_scene, seed_particles
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    # see tests/test_lift.py: 2 torch threads on the shared 2-core machine make small ops ~1000x slower
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 H = 0.05

@@ -120,7 +120,8 @@ class Editor(Jobs):
         self._last_tick = self._first_tick = None
         self._view_wanted = None
         self._redraw_until = self._last_redraw = 0.0
-        self.stalls = {"max_ms": 0.0, "max_busy_ms": 0.0, "count_over_100ms_busy": 0, "busy_ticks": 0}
+        self.stalls = {"max_ms": 0.0, "max_idle_ms": 0.0, "max_busy_ms": 0.0, "count_over_100ms_busy": 0,
+                       "busy_ticks": 0}
         self._play_next = 0.0
         self._play_shown = None
         self.play_intervals: list = []
@@ -700,13 +701,16 @@ class Editor(Jobs):
             if os.environ.get("LIQUIDCTL_GUI_DEBUG") and gap > 100:
                 self.trace("gap", ms=gap, last_tick_ms=getattr(self, "_tick_ms", None))
             self.stalls["max_ms"] = max(self.stalls["max_ms"], gap)
-            working = st.busy is not None or (st.edit is not None and st.edit.solving)
+            solving = st.edit is not None and st.edit.solving
+            working = st.busy is not None or solving or self.solver.running is not None
             if working:
                 self.stalls["busy_ticks"] += 1
                 self.stalls["max_busy_ms"] = max(self.stalls["max_busy_ms"], gap)
                 if gap > STALL_MS:
                     self.stalls["count_over_100ms_busy"] += 1
-                    self.trace("stall", ms=gap, busy=st.busy, solving=bool(st.edit and st.edit.solving))
+                    self.trace("stall", ms=gap, busy=st.busy, solving=solving, job=self.solver.running)
+            elif self.loader.running is None:
+                self.stalls["max_idle_ms"] = max(self.stalls["max_idle_ms"], gap)
         self._last_tick = now
         for what, since, eid in self._await_draw:
             drawn = (now - self._release_t) * 1e3 if self._release_t else None

@@ -47,9 +47,12 @@ class Jobs:
         key = (seq, frame)
         p = self._prep.get(key)
         if p is None:
+            t0 = time.perf_counter()
             proj = act.project(seq)
             p = act.prepare(proj.model, proj.frame_x(frame))
             self._prep[key] = p
+            self.trace("prepared", sequence=seq, frame=frame, ms=(time.perf_counter() - t0) * 1e3,
+                       particles=len(p.x), preview=len(p.preview))
             while len(self._prep) > 4:
                 self._prep.popitem(last=False)
         return p

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 import time
@@ -22,6 +21,7 @@ import pytest
 
 from gui import actions as act
 from gui import state as S
+from gui.driver import Window, have_display_tools, start_xvfb
 from liquidctl.render import Camera, default_camera, project
 from liquidctl.simulate import simulate
 from sim.scene import load_scene
@@ -210,8 +210,7 @@ def test_3d_strokes_are_lifted_onto_the_liquid(tmp_path):
 def _have_display_tools() -> bool:
     import importlib.util
 
-    return all(shutil.which(t) for t in ("Xvfb", "xdotool", "import", "convert")) and \
-        importlib.util.find_spec("open3d") is not None
+    return have_display_tools() and importlib.util.find_spec("open3d") is not None
 
 
 needs_x = pytest.mark.skipif(not _have_display_tools(), reason="needs Xvfb, xdotool and imagemagick")
@@ -219,111 +218,13 @@ needs_x = pytest.mark.skipif(not _have_display_tools(), reason="needs Xvfb, xdot
 
 @pytest.fixture(scope="module")
 def xvfb():
-    r, w = os.pipe()
-    proc = subprocess.Popen(["Xvfb", "-displayfd", str(w), "-screen", "0", "1280x800x24", "-nolisten", "tcp"],
-                            pass_fds=(w,), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    os.close(w)
-    num = b""
-    while not num.endswith(b"\n"):
-        ch = os.read(r, 1)
-        if not ch:
-            break
-        num += ch
-    os.close(r)
-    if not num.strip():
-        proc.kill()
+    started = start_xvfb()
+    if started is None:
         pytest.skip("Xvfb did not start")
-    yield f":{num.decode().strip()}"
+    proc, display = started
+    yield display
     proc.terminate()
     proc.wait(10)
-
-
-class Window:
-    """A running editor process, its trace, and xdotool on its window."""
-
-    def __init__(self, display, args, tmp, name="gui"):
-        self.env = dict(os.environ, DISPLAY=display, LIQUIDCTL_GUI_TRACE=str(tmp / f"{name}.trace.jsonl"))
-        self.trace_path = Path(self.env["LIQUIDCTL_GUI_TRACE"])
-        self.err_path = tmp / f"{name}.stderr"
-        self.proc = subprocess.Popen([PY, "-m", "gui", *map(str, args)], cwd=ROOT, env=self.env,
-                                     stdout=subprocess.DEVNULL, stderr=open(self.err_path, "w"))
-        self.seen = 0
-        self.wid = None
-        t0 = time.time()
-        while time.time() - t0 < 60 and self.wid is None:
-            r = self.xdo("search", "--pid", str(self.proc.pid), "--name", "liquidctl editor", check=False)
-            if r.stdout.strip():
-                self.wid = r.stdout.split()[0]
-            elif self.proc.poll() is not None:
-                raise AssertionError(f"editor exited: {self.err_path.read_text()[-2000:]}")
-            else:
-                time.sleep(0.3)
-        assert self.wid, "no editor window"
-        self.layout = self.wait("layout")
-
-    def xdo(self, *args, check=True):
-        return subprocess.run(["xdotool", *args], env=self.env, capture_output=True, text=True, check=check)
-
-    def events(self):
-        if not self.trace_path.exists():
-            return []
-        return [json.loads(line) for line in self.trace_path.read_text().splitlines() if line.strip()]
-
-    def wait(self, event, pred=lambda e: True, timeout=90.0, new=True):
-        """The next trace event named ``event`` (after the last one waited for) that satisfies ``pred``."""
-        t0 = time.time()
-        while time.time() - t0 < timeout:
-            evs = self.events()
-            for i in range(self.seen if new else 0, len(evs)):
-                if evs[i]["event"] == event and pred(evs[i]):
-                    self.seen = i + 1
-                    return evs[i]
-            if self.proc.poll() is not None:
-                raise AssertionError(f"editor exited while waiting for {event}: {self.err_path.read_text()[-3000:]}")
-            time.sleep(0.1)
-        raise AssertionError(f"timed out waiting for {event}; last events: {self.events()[-5:]}")
-
-    def key(self, *keys):
-        for k in keys:
-            mods = k.split("+")[:-1]
-            base = k.split("+")[-1]
-            for m in mods:
-                self.xdo("keydown", "--window", self.wid, m)
-            self.xdo("key", "--window", self.wid, base)
-            for m in reversed(mods):
-                self.xdo("keyup", "--window", self.wid, m)
-            time.sleep(0.15)
-
-    def drag(self, pts):
-        """Press at pts[0], move through the rest, release (window pixel coordinates)."""
-        start = ["mousemove", "--window", self.wid, str(pts[0][0]), str(pts[0][1])]
-        cmd = start + ["sleep", "0.2"] + start + ["sleep", "0.1", "mousedown", "1"]     # the press where it lands
-        for x, y in pts[1:]:
-            cmd += ["sleep", "0.03", "mousemove", "--window", self.wid, str(x), str(y)]
-        cmd += ["sleep", "0.05", "mouseup", "1"]
-        self.xdo(*cmd)
-
-    def shot(self, path=None) -> np.ndarray:
-        """The window as an (H, W, 3) uint8 array (ImageMagick's import, read as PPM)."""
-        time.sleep(0.8)                                            # let the window draw what it was told
-        raw = subprocess.run(["import", "-window", self.wid, "-depth", "8", "ppm:-"], env=self.env, capture_output=True,
-                             check=True).stdout
-        img = _ppm(raw)
-        if path is not None:
-            subprocess.run(["import", "-window", self.wid, str(path)], env=self.env, check=True)
-        return img
-
-    def close(self, timeout=60):
-        try:
-            return self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            raise
-
-    def kill(self):
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(10)
 
 
 @pytest.fixture
@@ -333,24 +234,6 @@ def windows():
     yield started
     for w in started:
         w.kill()
-
-
-def _ppm(raw: bytes) -> np.ndarray:
-    parts, pos = [], 0
-    while len(parts) < 4:
-        while raw[pos:pos + 1].isspace():
-            pos += 1
-        if raw[pos:pos + 1] == b"#":
-            pos = raw.index(b"\n", pos) + 1
-            continue
-        end = pos
-        while not raw[end:end + 1].isspace():
-            end += 1
-        parts.append(raw[pos:end])
-        pos = end
-    w, h = int(parts[1]), int(parts[2])
-    assert parts[0] == b"P6" and int(parts[3]) == 255, parts
-    return np.frombuffer(raw[pos + 1:pos + 1 + w * h * 3], np.uint8).reshape(h, w, 3)
 
 
 def world_to_window(win: Window, cam: Camera, pts) -> list:

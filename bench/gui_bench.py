@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import statistics
 import sys
 import tempfile
@@ -78,6 +79,7 @@ def main(argv=None):
     ap.add_argument("--resolution", type=int, default=74)
     ap.add_argument("--play-seconds", type=float, default=6.0)
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "gui.json"))
+    ap.add_argument("--trace", help="keep the window's JSON-lines trace here")
     args = ap.parse_args(argv)
     if not have_display_tools():
         sys.exit("gui_bench: needs Xvfb, xdotool and ImageMagick (make system)")
@@ -94,6 +96,8 @@ def main(argv=None):
                 res = drive(win, args.play_seconds)
             finally:
                 win.kill()
+                if args.trace:
+                    shutil.copy(win.trace_path, args.trace)
         finally:
             xvfb.terminate()
             xvfb.wait(10)

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import tempfile
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -357,10 +357,12 @@ def clip_inside(points: np.ndarray, size) -> np.ndarray:
 @dataclass
 class FrameView:
     """Display data of one frame: particles (N, d) m and the liquid surface (vertices (V, 3) m,
-    triangles (T, 3)) or None."""
+    triangles (T, 3)) or None. ``geometry`` caches what the window built from them (its scene
+    objects, keyed by the view toggles), so a worker can build it before the frame is shown."""
 
     x: np.ndarray
     mesh: tuple | None
+    geometry: dict = field(default_factory=dict)
 
 
 def frame_view(model, x: np.ndarray, surface: bool = True) -> FrameView:

@@ -147,6 +147,7 @@ class Editor(Jobs):
         self.scene = gui.SceneWidget()
         self.scene.scene = rendering.Open3DScene(w.renderer)
         self.scene.scene.set_background(sv.background())
+        self.scene.scene.view.set_post_processing(False)       # tone mapping + FXAA: ~40 ms a frame on lavapipe
         self.scene.scene.show_axes(False)
         self.scene.scene.set_lighting(rendering.Open3DScene.LightingProfile.NO_SHADOWS,
                                       np.array([-0.35, -1.0, -0.55], np.float32))
@@ -302,10 +303,10 @@ class Editor(Jobs):
             liquid_key, liquid = base + toggles, self.view(*base)
             ghost_src = (st.parent_sequence, f) if st.parent_sequence else None
         if liquid is not None:
-            changed |= self._set_layer("liquid", liquid_key, lambda: sv.frame_geometry(liquid, dim, size, *toggles))
+            changed |= self._set_layer("liquid", liquid_key, lambda: self.geometry(liquid, toggles))
         ghost = self.view(*ghost_src) if st.ghost and ghost_src else None
         changed |= self._set_layer("ghost", None if ghost is None else ghost_src + toggles,
-                                   lambda: sv.frame_geometry(ghost, dim, size, *toggles, ghost=True))
+                                   lambda: self.geometry(ghost, toggles, ghost=True))
         pv = st.preview if e is not None else None
         changed |= self._set_layer("preview", None if pv is None else ("preview", e.id, id(pv)),
                                    lambda: [(sv.point_cloud(pv, dim, size, "preview", sv.PREVIEW_RGB), "preview")])
@@ -318,6 +319,20 @@ class Editor(Jobs):
             changed |= self._set_layer("stroke", None, list)
         if changed:
             self.scene.force_redraw()
+
+    def geometry(self, view, toggles=None, ghost: bool = False) -> list:
+        """The scene objects of a FrameView for the view toggles (surface, particles), built once.
+
+        Workers call this right after making the FrameView, so the GUI thread only adds the objects
+        (building and shading a 3D surface costs tens of milliseconds)."""
+        st = self.state
+        if toggles is None:
+            toggles = (st.show_surface, st.show_particles)
+        key = (*toggles, ghost)
+        g = view.geometry.get(key)
+        if g is None:
+            g = view.geometry[key] = sv.frame_geometry(view, st.dim, st.size, *toggles, ghost=ghost)
+        return g
 
     def _stroke_geometry(self, e: S.PendingEdit, pts: list) -> list:
         st = self.state
@@ -362,6 +377,7 @@ class Editor(Jobs):
         try:
             p = act.project(seq)
             v = act.frame_view(p.model, p.frame_x(frame))
+            self.geometry(v)
         except Exception as err:                            # a torn or missing frame: say so, keep going
             msg = act.describe_error(err)
             self.post(lambda: S.say(self.state, f"Cannot show frame {frame}: {msg}"))

@@ -4,6 +4,14 @@ Liquid surfaces and solids are ``open3d.t.geometry.TriangleMesh`` (the
 legacy mesh renders ~100x slower on lavapipe, see liquidctl.render), strokes
 ``LineSet`` with the ``unlitLine`` shader. 2D scenes lie in the z = 0 plane,
 viewed from +z; each layer sits a little in front of the one below it.
+
+3D surfaces are drawn unlit with their shading baked into vertex colours
+(:func:`shade`: one diffuse light and a highlight for a view from the
+default camera's side). On a CPU rasteriser Filament's lit shader costs
+~250 ms for a window-sized frame against ~10 ms for the unlit one
+(measured offscreen, 1000×760, lavapipe), and the window must keep
+drawing while a solve runs; the final renders of ``liquidctl render``
+keep the lit shader.
 """
 from __future__ import annotations
 
@@ -21,6 +29,7 @@ from liquidctl.render import (
     WATER_RGB_2D,
     _as3,
     _tensor_mesh,
+    default_camera,
 )
 
 STROKE_RGB = {"free_surface": (0.95, 0.15, 0.10), "boundary": (0.10, 0.70, 0.20),
@@ -47,16 +56,13 @@ def materials(dim: int, point_size: float = 4.0, line_width: float = 3.0) -> dic
             setattr(m, k, v)
         return m
 
-    lit = "defaultLit" if dim == 3 else "defaultUnlit"
-    water = mat(lit, WATER_RGB if dim == 3 else WATER_RGB_2D)
-    if dim == 3:
-        water.base_roughness, water.base_reflectance = 0.25, 0.6
+    white = (1.0, 1.0, 1.0)                        # 3D surfaces carry their colour per vertex
     return {
-        "water": water,
+        "water": mat("defaultUnlit", white if dim == 3 else WATER_RGB_2D),
         # (Open3D 0.20's defaultUnlitTransparency segfaults on add_geometry; the lit one works)
         "ghost": mat("defaultLitTransparency", GHOST_RGB, alpha=0.35),
         "ghost_points": mat("defaultUnlit", (1.0, 1.0, 1.0), point_size=max(1.0, point_size - 1)),
-        "solid": mat(lit, SOLID_RGB if dim == 3 else SOLID_RGB_2D),
+        "solid": mat("defaultUnlit", white if dim == 3 else SOLID_RGB_2D),
         "points": mat("defaultUnlit", (1.0, 1.0, 1.0), point_size=point_size),
         "preview": mat("defaultUnlit", (1.0, 1.0, 1.0), point_size=point_size + 3),
         "lifted": mat("defaultUnlit", (1.0, 1.0, 1.0), point_size=point_size + 1),
@@ -79,9 +85,32 @@ def point_cloud(x, dim: int, size, layer: str, color) -> o3d.geometry.PointCloud
     return pc
 
 
-def surface(mesh, dim: int, size, layer: str = "liquid"):
+#: unit vector toward the light of the baked shading (world, y up)
+LIGHT = np.array([-0.35, 1.0, 0.55]) / np.linalg.norm([-0.35, 1.0, 0.55])
+
+
+def shade(mesh, rgb, size) -> None:
+    """Bake Lambert shading plus a Blinn highlight into ``mesh``'s vertex colours (in place).
+
+    colour = rgb·(0.3 + 0.7 max(0, n·l)) + 0.45 max(0, n·h)^40, l = :data:`LIGHT`,
+    h the half vector of l and the direction toward the default camera of a domain of ``size``.
+    """
+    cam = default_camera(3, size, 4, 3)
+    v = np.subtract(cam.eye, cam.target)
+    h = LIGHT + v / np.linalg.norm(v)
+    h /= np.linalg.norm(h)
+    n = mesh.vertex.normals.numpy().astype(np.float64)
+    c = np.asarray(rgb, np.float64) * (0.3 + 0.7 * np.clip(n @ LIGHT, 0, 1))[:, None] \
+        + 0.45 * (np.clip(n @ h, 0, 1) ** 40)[:, None]
+    mesh.vertex.colors = o3d.core.Tensor(np.clip(c, 0, 1).astype(np.float32))
+
+
+def surface(mesh, dim: int, size, layer: str = "liquid", rgb=WATER_RGB):
     verts, tris = mesh
-    return _tensor_mesh(_z(verts, dim, layer, size), tris)
+    m = _tensor_mesh(_z(verts, dim, layer, size), tris)
+    if dim == 3 and layer != "ghost":
+        shade(m, rgb, size)
+    return m
 
 
 def polyline(points, dim: int, size, color, layer: str = "stroke") -> o3d.geometry.LineSet:
@@ -129,7 +158,7 @@ def box(dim: int, size) -> o3d.geometry.LineSet:
 
 def solid(mesh, dim: int, size):
     verts, tris = mesh
-    return _tensor_mesh(_z(verts, dim, "solid", size), np.asarray(tris, np.int32))
+    return surface((verts, np.asarray(tris, np.int32)), dim, size, "solid", SOLID_RGB)
 
 
 def frame_geometry(view, dim: int, size, surface_on: bool, particles_on: bool, ghost: bool = False) -> list:

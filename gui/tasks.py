@@ -83,6 +83,8 @@ class Jobs:
             if out is None:
                 return
             result = act.frame_view(proj.model, out.x) if out.x is not None else None
+            if result is not None:
+                self.geometry(result)
         except act.GuiInputError as err:
             msg = f"Cannot solve: {err}"
             self.post(lambda: self._solve_failed(snap, msg))

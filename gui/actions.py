@@ -201,14 +201,41 @@ def clip_to_domain(points: np.ndarray, size) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- edits as session JSON
+def read_patch(path) -> tuple[np.ndarray, np.ndarray]:
+    """A patch file as it is, for placing it: (vertices (V, 3), faces (F, 3)); raises GuiInputError."""
+    from liquidctl.patches import PatchError, read_mesh
+
+    try:
+        return read_mesh(Path(path).expanduser().resolve())
+    except PatchError as err:
+        raise GuiInputError(str(err)) from None
+
+
+def patch_anchor(cam: Camera, view, size) -> np.ndarray:
+    """Where a new patch goes: the liquid surface under the view's centre (the first hit of that ray
+    on ``view.mesh``, a FrameView's surface), else the middle of the domain. (3,) metres."""
+    from liquidctl.lift import RayScene
+
+    centre = np.asarray(size, dtype=np.float64) / 2
+    if view is None or view.mesh is None:
+        return centre
+    o, d = pixel_rays(cam, [[0.5 * (cam.width - 1), 0.5 * (cam.height - 1)]])
+    t, _ = RayScene({"liquid": view.mesh}).intersect(o, d)
+    return o[0] + t[0] * d[0] if np.isfinite(t[0]) else centre
+
+
 def edit_object(e: PendingEdit, size) -> dict:
     """The session JSON of an edit in progress, world-point form (docs/formats.md).
 
     Points are clamped into the domain; a stroke's points inside solids are
-    dropped (the session refuses both).
+    dropped (the session refuses both). A patch is its mesh file and 4×4 transform.
     """
-    pts = clip_to_domain([p for p in e.points if p is not None], size).round(6)
     obj = {"frame": int(e.frame), "kind": e.kind}
+    if e.kind == "patch":
+        obj.update(mesh=e.patch.mesh, transform=e.patch.transform().round(9).tolist(), target=e.target)
+        params = param_overrides(e.params, e.frame)
+        return dict(obj, params=params) if params else obj
+    pts = clip_to_domain([p for p in e.points if p is not None], size).round(6)
     if e.kind == "stroke":
         obj.update(target=e.target, points=pts.tolist())
     else:
@@ -309,7 +336,7 @@ def finalize_edit(e: PendingEdit, model, frame, n_frames: int) -> Finalized:
     """
     h = model.grid.dx
     obj = drop_in_solids(edit_object(e, model.grid.size), model)
-    if model.grid.dim == 3 and e.camera:
+    if model.grid.dim == 3 and e.camera and e.kind != "patch":
         screen = screen_object(e)
         try:
             edit = check_edit(screen, model, n_frames)

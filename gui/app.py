@@ -41,6 +41,7 @@ import numpy as np
 import open3d.visualization.gui as gui
 from open3d.visualization import rendering
 
+from liquidctl.patches import FORMATS as PATCH_FORMATS
 from liquidctl.render import default_camera
 
 from . import actions as act
@@ -83,7 +84,7 @@ def _json_default(o):
 
 
 KEY_TOOLS = {gui.KeyName.C: "camera", gui.KeyName.S: "free_surface", gui.KeyName.B: "boundary",
-             gui.KeyName.M: "medial", gui.KeyName.D: "drag"}
+             gui.KeyName.M: "medial", gui.KeyName.D: "drag", gui.KeyName.P: "patch"}
 CTRL_KEYS = (gui.KeyName.LEFT_CONTROL, gui.KeyName.RIGHT_CONTROL)
 SHIFT_KEYS = (gui.KeyName.LEFT_SHIFT, gui.KeyName.RIGHT_SHIFT)
 MENU_OPEN, MENU_SAVE, MENU_QUIT, MENU_UNDO, MENU_REDO, MENU_SOLVE, MENU_ACCEPT, MENU_GHOST, MENU_RESET = range(1, 10)
@@ -91,6 +92,10 @@ SOLVE_DEBOUNCE_S = 0.25
 STALL_MS = 100.0
 STARTUP_S = 1.5            # stalls are not counted while the window starts (Filament compiles its shaders)
 REDRAW_FOR_S, REDRAW_EVERY_S = 0.4, 0.1
+DIALOG_ENTER_S = 0.4           # > a click's press-to-release time
+DIALOGS = {"open": ("Open", "A sequence (its folder or manifest.json), a session (.json) for the open "
+                            "sequence, a scene (.toml) to simulate, or a mesh patch"),
+           "patch": ("Load a mesh patch", "An OBJ, PLY or STL mesh the liquid surface should take the shape of")}
 
 
 class Editor(Jobs):
@@ -109,7 +114,8 @@ class Editor(Jobs):
         self._static_for = None
         self._mats = None
         self._ctrl = self._shift = False
-        self._dialog = False
+        self._dialog = None                           # "open" | "patch" while a dialog is shown
+        self._dialog_text = self._dialog_value = self._dialog_submit_due = None
         self._view_size = None
         self._cam2d = None
         self._pan_from = None
@@ -134,7 +140,7 @@ class Editor(Jobs):
         self.window.set_on_key(self._on_key)
         self.window.set_on_tick_event(self._on_tick)
         self.window.set_on_close(self._on_close)
-        for mid, fn in ((MENU_OPEN, self.open_dialog), (MENU_SAVE, self.save), (MENU_QUIT, self.quit),
+        for mid, fn in ((MENU_OPEN, lambda: self.open_dialog("open")), (MENU_SAVE, self.save), (MENU_QUIT, self.quit),
                         (MENU_UNDO, self.undo), (MENU_REDO, self.redo), (MENU_SOLVE, self.request_solve),
                         (MENU_ACCEPT, self.accept), (MENU_GHOST, lambda: self.toggle("ghost")),
                         (MENU_RESET, self.reset_view)):
@@ -313,7 +319,8 @@ class Editor(Jobs):
         se = st.edit if st.edit is not None and st.edit.frame == f else None
         if se is not None:
             pts = [p for p in se.points if p is not None]
-            key = ("stroke", se.id, len(pts), se.drawing, se.solved_revision, id(se.lifted))
+            key = ("stroke", se.id, len(pts), se.drawing, se.solved_revision, id(se.lifted),
+                   se.revision if se.kind == "patch" else None)
             changed |= self._set_layer("stroke", key, lambda: self._stroke_geometry(se, pts))
         else:
             changed |= self._set_layer("stroke", None, list)
@@ -337,14 +344,16 @@ class Editor(Jobs):
     def _stroke_geometry(self, e: S.PendingEdit, pts: list) -> list:
         st = self.state
         out = []
-        if len(pts) >= 2:
+        if e.kind == "patch":
+            out.append((sv.wireframe(e.patch.world(), e.patch.faces, sv.STROKE_RGB["patch"]), "stroke"))
+        elif len(pts) >= 2:
             color = sv.STROKE_RGB["drag" if e.kind == "drag" else e.target]
             if e.kind == "drag":
                 view_dir = self.camera().basis()[2]
                 out.append((sv.arrow(pts[0], pts[-1], st.dim, st.size, color, view_dir), "stroke"))
             else:
                 out.append((sv.polyline(pts, st.dim, st.size, color), "stroke"))
-        if e.lifted is not None and st.dim == 3 and len(e.lifted):
+        if e.lifted is not None and st.dim == 3 and len(e.lifted) and e.solved_revision == e.revision:
             out.append((sv.point_cloud(e.lifted, st.dim, st.size, "stroke", sv.LIFTED_RGB), "lifted"))
         return out
 
@@ -426,9 +435,55 @@ class Editor(Jobs):
 
     # ------------------------------------------------------------------ actions
     def set_tool(self, tool: str) -> None:
-        self._after(S.set_tool(self.state, tool))
-        self.trace("tool", tool=tool)
+        ok = S.set_tool(self.state, tool)
+        self._after(ok)
+        self.trace("tool", tool=tool, ok=ok)
+        if ok and tool == "patch" and self.state.loaded and S.patch_edit(self.state) is None:
+            self.open_dialog("patch")
         self.prepare_ahead()
+
+    def set_patch_field(self, name: str, value) -> None:
+        if S.set_patch_field(self.state, name, value):
+            self._patch_changed("field")
+        self.apply_state()
+
+    def _patch_changed(self, how: str) -> None:
+        e = self.state.edit
+        self.trace("patch_placed", how=how, transform=e.patch.transform(), revision=e.revision)
+        if self.state.auto_solve:
+            self._solve_due = time.perf_counter() + SOLVE_DEBOUNCE_S
+
+    def open_patch(self, path: str) -> None:
+        """Read a mesh patch (on the loader thread) and make it the edit in progress, placed on the liquid
+        surface under the view's centre at a first scale (gui.state.fit_scale)."""
+        st = self.state
+        if not st.loaded:
+            return self._after(S.refuse(st, "Mesh patch: no frame loaded"))
+        if st.dim != 3:
+            return self._after(S.refuse(st, "Mesh patches are for 3D scenes"))
+        cam, view = self.camera(), self.view(st.sequence, st.frame)
+        size, dx = st.size, act.project(st.root).model.grid.dx
+
+        def job():
+            try:
+                V, F = act.read_patch(path)
+                anchor = act.patch_anchor(cam, view, size)
+            except act.GuiInputError as err:
+                msg = f"Patch not loaded: {err}"
+                self.post(lambda: self._after(S.refuse(self.state, msg)))
+                return
+            pl = S.Placement(str(Path(path).expanduser().resolve()), V, F, anchor, scale=S.fit_scale(V, size, dx))
+
+            def done():
+                if S.begin_patch(self.state, pl, act.camera_dict(cam)):
+                    self._patch_dir = str(Path(pl.mesh).parent)
+                    self.trace("patch_loaded", path=pl.mesh, vertices=len(V), faces=len(F), position=pl.position,
+                               scale=pl.scale, transform=pl.transform())
+                    self._release_t = time.perf_counter()
+                    if self.state.auto_solve:
+                        self.request_solve()
+            self.post(done)
+        self.loader.submit("patch", job)
 
     def prepare_ahead(self) -> None:
         """With a drawing tool on a paused frame, preprocess it (§4) before the stroke ends, so the first
@@ -563,22 +618,75 @@ class Editor(Jobs):
                 return self._after(S.refuse(st, f"Not opened: {err}"))
             self.replay(edits)
 
-    def open_dialog(self) -> None:
-        dlg = gui.FileDialog(gui.FileDialog.OPEN, "Open a sequence (manifest.json), session (.json) or scene (.toml)",
-                             self.window.theme)
-        dlg.add_filter(".json .toml", "Sequences, sessions, scenes")
-        dlg.add_filter("", "All files")
-
-        def done(path):
-            self._close_dialog()
-            self.open_path(path)
-        dlg.set_on_cancel(self._close_dialog)
-        dlg.set_on_done(done)
-        self._dialog = True
+    def open_dialog(self, kind: str = "open") -> None:
+        """Ctrl+O / P: a path field (type or paste a path, Enter opens it) with Browse... for a file dialog."""
+        title, prompt = DIALOGS[kind]
+        em = self.em
+        dlg = gui.Dialog(title)
+        col = gui.Vert(0.5 * em, gui.Margins(em, em, em, em))
+        col.add_child(gui.Label(prompt))
+        text = gui.TextEdit()
+        start = getattr(self, "_patch_dir", None) if kind == "patch" else None
+        if start is None:
+            start = str(Path(self.state.root).resolve().parent) if self.state.root else os.getcwd()
+        text.text_value = self._dialog_value = start.rstrip(os.sep) + os.sep
+        text.set_on_text_changed(self._dialog_typed)
+        text.set_on_value_changed(self._dialog_entered)
+        col.add_child(text)
+        row = gui.Horiz(0.5 * em)
+        buttons = {}
+        for name, label, fn in (("browse", "Browse...", lambda: self._browse(kind)),
+                                ("open", "Open", self._submit_dialog), ("cancel", "Cancel", self._close_dialog)):
+            b = gui.Button(label)
+            b.set_on_clicked(fn)
+            buttons[name] = b
+            row.add_child(b)
+        col.add_child(row)
+        dlg.add_child(col)
+        self._dialog, self._dialog_text, self._dialog_buttons, self._dialog_traced = kind, text, buttons, False
         self.window.show_dialog(dlg)
 
+    def _dialog_typed(self, text: str) -> None:
+        self._dialog_value = text
+
+    def _dialog_entered(self, text: str) -> None:
+        """The path field lost the keyboard after an edit: Enter, or a click elsewhere. The field
+        does not say which, so the submit waits a moment, and Cancel / Browse... call it off."""
+        self._dialog_value = text
+        self._dialog_submit_due = time.perf_counter() + DIALOG_ENTER_S
+
+    def _submit_dialog(self, path: str | None = None) -> None:
+        kind = self._dialog
+        self._dialog_submit_due = None
+        path = (path or self._dialog_value).strip()
+        self._close_dialog()
+        self.trace("dialog_done", kind=kind, path=path)
+        if not path:
+            return self._after(S.refuse(self.state, "No file named"))
+        if kind == "patch" or Path(path).suffix.lower() in PATCH_FORMATS:
+            self.open_patch(path)
+        else:
+            self.open_path(path)
+
+    def _browse(self, kind: str) -> None:
+        self._dialog_submit_due = None
+        self._dialog_text, self._dialog_buttons = None, {}
+        fd = gui.FileDialog(gui.FileDialog.OPEN, DIALOGS[kind][0], self.window.theme)
+        if kind == "patch":
+            fd.add_filter(".obj .ply .stl", "Meshes (OBJ, PLY, STL)")
+        else:
+            fd.add_filter(".json .toml .obj .ply .stl", "Sequences, sessions, scenes, meshes")
+        fd.add_filter("", "All files")
+        fd.set_on_cancel(self._close_dialog)
+        fd.set_on_done(self._submit_dialog)
+        self.window.close_dialog()
+        self.window.show_dialog(fd)
+
     def _close_dialog(self) -> None:
-        self._dialog = False
+        # no Python references to a closed dialog's widgets may outlive it (freeing them after the
+        # window is gone corrupts the heap at exit)
+        self._dialog = self._dialog_submit_due = self._dialog_text = None
+        self._dialog_buttons = {}
         self.window.close_dialog()
 
     def _on_key(self, ev) -> bool:
@@ -593,14 +701,16 @@ class Editor(Jobs):
         if not down:
             return False
         key, ctrl, shift = ev.key, self._ctrl, self._shift
-        if self._dialog:                              # keys belong to the dialog, except quit / close it
+        if self._dialog:                              # keys belong to the dialog, except quit / close / submit
             if ctrl and key == K.Q:
                 self.quit()
-                return True
-            if key == K.ESCAPE:
+            elif key == K.ESCAPE:
                 self._close_dialog()
-                return True
-            return False
+            elif key == K.ENTER and self._dialog_text is not None:       # the field is not focused
+                self._submit_dialog()
+            else:
+                return False
+            return True
         if ctrl:
             if key == K.Z:
                 self.redo() if shift else self.undo()
@@ -619,8 +729,6 @@ class Editor(Jobs):
             return True
         if key in KEY_TOOLS:
             self.set_tool(KEY_TOOLS[key])
-        elif key == K.P:
-            self._after(S.refuse(self.state, "Mesh patches (P) are not built yet"))
         elif key == K.ENTER:
             self.request_solve()
         elif key == K.A:
@@ -655,6 +763,8 @@ class Editor(Jobs):
             return self._camera_2d(ev, px)
         if st.tool == "camera" or ev.type == T.WHEEL:
             return R.IGNORED
+        if st.tool == "patch":
+            return self._patch_mouse(ev, px)
         if ev.type == T.BUTTON_DOWN:
             if not ev.is_button_down(gui.MouseButton.LEFT):
                 return R.CONSUMED
@@ -686,6 +796,53 @@ class Editor(Jobs):
             if ok and st.auto_solve:
                 self.request_solve()
         return R.CONSUMED
+
+    def _patch_mouse(self, ev, px):
+        """Patch tool: drag moves the patch in the plane facing the camera through its centre,
+        Shift+drag turns it (horizontal: about the view's up, vertical: about its right; 0.5°/pixel),
+        Ctrl+drag scales it (1 % per pixel, up and right grow)."""
+        T = gui.MouseEvent.Type
+        st = self.state
+        if ev.type == T.BUTTON_DOWN:
+            self._patch_drag = None
+            if not ev.is_button_down(gui.MouseButton.LEFT):
+                return gui.SceneWidget.EventCallbackResult.CONSUMED
+            e = S.patch_edit(st)
+            if e is None:
+                self._after(S.refuse(st, "No mesh patch on this frame: press P to load one"))
+            elif st.busy:
+                self._after(S.refuse(st, f"Busy ({st.busy}): wait or cancel"))
+            else:
+                shift = ev.is_modifier_down(gui.KeyModifier.SHIFT) or self._shift
+                ctrl = ev.is_modifier_down(gui.KeyModifier.CTRL) or self._ctrl
+                pl = e.patch
+                self._patch_drag = {"mode": "rotate" if shift else "scale" if ctrl else "move", "px": px,
+                                    "cam": self.camera(), "position": pl.position.copy(),
+                                    "rotation": pl.rotation.copy(), "scale": pl.scale}
+        elif ev.type == T.DRAG and getattr(self, "_patch_drag", None):
+            d = self._patch_drag
+            d["moved"] = True
+            du, dv = px[0] - d["px"][0], px[1] - d["px"][1]
+            cam = d["cam"]
+            if d["mode"] == "move":
+                fwd = cam.basis()[2]
+                a, b = act.pixels_to_plane(cam, [d["px"], px], d["position"], fwd)
+                S.place_patch(st, position=d["position"] + (b - a))
+            elif d["mode"] == "rotate":
+                right, up, _ = cam.basis()
+                R = S.axis_rotation(up, 0.5 * du) @ S.axis_rotation(right, 0.5 * dv) @ d["rotation"]
+                S.place_patch(st, rotation=R)
+            else:
+                S.place_patch(st, scale=d["scale"] * 1.01 ** (du - dv))
+            self._apply_scene()
+            self.window.post_redraw()
+        elif ev.type == T.BUTTON_UP and getattr(self, "_patch_drag", None):
+            d, self._patch_drag = self._patch_drag, None
+            if d.get("moved"):
+                self._release_t = time.perf_counter()
+                self._patch_changed(d["mode"])
+            self.apply_state()
+        return gui.SceneWidget.EventCallbackResult.CONSUMED
 
     def _camera_2d(self, ev, px):
         T = gui.MouseEvent.Type
@@ -733,6 +890,14 @@ class Editor(Jobs):
             self.preview_latency.append(drawn)
             self.trace("preview_drawn", edit=eid, since_release_ms=drawn)
         self._await_draw = []
+        if self._dialog and self._dialog_submit_due is not None and now >= self._dialog_submit_due:
+            self._submit_dialog()
+        if self._dialog and not self._dialog_traced and self._dialog_text is not None \
+                and self._dialog_text.frame.width > 0:
+            self._dialog_traced = True
+            widgets = {"text": self._dialog_text, **self._dialog_buttons}
+            self.trace("dialog", kind=self._dialog,
+                       **{k: [w.frame.x, w.frame.y, w.frame.width, w.frame.height] for k, w in widgets.items()})
         redraw = now < self._redraw_until and now - self._last_redraw >= REDRAW_EVERY_S
         if redraw:
             self._last_redraw = now
@@ -805,14 +970,15 @@ def _menu() -> None:
 
 def _warm_up() -> None:
     """Import what the workers need before the window opens: loading extension modules holds the
-    GIL, which would freeze the window the first time a solve runs. On a machine with few cores,
+    GIL, which would freeze the window the first time a solve runs, and pymeshlab loaded by a worker
+    while the window draws corrupts the heap (the process aborts at exit; measured). On a machine with few cores,
     leave one for drawing the window (torch's pool is shared by the solve and the simulation)."""
     import importlib
 
     import torch
 
     for m in ("liquidctl.keyframe", "liquidctl.preprocess", "liquidctl.edit", "liquidctl.lift",
-              "liquidctl.render_sequence", "scipy.spatial", "skimage.measure", "embreex.rtcore_scene"):
+              "liquidctl.render_sequence", "scipy.spatial", "skimage.measure", "embreex.rtcore_scene", "pymeshlab"):
         try:
             importlib.import_module(m)
         except ImportError:

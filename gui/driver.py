@@ -122,7 +122,10 @@ class Window:
 
     def click(self, x: int, y: int, button: int = 1) -> None:
         mv = ["mousemove", "--window", self.wid, str(x), str(y)]
-        self.xdo(*mv, "sleep", "0.2", *mv, "sleep", "0.1", "click", str(button))
+        # press and release a frame apart: the widgets' toolkit (Dear ImGui) sees a press and a release
+        # in the same frame as no click
+        self.xdo(*mv, "sleep", "0.2", *mv, "sleep", "0.1", "mousedown", str(button), "sleep", "0.3",
+                 "mouseup", str(button))
         time.sleep(0.15)
 
     def scroll(self, x: int, y: int, clicks: int) -> None:
@@ -132,14 +135,25 @@ class Window:
                  "4" if clicks > 0 else "5")
         time.sleep(0.15)
 
-    def shot(self, path=None) -> np.ndarray:
-        """The window as an (H, W, 3) uint8 array (ImageMagick's import, read as PPM)."""
-        time.sleep(0.8)                                            # let the window draw what it was told
+    def _grab(self) -> np.ndarray:
         raw = subprocess.run(["import", "-window", self.wid, "-depth", "8", "ppm:-"], env=self.env,
                              capture_output=True, check=True).stdout
+        return read_ppm(raw)
+
+    def shot(self, path=None, settle: float = 4.0) -> np.ndarray:
+        """The window as an (H, W, 3) uint8 array, once two grabs 0.4 s apart agree (the window has drawn
+        what it was told; at most ``settle`` seconds); also written to ``path`` when given."""
+        time.sleep(0.5)
+        img, t0 = self._grab(), time.time()
+        while time.time() - t0 < settle:
+            time.sleep(0.4)
+            nxt = self._grab()
+            if np.array_equal(nxt, img):
+                break
+            img = nxt
         if path is not None:
             subprocess.run(["import", "-window", self.wid, str(path)], env=self.env, check=True)
-        return read_ppm(raw)
+        return img
 
     def close(self, timeout: float = 60):
         try:

@@ -33,7 +33,7 @@ from liquidctl.render import (
 )
 
 STROKE_RGB = {"free_surface": (0.95, 0.15, 0.10), "boundary": (0.10, 0.70, 0.20),
-              "medial": (0.65, 0.20, 0.85), "drag": (1.0, 0.55, 0.0)}
+              "medial": (0.65, 0.20, 0.85), "drag": (1.0, 0.55, 0.0), "patch": (0.95, 0.30, 0.65)}
 PREVIEW_RGB = (1.0, 0.50, 0.05)
 GHOST_RGB = (0.15, 0.15, 0.18)
 LIFTED_RGB = (0.95, 0.85, 0.10)
@@ -119,6 +119,16 @@ def polyline(points, dim: int, size, color, layer: str = "stroke") -> o3d.geomet
     lines = np.stack([np.arange(n - 1), np.arange(1, n)], 1) if n > 1 else np.zeros((0, 2), np.int32)
     ls = o3d.geometry.LineSet(o3d.utility.Vector3dVector(p), o3d.utility.Vector2iVector(lines.astype(np.int32)))
     ls.colors = o3d.utility.Vector3dVector(np.tile(np.asarray(color, np.float64), (max(len(lines), 0), 1)))
+    return ls
+
+
+def wireframe(vertices, faces, color) -> o3d.geometry.LineSet:
+    """The edges of a triangle mesh (vertices (V, 3) m, faces (F, 3)), each edge once."""
+    F = np.asarray(faces, dtype=np.int64)
+    e = np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
+    ls = o3d.geometry.LineSet(o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
+                              o3d.utility.Vector2iVector(e.astype(np.int32)))
+    ls.colors = o3d.utility.Vector3dVector(np.tile(np.asarray(color, np.float64), (len(e), 1)))
     return ls
 
 

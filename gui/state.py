@@ -22,10 +22,10 @@ import numpy as np
 from liquidctl.keyframe import EditParams
 
 #: tool name → key. The stroke tools are named after the particle subset they target.
-TOOLS = {"camera": "C", "free_surface": "S", "boundary": "B", "medial": "M", "drag": "D"}
+TOOLS = {"camera": "C", "free_surface": "S", "boundary": "B", "medial": "M", "drag": "D", "patch": "P"}
 STROKE_TOOLS = ("free_surface", "boundary", "medial")
 TOOL_LABELS = {"camera": "Camera", "free_surface": "Surface stroke", "boundary": "Boundary stroke",
-               "medial": "Medial stroke", "drag": "Drag"}
+               "medial": "Medial stroke", "drag": "Drag", "patch": "Mesh patch"}
 
 _DEFAULTS = EditParams()
 
@@ -67,6 +67,88 @@ def default_params() -> dict:
     return {p.name: p.default for p in PARAMS}
 
 
+def rotation_from_euler(degrees) -> np.ndarray:
+    """R = Rz · Ry · Rx (3, 3) of angles (rx, ry, rz) in degrees about the world axes."""
+    ax, ay, az = np.radians(np.asarray(degrees, dtype=np.float64))
+    cx, sx, cy, sy, cz, sz = np.cos(ax), np.sin(ax), np.cos(ay), np.sin(ay), np.cos(az), np.sin(az)
+    Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return Rz @ Ry @ Rx
+
+
+def euler_from_rotation(R) -> np.ndarray:
+    """(rx, ry, rz) degrees with R = Rz · Ry · Rx (ry in [−90, 90])."""
+    R = np.asarray(R, dtype=np.float64)
+    ry = np.arcsin(np.clip(-R[2, 0], -1.0, 1.0))
+    if abs(R[2, 0]) < 1 - 1e-9:
+        rx, rz = np.arctan2(R[2, 1], R[2, 2]), np.arctan2(R[1, 0], R[0, 0])
+    else:                                            # gimbal lock: put it all in rz
+        rx, rz = 0.0, np.arctan2(-R[0, 1], R[1, 1])
+    return np.degrees([rx, ry, rz])
+
+
+def axis_rotation(axis, degrees: float) -> np.ndarray:
+    """Rotation (3, 3) by ``degrees`` about the unit ``axis`` (Rodrigues)."""
+    a = np.asarray(axis, dtype=np.float64)
+    a = a / max(np.linalg.norm(a), 1e-300)
+    t = np.radians(degrees)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(t) * K + (1 - np.cos(t)) * K @ K
+
+
+#: the patch fields of the side panel: position (m), rotation about x, y, z (degrees), uniform scale
+PATCH_FIELDS = ("x", "y", "z", "rx", "ry", "rz", "scale")
+
+
+@dataclass
+class Placement:
+    """Where a mesh patch sits: a file vertex v goes to position + scale · R (v − centre), metres.
+
+    ``vertices`` (V, 3) and ``faces`` (F, 3) are the mesh as read (file coordinates), kept for
+    drawing; ``centre`` is the middle of their bounding box. The session stores the same
+    placement as its 4×4 ``transform`` (world = T @ [v, 1]).
+    """
+
+    mesh: str
+    vertices: np.ndarray
+    faces: np.ndarray
+    position: np.ndarray
+    rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+    scale: float = 1.0
+
+    @property
+    def centre(self) -> np.ndarray:
+        return 0.5 * (self.vertices.min(0) + self.vertices.max(0))
+
+    def transform(self) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = self.scale * self.rotation
+        T[:3, 3] = self.position - T[:3, :3] @ self.centre
+        return T
+
+    def world(self) -> np.ndarray:
+        """The mesh's vertices placed: (V, 3) metres."""
+        T = self.transform()
+        return self.vertices @ T[:3, :3].T + T[:3, 3]
+
+    def fields(self) -> dict:
+        rx, ry, rz = euler_from_rotation(self.rotation)
+        x, y, z = self.position
+        return dict(x=x, y=y, z=z, rx=rx, ry=ry, rz=rz, scale=self.scale)
+
+
+def fit_scale(vertices, size, dx: float) -> float:
+    """A first scale for a patch: 1 when the mesh already has a sensible size in the scene's metres
+    (a bounding-box diagonal of 2 cells up to half the domain's smallest side), else the scale that
+    makes that diagonal a quarter of the smallest side."""
+    diag = float(np.linalg.norm(np.ptp(np.asarray(vertices, dtype=np.float64), axis=0)))
+    side = float(min(size))
+    if 2 * dx <= diag <= 0.5 * side:
+        return 1.0
+    return 0.25 * side / max(diag, 1e-12)
+
+
 @dataclass
 class PendingEdit:
     """The edit in progress: drawn on frame ``frame``, maybe solved, not yet accepted.
@@ -78,8 +160,8 @@ class PendingEdit:
     ``camera`` is the view they were drawn in (liquidctl.render.Camera fields).
     """
 
-    kind: str                           # "stroke" | "drag"
-    target: str | None                  # stroke subset, None for a drag
+    kind: str                           # "stroke" | "drag" | "patch"
+    target: str | None                  # stroke / patch subset, None for a drag
     frame: int
     camera: dict | None
     pixels: list = field(default_factory=list)
@@ -95,6 +177,7 @@ class PendingEdit:
     result: object = None               # display data of the warped frame (see gui.actions.FrameView)
     lifted: object = None               # control points the solve used, (P, d) world metres (for drawing)
     session_edit: dict | None = None    # the edit as the session stores it, solution included
+    patch: Placement | None = None      # a patch edit's mesh and where it sits
 
     @property
     def solved(self) -> bool:
@@ -227,9 +310,13 @@ def toggle_play(state: EditorState) -> bool:
 def set_tool(state: EditorState, tool: str) -> bool:
     if tool not in TOOLS:
         return refuse(state, f"Unknown tool {tool!r}")
+    if tool == "patch" and state.loaded and state.dim != 3:
+        return refuse(state, "Mesh patches are for 3D scenes")
     state.tool = tool
     if tool != "camera" and not state.loaded:
         say(state, f"{TOOL_LABELS[tool]}: no frame loaded yet")
+    elif tool == "patch":
+        say(state, "Mesh patch (P): drag moves it, Shift+drag rotates, Ctrl+drag scales")
     else:
         say(state, f"{TOOL_LABELS[tool]} ({TOOLS[tool]})" + ("" if tool == "camera" else ": drag in the view to draw"))
     return True
@@ -255,6 +342,75 @@ def begin_edit(state: EditorState, pixel, point, camera: dict | None) -> bool:
         state.redo = []
     state.edit, state.preview = e, None
     return True
+
+
+def begin_patch(state: EditorState, placement: Placement, camera: dict | None) -> bool:
+    """A mesh patch read from a file becomes the edit in progress on the current frame (3D only)."""
+    if not state.loaded:
+        return refuse(state, "Mesh patch: no frame loaded")
+    if state.dim != 3:
+        return refuse(state, "Mesh patches are for 3D scenes")
+    if state.busy:
+        return refuse(state, f"Busy ({state.busy}): wait or cancel before editing")
+    state.playing = False
+    e = PendingEdit("patch", "free_surface", state.frame, camera, params=dict(state.params), drawing=False,
+                    patch=placement)
+    e.revision = 1
+    state.redo = [("pending", state.edit)] if state.edit is not None else []
+    state.edit, state.preview = e, None
+    say(state, f"Patch {placement.mesh.rsplit('/', 1)[-1]} on frame {e.frame}: drag moves it, Shift+drag rotates, "
+               "Ctrl+drag scales" + (" - solving" if state.auto_solve else " - Enter solves"))
+    return True
+
+
+def patch_edit(state: EditorState) -> PendingEdit | None:
+    """The patch edit in progress on the current frame, if any."""
+    e = state.edit
+    return e if e is not None and e.kind == "patch" and e.frame == state.frame else None
+
+
+def place_patch(state: EditorState, position=None, rotation=None, scale=None) -> bool:
+    """Move / rotate / scale the patch in progress (new values, not increments); it must be re-solved."""
+    e = patch_edit(state)
+    if e is None:
+        return refuse(state, "No mesh patch on this frame: press P to load one")
+    if state.busy:
+        return refuse(state, f"Busy ({state.busy}): wait or cancel")
+    pl = e.patch
+    if position is not None:
+        p = np.asarray(position, dtype=np.float64)
+        pl.position = np.clip(p, 0.0, np.asarray(state.size, dtype=np.float64))
+    if rotation is not None:
+        u, _, vt = np.linalg.svd(np.asarray(rotation, dtype=np.float64))     # stay orthonormal
+        pl.rotation = u @ vt
+    if scale is not None:
+        if not (np.isfinite(scale) and scale > 0):
+            return refuse(state, f"Patch scale must be positive, got {scale}")
+        pl.scale = float(min(max(scale, 1e-3), 1e3))
+    e.revision += 1
+    return True
+
+
+def set_patch_field(state: EditorState, name: str, value) -> bool:
+    """A panel field of the patch (:data:`PATCH_FIELDS`)."""
+    e = patch_edit(state)
+    if e is None:
+        return refuse(state, "No mesh patch on this frame: press P to load one")
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return refuse(state, f"Patch {name}: not a number: {value!r}")
+    if not np.isfinite(v) or name not in PATCH_FIELDS:
+        return refuse(state, f"Patch {name}: must be a finite number")
+    f = e.patch.fields()
+    if np.isclose(f[name], v, rtol=1e-7, atol=1e-9):
+        return False
+    f[name] = v
+    if name in ("x", "y", "z"):
+        return place_patch(state, position=[f["x"], f["y"], f["z"]])
+    if name == "scale":
+        return place_patch(state, scale=v)
+    return place_patch(state, rotation=rotation_from_euler([f["rx"], f["ry"], f["rz"]]))
 
 
 def extend_edit(state: EditorState, pixel, point, min_px: float = 2.0) -> bool:
@@ -351,7 +507,7 @@ def param_overrides(params: dict, frame: int) -> dict:
 def can_solve(state: EditorState) -> bool:
     e = state.edit
     if e is None:
-        return refuse(state, "Nothing to solve: draw a stroke (S, B, M) or a drag (D) first")
+        return refuse(state, "Nothing to solve: draw a stroke (S, B, M) or a drag (D), or load a patch (P) first")
     if e.drawing:
         return refuse(state, "Finish the stroke first")
     if state.busy:

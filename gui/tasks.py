@@ -35,7 +35,7 @@ class Jobs:
             return self._after(S.refuse(st, "Solving…"))
         self._solve_due = None
         snap = copy.deepcopy(S.PendingEdit(e.kind, e.target, e.frame, e.camera, e.pixels, e.points, e.params,
-                                           False, e.id, e.revision))
+                                           False, e.id, e.revision, patch=e.patch))
         seq, n = st.sequence, st.n_frames
         self._latest = (e.id, e.revision)
         S.solve_started(st)

@@ -20,7 +20,7 @@ class Panel:
     """Side panel (``panel``) and bottom bar (``bar``: timeline + status line) of ``window``.
 
     ``ed`` provides the actions: set_tool, set_param, toggle, set_accept_mode,
-    request_solve, accept, undo, redo, save, open_dialog, reset_view,
+    request_solve, accept, undo, redo, save, open_dialog, reset_view, set_patch_field,
     cancel_job, goto, step, toggle_play.
     """
 
@@ -37,10 +37,6 @@ class Panel:
             b.set_on_clicked(lambda t=tool: ed.set_tool(t))
             self.tool_buttons[tool] = b
             grid.add_child(b)
-        patch = gui.Button("Mesh patch (P)")
-        patch.enabled = False
-        patch.tooltip = "not built yet"
-        grid.add_child(patch)
         panel.add_child(grid)
         # long jobs (accept, simulate, replay): shown near the top, only while one runs
         self.progress_label = gui.Label("")
@@ -78,6 +74,22 @@ class Panel:
         self.ramp_label = gui.Label("")
         params.add_child(self.ramp_label)
         panel.add_child(params)
+
+        patch = gui.CollapsableVert("Mesh patch (P)", 0.25 * em, gui.Margins(0.25 * em, 0, 0, 0))
+        self.patch_label = gui.Label("(none: P loads one)")
+        patch.add_child(self.patch_label)
+        pg = gui.VGrid(2, 0.25 * em)
+        self.patch_widgets = {}
+        for name, label in zip(S.PATCH_FIELDS, ("x (m)", "y (m)", "z (m)", "turn x (deg)", "turn y (deg)",
+                                                 "turn z (deg)", "scale")):
+            w = gui.NumberEdit(gui.NumberEdit.DOUBLE)
+            w.decimal_precision = 3 if name in ("x", "y", "z", "scale") else 1
+            w.set_on_value_changed(lambda v, n=name: ed.set_patch_field(n, v))
+            self.patch_widgets[name] = w
+            pg.add_child(gui.Label(label))
+            pg.add_child(w)
+        patch.add_child(pg)
+        panel.add_child(patch)
 
         self.auto_solve = gui.Checkbox("Solve on mouse release")
         self.auto_solve.set_on_checked(lambda c: ed.toggle("auto_solve"))
@@ -155,6 +167,13 @@ class Panel:
         self.mode_box.selected_index = ACCEPT_MODES.index(st.accept_mode)
         for name, c in self.checks.items():
             c.checked = bool(getattr(st, name))
+        pe = S.patch_edit(st)
+        self.patch_label.text = Path(pe.patch.mesh).name if pe else "(none: P loads one)"
+        values = pe.patch.fields() if pe else {}
+        for name, w in self.patch_widgets.items():
+            w.enabled = pe is not None and st.busy is None
+            if pe is not None and not np.isclose(w.double_value, values[name], rtol=1e-6, atol=1e-6):
+                w.double_value = float(values[name])
         e = st.edit
         idle = st.busy is None
         self.buttons["solve"].enabled = idle and e is not None and not e.drawing

@@ -23,7 +23,7 @@ import torch
 
 from .controls import Control
 
-__all__ = ["PatchError", "load_patch", "cotan_laplacian", "patch_control", "FORMATS"]
+__all__ = ["FORMATS", "PatchError", "cotan_laplacian", "load_patch", "patch_control", "read_mesh"]
 
 FORMATS = (".obj", ".ply", ".stl")
 
@@ -78,19 +78,10 @@ def _reason(e: Exception) -> str:
     return msg or type(e).__name__
 
 
-def load_patch(path, transform=None, h: float = 1.0, iterations: int = 10) -> tuple[np.ndarray, np.ndarray]:
-    """Load, clean, place and remesh a patch: (vertices (V, 3) float64 metres, faces (F, 3) int64).
-
-    ``transform``: 4×4 affine, world = T @ [v, 1] (None = identity); ``h``: target edge
-    length (metres, the grid spacing); ``iterations``: isotropic remeshing passes.
-    Raises :class:`PatchError` for a missing, empty or unreadable file, or one without faces.
-    """
+def _open(path: Path):
+    """A pymeshlab MeshSet holding the file's mesh, after the checks every patch file gets."""
     import pymeshlab
 
-    path = Path(path)
-    T = _transform(path, transform)
-    if not h > 0:
-        raise ValueError(f"h must be positive, got {h}")
     if path.suffix.lower() not in FORMATS:
         raise PatchError(path, f"unsupported mesh format {path.suffix or '(none)'}; use {', '.join(FORMATS)}")
     if not path.is_file():
@@ -109,6 +100,31 @@ def load_patch(path, transform=None, h: float = 1.0, iterations: int = 10) -> tu
         raise PatchError(path, f"has {m.vertex_number()} vertices but no faces (a point cloud?); a patch needs triangles")
     if not np.isfinite(m.vertex_matrix()).all():
         raise PatchError(path, "has non-finite vertex coordinates")
+    return ms
+
+
+def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
+    """The patch file as it is (no clean-up, no transform), for drawing it while it is placed:
+    (vertices (V, 3) float64, faces (F, 3) int64). Raises :class:`PatchError` as :func:`load_patch` does."""
+    ms = _open(Path(path))                      # the MeshSet owns the mesh: keep it alive while reading
+    m = ms.current_mesh()
+    return np.asarray(m.vertex_matrix(), dtype=np.float64).copy(), np.asarray(m.face_matrix(), dtype=np.int64).copy()
+
+
+def load_patch(path, transform=None, h: float = 1.0, iterations: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    """Load, clean, place and remesh a patch: (vertices (V, 3) float64 metres, faces (F, 3) int64).
+
+    ``transform``: 4×4 affine, world = T @ [v, 1] (None = identity); ``h``: target edge
+    length (metres, the grid spacing); ``iterations``: isotropic remeshing passes.
+    Raises :class:`PatchError` for a missing, empty or unreadable file, or one without faces.
+    """
+    import pymeshlab
+
+    path = Path(path)
+    T = _transform(path, transform)
+    if not h > 0:
+        raise ValueError(f"h must be positive, got {h}")
+    ms = _open(path)
     try:
         ms.set_matrix(transformmatrix=T)                 # into the world first: the fin test looks at angles there
         ms.meshing_remove_duplicate_vertices()

@@ -427,3 +427,136 @@ def test_bad_targets_exit_2_with_one_line(tmp_path, tank):
         assert r.returncode == 2, r.stderr
         lines = [ln for ln in r.stderr.splitlines() if ln.startswith("liquidctl gui: error")]
         assert len(lines) == 1 and "Traceback" not in r.stderr
+
+
+def _dome_obj(path: Path, width=0.3, height=0.12, n=7) -> Path:
+    """A dome mesh in metres (footprint width × width, ``height`` tall), centred on the origin."""
+    s = np.linspace(-1, 1, n)
+    X, Z = np.meshgrid(s, s, indexing="ij")
+    Y = np.cos(np.pi / 2 * np.clip(np.hypot(X, Z), 0, 1)) ** 2
+    V = np.stack([X * width / 2, Y * height, Z * width / 2], -1).reshape(-1, 3)
+    F = [[i * n + j, (i + 1) * n + j, i * n + j + 1] for i in range(n - 1) for j in range(n - 1)] + \
+        [[i * n + j + 1, (i + 1) * n + j, (i + 1) * n + j + 1] for i in range(n - 1) for j in range(n - 1)]
+    path.write_text("".join(f"v {a:.6f} {b:.6f} {c:.6f}\n" for a, b, c in V)
+                    + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in F))
+    return path
+
+
+def test_patch_placement_state():
+    V = np.array([[0, 0, 0], [2, 0, 0], [0, 1, 0], [0, 0, 4]], float)
+    pl = S.Placement("/m.obj", V, np.array([[0, 1, 2], [0, 2, 3]]), np.array([0.5, 0.4, 0.5]), scale=0.1)
+    w = pl.world()
+    assert np.allclose(0.5 * (w.min(0) + w.max(0)), [0.5, 0.4, 0.5])           # the box centre goes to position
+    assert np.allclose(np.ptp(w, axis=0), [0.2, 0.1, 0.4])
+    T = pl.transform()
+    assert np.allclose(np.c_[V, np.ones(4)] @ T.T, np.c_[w, np.ones(4)])
+    R = S.rotation_from_euler([10, -35, 60])
+    assert np.allclose(R @ R.T, np.eye(3)) and np.allclose(S.euler_from_rotation(R), [10, -35, 60])
+    assert np.allclose(S.axis_rotation([0, 0, 1], 90) @ [1, 0, 0], [0, 1, 0])
+    assert S.fit_scale(V * 0.05, (1, 1, 1), 0.05) == 1.0                      # already in scene metres
+    assert np.isclose(np.linalg.norm(np.ptp(V, axis=0)) * S.fit_scale(V, (1, 1, 1), 0.05), 0.25)
+    # the panel fields: rotation and position edits keep the other fields; bad values are refused
+    st = S.EditorState(root="/seq", dim=3, size=(1.0, 1.0, 1.0), n_frames=2)
+    assert S.begin_patch(st, pl, None) and S.patch_edit(st) is st.edit and st.edit.kind == "patch"
+    rev = st.edit.revision
+    assert S.set_patch_field(st, "rz", 30) and np.isclose(pl.fields()["rz"], 30) and st.edit.revision == rev + 1
+    assert S.set_patch_field(st, "y", 0.55) and np.isclose(pl.position[1], 0.55) and np.isclose(pl.fields()["rz"], 30)
+    assert not S.set_patch_field(st, "scale", -1) and pl.scale == 0.1
+    assert not S.set_patch_field(st, "x", "left") and "not a number" in st.status
+    obj = act.edit_object(st.edit, st.size)
+    assert obj["kind"] == "patch" and np.allclose(obj["transform"], pl.transform(), atol=1e-8)
+    st2 = S.EditorState(root="/seq", dim=2, size=(1.0, 1.0), n_frames=2)
+    assert not S.begin_patch(st2, pl, None) and "3D" in st2.status
+    assert not S.set_tool(st2, "patch") and st2.tool == "camera"
+
+
+@needs_x
+def test_window_patch_tool_and_open_dialog(tmp_path, xvfb, windows):
+    seq = tmp_path / "t3"
+    simulate(load_scene("tank3d").with_resolution(16).with_frames(3), seq)
+    dome = _dome_obj(tmp_path / "dome.obj")
+    (tmp_path / "junk.obj").write_text("not a mesh\n")
+    session = tmp_path / "s.json"
+    win = Window(xvfb, [seq, "--session", session], tmp_path, "patch")
+    windows.append(win)
+    win.wait("view", new=False)
+    win.key("End")
+    win.wait("frame_loaded", lambda e: e["frame"] == 2)
+    before = win.shot(tmp_path / "p_before.png")
+
+    def dialog_open(name):
+        """Click into the dialog's path field, replace its text with the path of ``name``, press Enter.
+        (A click while the window is drawing a slow frame can be missed: then once more.)"""
+        x, y, w, h = win.wait("dialog")["text"]
+        for attempt in range(2):
+            win.click(x + w // 2, y + h // 2)
+            win.key("ctrl+a")
+            win.type(str(tmp_path / name))
+            win.key("Return")
+            try:
+                return win.wait("dialog_done", timeout=5 if attempt == 0 else 20)
+            except AssertionError:
+                if attempt:
+                    raise
+
+    # P with a file that is not a mesh: a message, nothing changes
+    win.key("p")
+    assert dialog_open("junk.obj")["path"].endswith("junk.obj")
+    assert "cannot read it as a mesh" in win.wait("status", lambda e: "Patch not loaded" in e["text"])["text"]
+    # P, dome.obj: placed on the surface under the view's centre, solved
+    win.key("p")
+    dialog_open("dome.obj")
+    loaded = win.wait("patch_loaded")
+    assert loaded["path"] == str(dome.resolve()) and loaded["scale"] == 1.0
+    assert abs(loaded["position"][1] - 0.4) < 2 / 16                          # the tank's surface, y = 0.4 m
+    first = win.wait("solved", timeout=120)
+    assert first["ok"], first
+    # drag moves it up in the view plane; Shift+drag turns it; each re-solves
+    view = win.wait("view", new=False)
+    cam = Camera(**view["camera"])
+    vx, vy = win.layout["view"][:2]
+    u, v = project(cam, np.array([loaded["position"]]))[0]
+    start = (int(vx + u), int(vy + v))
+    win.drag([start] + [(start[0], start[1] - k) for k in range(5, 31, 5)])
+    moved = win.wait("patch_placed", lambda e: e["how"] == "move")
+    dy = np.asarray(moved["transform"])[1, 3] - np.asarray(loaded["transform"])[1, 3]
+    px_m = np.linalg.norm(np.subtract(cam.eye, loaded["position"])) / cam.focal_px
+    assert 20 * px_m < dy < 40 * px_m, (dy, px_m)                             # ~30 pixels up, in metres
+    assert win.wait("solved", lambda e: e["revision"] == moved["revision"], timeout=120)["ok"]
+    win.drag([start] + [(start[0] + k, start[1]) for k in range(10, 61, 10)], modifier="shift")
+    turned = win.wait("patch_placed", lambda e: e["how"] == "rotate")
+    R = np.asarray(turned["transform"])[:3, :3]
+    assert not np.allclose(R, np.eye(3), atol=0.1) and np.allclose(R @ R.T, np.eye(3), atol=1e-6)
+    solved = win.wait("solved", lambda e: e["revision"] == turned["revision"], timeout=120)
+    assert solved["ok"]
+    shot = win.shot(tmp_path / "patch.png")
+    vx, vy, vw, vh = win.layout["view"]
+    diff = np.abs(shot.astype(int) - before.astype(int)).sum(-1) > 40
+    rows, cols = np.nonzero(diff[vy:vy + vh, vx:vx + vw])
+    print(f"\npatch: {loaded['vertices']} file vertices; solve after load {first['report']['solve_ms']:.0f} ms, "
+          f"after the turn {solved['report']['solve_ms']:.0f} ms; changed pixels {len(rows)}")
+    assert len(rows) > 200 and abs(np.median(cols) - (start[0] - vx)) < 0.25 * vw      # around the patch
+    # Ctrl+S: the session holds the patch as placed; liquidctl edit replays it to the same keyframe
+    win.key("ctrl+s")
+    win.wait("saved")
+    edit = json.loads(session.read_text())["edits"][0]
+    assert edit["kind"] == "patch" and edit["mesh"] == str(dome.resolve())
+    assert np.allclose(edit["transform"], turned["transform"], atol=1e-8) and edit["solution"]["theta"]
+    win.key("a")
+    acc = win.wait("accepted", timeout=180)
+    from liquidctl.cli import main as cli
+
+    assert cli(["edit", str(seq), str(session), "--out", str(tmp_path / "replayed")]) == 0
+    assert np.array_equal(Sequence.open(tmp_path / "replayed").read_frame(2)["x"],
+                          Sequence.open(acc["sequence"]).read_frame(2)["x"])
+    # Ctrl+O: a missing file is refused; the saved session replays into the window
+    win.key("ctrl+o")
+    dialog_open("nothere.json")
+    assert "no such file" in win.wait("status", lambda e: "Not opened" in e["text"])["text"]
+    win.key("ctrl+o")
+    dialog_open("s.json")
+    assert win.wait("busy_ended", lambda e: e["why"] == "replayed", timeout=180)
+    keep({"patch": tmp_path / "patch.png"})
+    win.key("ctrl+q")
+    assert win.close() == 0
+    assert "Traceback" not in win.err_path.read_text()

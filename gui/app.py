@@ -6,10 +6,13 @@ the status line (bottom). Keys:
 
 ====================  =========================================================
 C S B M D             camera (default) / free-surface, boundary, medial stroke / drag
+P                     mesh patch: load one (path dialog), then drag moves it, Shift+drag turns it,
+                      Ctrl+drag scales it (also the panel's fields); it re-solves on release
 Enter                 solve (strokes and drags also solve when the mouse is released)
 A                     accept: blend and re-simulate (``liquidctl edit``), progress + cancel
 Ctrl+Z, Ctrl+Shift+Z  undo / redo (the edit in progress first, then accepted edits)
-Ctrl+S, Ctrl+O        save the session (``--session``; autosaved on accept) / open
+Ctrl+S, Ctrl+O        save the session (``--session``; autosaved on accept) / open a sequence, session,
+                      scene or mesh patch (type the path, Enter; or Browse...)
 Space, ←/→, Home/End  play or pause / step / first or last frame
 G, F, Esc, Ctrl+Q     ghost of the parent frame / frame the domain / cancel / quit
 ====================  =========================================================

@@ -256,3 +256,11 @@ def test_downsample_keeps_the_shape(tank2d):
     assert float(nearest(y, x).max()) < sc.dx                             # nothing outside the liquid
     assert float(nearest(x, y).max()) < 1.25 * H                          # and the liquid is covered (corners shrink a little)
     assert float(y[:, 1].max()) > 0.4 - H and float(y[:, 1].min()) < H
+
+
+def test_mean_spacing_exact_on_a_lattice_and_subsampled_estimate():
+    # a cubic lattice of spacing 0.1: every nearest neighbour is 0.1 away
+    g = torch.stack(torch.meshgrid(*[torch.arange(20, dtype=torch.float64) * 0.1] * 3, indexing="ij"), -1).reshape(-1, 3)
+    assert abs(mean_spacing(g) - 0.1) < 1e-12 and abs(mean_spacing(g, max_queries=500) - 0.1) < 1e-12
+    u = torch.rand(40_000, 3, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    assert abs(mean_spacing(u, max_queries=4_000) / mean_spacing(u) - 1) < 0.01

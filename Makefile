@@ -38,6 +38,8 @@ demo: setup
 bench: setup
 	$(PY) bench/sim_bench.py
 	$(PY) bench/edit_bench.py
+	$(PY) bench/propagate_bench.py
+	$(PY) bench/gui_bench.py
 
 clean:
 	rm -rf $(VENV) $(DEMO_DIR) bench/results

@@ -156,7 +156,6 @@ class Editor(Jobs):
         self.scene = gui.SceneWidget()
         self.scene.scene = rendering.Open3DScene(w.renderer)
         self.scene.scene.set_background(sv.background())
-        self.scene.scene.view.set_post_processing(False)       # tone mapping + FXAA: ~40 ms a frame on lavapipe
         self.scene.scene.show_axes(False)
         self.scene.scene.set_lighting(rendering.Open3DScene.LightingProfile.NO_SHADOWS,
                                       np.array([-0.35, -1.0, -0.55], np.float32))
@@ -290,6 +289,9 @@ class Editor(Jobs):
         if self._static_for != st.root:
             self._static_for = st.root
             self._mats = sv.materials(dim, point_size=4.0 if dim == 2 else 2.5, line_width=4.0)
+            # 3D: no tone mapping + FXAA (~40 ms a frame on lavapipe; the baked shading is made for it);
+            # 2D keeps them: its colours are tuned through the tone curve and its frames are cheap
+            self.scene.scene.view.set_post_processing(dim == 2)
             for layer in list(self.shown):
                 self._set_layer(layer, None, list)
             proj = act.project(st.root)
@@ -632,7 +634,9 @@ class Editor(Jobs):
         start = getattr(self, "_patch_dir", None) if kind == "patch" else None
         if start is None:
             start = str(Path(self.state.root).resolve().parent) if self.state.root else os.getcwd()
-        text.text_value = self._dialog_value = start.rstrip(os.sep) + os.sep
+        self._dialog_dir = start
+        text.placeholder_text = f"a path; relative to {start}"
+        self._dialog_value = ""
         text.set_on_text_changed(self._dialog_typed)
         text.set_on_value_changed(self._dialog_entered)
         col.add_child(text)
@@ -666,6 +670,7 @@ class Editor(Jobs):
         self.trace("dialog_done", kind=kind, path=path)
         if not path:
             return self._after(S.refuse(self.state, "No file named"))
+        path = str(Path(self._dialog_dir, Path(path).expanduser()))         # an absolute path stays as it is
         if kind == "patch" or Path(path).suffix.lower() in PATCH_FORMATS:
             self.open_patch(path)
         else:

@@ -22,7 +22,7 @@ import pytest
 from gui import actions as act
 from gui import state as S
 from gui.driver import Window, have_display_tools, start_xvfb
-from liquidctl.render import Camera, default_camera, project
+from liquidctl.render import BACKGROUND_RGB, Camera, default_camera, project
 from liquidctl.simulate import simulate
 from sim.scene import load_scene
 from sim.sequence import Sequence
@@ -276,7 +276,12 @@ def test_window_stroke_drag_undo_accept_and_close(tank, tmp_path, xvfb, windows)
     win.key("End")
     win.wait("frame_loaded", lambda e: e["frame"] == 2)
     shots = {}
-    before = win.shot(tmp_path / "before.png")
+    bg = np.round(np.asarray(BACKGROUND_RGB) * 255)
+    (x0, y0), (x1, y1) = world_to_window(win, cam, [(0.05, 0.02), (0.25, 0.1)])
+    for _ in range(10):                        # the first frames can take a moment to reach the screen
+        before = win.shot(tmp_path / "before.png")
+        if (np.abs(before[y1:y0, x0:x1] - bg).sum(-1) > 60).mean() > 0.9:
+            break
 
     # S, a stroke above the surface (y ≈ 0.40), Enter → a solved edit; Ctrl+S writes it
     targets = [[0.3, 0.5], [0.5, 0.57], [0.7, 0.5]]
@@ -485,13 +490,12 @@ def test_window_patch_tool_and_open_dialog(tmp_path, xvfb, windows):
     before = win.shot(tmp_path / "p_before.png")
 
     def dialog_open(name):
-        """Click into the dialog's path field, replace its text with the path of ``name``, press Enter.
-        (A click while the window is drawing a slow frame can be missed: then once more.)"""
+        """Click into the dialog's (empty) path field, type ``name``, press Enter. (A click while the
+        window draws a slow frame can be missed: then once more, with the absolute path.)"""
         x, y, w, h = win.wait("dialog")["text"]
         for attempt in range(2):
             win.click(x + w // 2, y + h // 2)
-            win.key("ctrl+a")
-            win.type(str(tmp_path / name))
+            win.type(str(tmp_path / name) if attempt else name)         # relative to the sequence's folder
             win.key("Return")
             try:
                 return win.wait("dialog_done", timeout=5 if attempt == 0 else 20)

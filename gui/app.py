@@ -96,6 +96,7 @@ STALL_MS = 100.0
 STARTUP_S = 1.5            # stalls are not counted while the window starts (Filament compiles its shaders)
 REDRAW_FOR_S, REDRAW_EVERY_S = 0.4, 0.1
 DIALOG_ENTER_S = 0.4           # > a click's press-to-release time
+CLOSE_DECIDE_S = 0.2           # a close request this close to an Esc key came from the key
 DIALOGS = {"open": ("Open", "A sequence (its folder or manifest.json), a session (.json) for the open "
                             "sequence, a scene (.toml) to simulate, or a mesh patch"),
            "patch": ("Load a mesh patch", "An OBJ, PLY or STL mesh the liquid surface should take the shape of")}
@@ -118,7 +119,10 @@ class Editor(Jobs):
         self._mats = None
         self._ctrl = self._shift = False
         self._dialog = None                           # "open" | "patch" while a dialog is shown
-        self._dialog_text = self._dialog_value = self._dialog_submit_due = None
+        self._dialog_text = self._dialog_value = self._dialog_submit_due = self._dialog_dir = None
+        self._dialog_buttons, self._dialog_traced, self._dialog_close_due = {}, False, False
+        self._patch_drag = None
+        self._quitting, self._close_asked, self._escape_t = False, None, -1e9
         self._view_size = None
         self._cam2d = None
         self._pan_from = None
@@ -584,6 +588,7 @@ class Editor(Jobs):
             self.apply_state()
 
     def quit(self) -> None:
+        self._quitting = True
         self.window.close()
 
     # ------------------------------------------------------------------ opening / simulating / replaying
@@ -694,12 +699,15 @@ class Editor(Jobs):
         # no Python references to a closed dialog's widgets may outlive it (freeing them after the
         # window is gone corrupts the heap at exit)
         self._dialog = self._dialog_submit_due = self._dialog_text = None
-        self._dialog_buttons = {}
+        self._dialog_buttons, self._dialog_close_due = {}, False
         self.window.close_dialog()
+        self.trace("dialog_closed")
 
     def _on_key(self, ev) -> bool:
         K = gui.KeyName
         down = ev.type == gui.KeyEvent.Type.DOWN
+        if ev.key == K.ESCAPE:
+            self._escape_t = time.perf_counter()
         if ev.key in CTRL_KEYS:
             self._ctrl = down
             return False
@@ -712,10 +720,11 @@ class Editor(Jobs):
         if self._dialog:                              # keys belong to the dialog, except quit / close / submit
             if ctrl and key == K.Q:
                 self.quit()
+            # a dialog closed inside its own key event is still handed that event (a crash): on the next tick
             elif key == K.ESCAPE:
-                self._close_dialog()
+                self._dialog_close_due = True
             elif key == K.ENTER and self._dialog_text is not None:       # the field is not focused
-                self._submit_dialog()
+                self._dialog_submit_due = time.perf_counter()
             else:
                 return False
             return True
@@ -827,7 +836,7 @@ class Editor(Jobs):
                 self._patch_drag = {"mode": "rotate" if shift else "scale" if ctrl else "move", "px": px,
                                     "cam": self.camera(), "position": pl.position.copy(),
                                     "rotation": pl.rotation.copy(), "scale": pl.scale}
-        elif ev.type == T.DRAG and getattr(self, "_patch_drag", None):
+        elif ev.type == T.DRAG and self._patch_drag:
             d = self._patch_drag
             d["moved"] = True
             du, dv = px[0] - d["px"][0], px[1] - d["px"][1]
@@ -844,7 +853,7 @@ class Editor(Jobs):
                 S.place_patch(st, scale=d["scale"] * 1.01 ** (du - dv))
             self._apply_scene()
             self.window.post_redraw()
-        elif ev.type == T.BUTTON_UP and getattr(self, "_patch_drag", None):
+        elif ev.type == T.BUTTON_UP and self._patch_drag:
             d, self._patch_drag = self._patch_drag, None
             if d.get("moved"):
                 self._release_t = time.perf_counter()
@@ -898,6 +907,13 @@ class Editor(Jobs):
             self.preview_latency.append(drawn)
             self.trace("preview_drawn", edit=eid, since_release_ms=drawn)
         self._await_draw = []
+        if self._close_asked is not None and now - self._close_asked > CLOSE_DECIDE_S:
+            esc = abs(self._escape_t - self._close_asked) < CLOSE_DECIDE_S
+            self._close_asked = None
+            if not esc:                                # the window manager's close button (not from inside a tick)
+                self.app.post_to_main_thread(self.window, self.quit)
+        if self._dialog and self._dialog_close_due:
+            self._close_dialog()
         if self._dialog and self._dialog_submit_due is not None and now >= self._dialog_submit_due:
             self._submit_dialog()
         if self._dialog and not self._dialog_traced and self._dialog_text is not None \
@@ -934,6 +950,11 @@ class Editor(Jobs):
         return redraw
 
     def _on_close(self) -> bool:
+        # Open3D asks to close the window when Esc is pressed (before it hands over the key): a close
+        # request is decided on the next ticks, once it is known whether an Esc came with it
+        if not self._quitting:
+            self._close_asked = time.perf_counter()
+            return False
         self.closing = True
         self.cancel_event.set()
         self.trace("closing", busy=self.state.busy, solving=bool(self.state.edit and self.state.edit.solving))

@@ -155,6 +155,36 @@ class Window:
             subprocess.run(["import", "-window", self.wid, str(path)], env=self.env, check=True)
         return img
 
+    def close_button(self) -> None:
+        """What a window manager's close button does: a WM_DELETE_WINDOW client message (Xlib via ctypes;
+        xdotool 3.2016 has no such command)."""
+        import ctypes
+
+        class ClientMessage(ctypes.Structure):
+            _fields_ = [("type", ctypes.c_int), ("serial", ctypes.c_ulong), ("send_event", ctypes.c_int),
+                        ("display", ctypes.c_void_p), ("window", ctypes.c_ulong), ("message_type", ctypes.c_ulong),
+                        ("format", ctypes.c_int), ("data", ctypes.c_long * 5)]
+
+        class XEvent(ctypes.Union):
+            _fields_ = [("xclient", ClientMessage), ("pad", ctypes.c_long * 24)]
+
+        x11 = ctypes.cdll.LoadLibrary("libX11.so.6")
+        x11.XOpenDisplay.restype = ctypes.c_void_p
+        x11.XInternAtom.restype = ctypes.c_ulong
+        x11.XInternAtom.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_int]
+        x11.XSendEvent.argtypes = [ctypes.c_void_p, ctypes.c_ulong, ctypes.c_int, ctypes.c_long, ctypes.c_void_p]
+        x11.XFlush.argtypes = x11.XCloseDisplay.argtypes = [ctypes.c_void_p]
+        dpy = x11.XOpenDisplay(self.env["DISPLAY"].encode())
+        if not dpy:
+            raise OSError(f"cannot open display {self.env['DISPLAY']}")
+        ev = XEvent()
+        ev.xclient.type, ev.xclient.window, ev.xclient.format = 33, int(self.wid), 32     # ClientMessage
+        ev.xclient.message_type = x11.XInternAtom(dpy, b"WM_PROTOCOLS", 0)
+        ev.xclient.data[0] = x11.XInternAtom(dpy, b"WM_DELETE_WINDOW", 0)
+        x11.XSendEvent(dpy, int(self.wid), 0, 0, ctypes.byref(ev))
+        x11.XFlush(dpy)
+        x11.XCloseDisplay(dpy)
+
     def close(self, timeout: float = 60):
         try:
             return self.proc.wait(timeout)

@@ -419,7 +419,7 @@ def test_window_simulates_a_scene_first(tmp_path, xvfb, windows):
     out = Path(started["out"])
     assert Sequence.open(out, require_complete=True).frames_written == 3
     assert out.parent == Path(win.wait("started", new=False)["work_dir"])      # never the user's files
-    win.key("ctrl+q")
+    win.close_button()                                                         # the window manager's close
     assert win.close() == 0
     print(f"\nsimulated in the window: {done['ms']:.0f} ms, longest UI stall meanwhile "
           f"{done['stalls']['max_busy_ms']:.0f} ms")
@@ -503,6 +503,14 @@ def test_window_patch_tool_and_open_dialog(tmp_path, xvfb, windows):
                 if attempt:
                     raise
 
+    # Esc closes the dialog, and with no dialog it does not close the window (it cancels a job)
+    win.key("p")
+    win.wait("dialog")
+    win.key("Escape")
+    win.wait("dialog_closed")
+    win.key("Escape")
+    time.sleep(1.0)
+    assert win.proc.poll() is None and not [e for e in win.events() if e["event"] == "closing"]
     # P with a file that is not a mesh: a message, nothing changes
     win.key("p")
     assert dialog_open("junk.obj")["path"].endswith("junk.obj")

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass, field, fields
+from pathlib import Path
 
 import numpy as np
 
@@ -358,7 +359,7 @@ def begin_patch(state: EditorState, placement: Placement, camera: dict | None) -
     e.revision = 1
     state.redo = [("pending", state.edit)] if state.edit is not None else []
     state.edit, state.preview = e, None
-    say(state, f"Patch {placement.mesh.rsplit('/', 1)[-1]} on frame {e.frame}: drag moves it, Shift+drag rotates, "
+    say(state, f"Patch {Path(placement.mesh).name} on frame {e.frame}: drag moves it, Shift+drag rotates, "
                "Ctrl+drag scales" + (" - solving" if state.auto_solve else " - Enter solves"))
     return True
 

@@ -233,17 +233,19 @@ def edit_object(e: PendingEdit, size) -> dict:
     obj = {"frame": int(e.frame), "kind": e.kind}
     if e.kind == "patch":
         obj.update(mesh=e.patch.mesh, transform=e.patch.transform().round(9).tolist(), target=e.target)
-        params = param_overrides(e.params, e.frame)
-        return dict(obj, params=params) if params else obj
+        return _with_params(obj, e)
     pts = clip_to_domain([p for p in e.points if p is not None], size).round(6)
     if e.kind == "stroke":
         obj.update(target=e.target, points=pts.tolist())
     else:
         obj.update({"from": pts[0].tolist(), "to": pts[-1].tolist()})
+    return _with_params(obj, e)
+
+
+def _with_params(obj: dict, e: PendingEdit) -> dict:
+    """``obj`` with the edit's ``params`` (those that differ from the defaults), if any."""
     params = param_overrides(e.params, e.frame)
-    if params:
-        obj["params"] = params
-    return obj
+    return dict(obj, params=params) if params else obj
 
 
 def drop_in_solids(obj: dict, model) -> dict:
@@ -307,10 +309,7 @@ def screen_object(e: PendingEdit) -> dict:
         obj.update(target=e.target, pixels=px.tolist())
     else:
         obj.update({"from": px[0].tolist(), "to": px[-1].tolist()})
-    params = param_overrides(e.params, e.frame)
-    if params:
-        obj["params"] = params
-    return obj
+    return _with_params(obj, e)
 
 
 @dataclass

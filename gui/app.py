@@ -94,7 +94,7 @@ MENU_OPEN, MENU_SAVE, MENU_QUIT, MENU_UNDO, MENU_REDO, MENU_SOLVE, MENU_ACCEPT, 
 SOLVE_DEBOUNCE_S = 0.25
 STALL_MS = 100.0
 STARTUP_S = 1.5            # stalls are not counted while the window starts (Filament compiles its shaders)
-REDRAW_FOR_S, REDRAW_EVERY_S = 0.4, 0.1
+REDRAW_FOR_S, REDRAW_EVERY_S = 1.0, 0.1
 DIALOG_ENTER_S = 0.4           # > a click's press-to-release time
 CLOSE_DECIDE_S = 0.2           # a close request this close to an Esc key came from the key
 DIALOGS = {"open": ("Open", "A sequence (its folder or manifest.json), a session (.json) for the open "

@@ -112,7 +112,9 @@ class Window:
         cmd = start + ["sleep", "0.2"] + start + ["sleep", "0.1"]           # the press lands where the pointer is
         if modifier:
             cmd += ["keydown", modifier, "sleep", "0.05"]
-        cmd += ["mousedown", str(button)]
+        # hold still after the press: GLFW on X11 reads the pointer's position when it handles the press
+        # (XQueryPointer), which is late while the window draws a slow frame
+        cmd += ["mousedown", str(button), "sleep", "0.4"]
         for x, y in pts[1:]:
             cmd += ["sleep", "0.03", "mousemove", "--window", self.wid, str(x), str(y)]
         cmd += ["sleep", "0.05", "mouseup", str(button)]

@@ -10,7 +10,10 @@ window's own trace (LIQUIDCTL_GUI_TRACE):
 - mouse release → the whole frame post-warped and shown;
 - playback frame time (Space, a few seconds);
 - the longest gap between two ticks of the UI thread while a job (solve,
-  preprocessing, accept) runs, against the longest gap while nothing runs.
+  preprocessing, accept) runs, against the longest gap while nothing runs;
+- offscreen, at the view's size: the frame's surface drawn with the lit shader
+  and tone mapping (``liquidctl render``'s look) against the window's baked
+  unlit shading, and an empty scene.
 
 Baseline timed in the same run: the same edit (same camera and pixels)
 solved without a window (``gui.actions.solve``, preprocessing done first),
@@ -74,6 +77,44 @@ def headless(seq: Path, frame: int, stroke: dict) -> dict:
             "particles": int(len(prep.x)), "preview_particles": int(len(prep.preview))}
 
 
+def render_costs(seq: Path, frame: int, width: int, height: int, repeats: int = 5) -> dict:
+    """Offscreen draw time (ms, median, read-back included) of the frame's surface with the lit shader and
+    tone mapping (what ``liquidctl render`` draws) against the window's unlit baked shading without
+    post-processing, and of an empty scene (the fixed cost of a frame and its read-back)."""
+    from open3d.visualization import rendering
+
+    from gui import scene_view as sv
+    from liquidctl.render import WATER_RGB, default_camera
+
+    p = act.project(seq)
+    view = act.frame_view(p.model, p.frame_x(frame))
+    cam = default_camera(3, p.size, width, height)
+    r = rendering.OffscreenRenderer(width, height)
+    r.scene.set_background(sv.background())
+    r.scene.set_lighting(rendering.Open3DScene.LightingProfile.NO_SHADOWS, np.array([-0.35, -1.0, -0.55], np.float32))
+    lit = rendering.MaterialRecord()
+    lit.shader, lit.base_color, lit.base_roughness, lit.base_reflectance = "defaultLit", (*WATER_RGB, 1.0), 0.25, 0.6
+    cases = {"lit_tone_mapped": (True, sv.surface(view.mesh, 3, p.size, "ghost"), lit),  # "ghost": unshaded mesh
+             "baked_unlit": (False, sv.surface(view.mesh, 3, p.size), sv.materials(3)["water"]),
+             "empty": (False, None, None)}
+    out = {}
+    for name, (pp, mesh, mat) in cases.items():
+        r.scene.clear_geometry()
+        r.scene.view.set_post_processing(pp)
+        if mesh is not None:
+            r.scene.add_geometry("liquid", mesh, mat)
+        r.setup_camera(cam.fov_deg, np.asarray(cam.target, np.float32), np.asarray(cam.eye, np.float32),
+                       np.asarray(cam.up, np.float32))
+        r.render_to_image()                                  # the first frame compiles shaders
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            r.render_to_image()
+            ts.append((time.perf_counter() - t0) * 1e3)
+        out[name + "_ms"] = statistics.median(ts)
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--resolution", type=int, default=74)
@@ -102,6 +143,8 @@ def main(argv=None):
             xvfb.terminate()
             xvfb.wait(10)
         base = headless(seq, res["frame"], res.pop("stroke"))
+        vw, vh = res.pop("view_size")
+        res["offscreen_draw"] = dict(render_costs(seq, res["frame"], vw, vh), width=vw, height=vh)
     res.update(simulate_s=sim_s, resolution=args.resolution, headless=base,
                window_over_headless_preview=res["release_to_preview_ms"] / base["preview_ms"],
                window_over_headless_shown=res["release_to_shown_ms"] / base["shown_ms"])
@@ -151,6 +194,7 @@ def drive(win: Window, play_seconds: float) -> dict:
         "ticks_over_100ms_busy": st["count_over_100ms_busy"], "busy_ticks": st["busy_ticks"],
         "longest_main_thread_callback_ms": st.get("max_callback_ms"),
         "stroke": {"camera": done["camera"], "pixels": done["pixels"], "points": done["points"]},
+        "view_size": win.layout["view"][2:],
     }
 
 

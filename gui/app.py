@@ -568,15 +568,14 @@ class Editor(Jobs):
         self._after(True)
 
     def undo(self) -> None:
-        ok = S.undo(self.state)
-        self.trace("undo", ok=ok)
-        if ok:
-            self.autosave()
-        self._after(ok)
+        self._history(S.undo, "undo")
 
     def redo(self) -> None:
-        ok = S.redo(self.state)
-        self.trace("redo", ok=ok)
+        self._history(S.redo, "redo")
+
+    def _history(self, step, name: str) -> None:
+        ok = step(self.state)
+        self.trace(name, ok=ok)
         if ok:
             self.autosave()
         self._after(ok)

@@ -130,13 +130,6 @@ class Window:
                  "mouseup", str(button))
         time.sleep(0.15)
 
-    def scroll(self, x: int, y: int, clicks: int) -> None:
-        """Mouse wheel at (x, y): ``clicks`` > 0 away from the user (button 4), < 0 toward (button 5)."""
-        mv = ["mousemove", "--window", self.wid, str(x), str(y)]
-        self.xdo(*mv, "sleep", "0.2", *mv, "click", "--repeat", str(abs(clicks)), "--delay", "60",
-                 "4" if clicks > 0 else "5")
-        time.sleep(0.15)
-
     def _grab(self) -> np.ndarray:
         raw = subprocess.run(["import", "-window", self.wid, "-depth", "8", "ppm:-"], env=self.env,
                              capture_output=True, check=True).stdout

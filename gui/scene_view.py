@@ -7,9 +7,9 @@ viewed from +z; each layer sits a little in front of the one below it.
 
 3D surfaces are drawn unlit with their shading baked into vertex colours
 (:func:`shade`: one diffuse light and a highlight for a view from the
-default camera's side). On a CPU rasteriser Filament's lit shader costs
-~250 ms for a window-sized frame against ~10 ms for the unlit one
-(measured offscreen, 1000×760, lavapipe), and the window must keep
+default camera's side). On a CPU rasteriser Filament's lit shader with
+tone mapping makes a window-sized frame several times dearer than this
+(bench/gui_bench.py measures both offscreen), and the window must keep
 drawing while a solve runs; the final renders of ``liquidctl render``
 keep the lit shader.
 """

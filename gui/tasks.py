@@ -135,21 +135,28 @@ class Jobs:
         def progress(done, total, stage):
             self.post(lambda: self._progress(done / total, f"Accepting ({stage}): {done}/{total}"))
 
+        self._long_job("accept", "Accept", "the edit is still in progress",
+                       lambda: act.accept(seq, obj, n, out, mode, progress, self.cancel_event.is_set),
+                       lambda res, ms: self._accepted(S.AcceptedEdit(res[0], str(out), res[1]), ms))
+
+    def _long_job(self, key: str, what: str, after_cancel: str, run, done) -> None:
+        """Run ``run()`` on the solver worker for a job that holds ``state.busy``; then ``done(result, ms)``
+        on the GUI thread. Cancelling (act.Cancelled) and failures end the busy state with a message."""
         def job():
             t0 = time.perf_counter()
             try:
-                edit_json, rep = act.accept(seq, obj, n, out, mode, progress, self.cancel_event.is_set)
+                result = run()
             except act.Cancelled:
-                self.post(lambda: self._busy_ended("Accept cancelled; the edit is still in progress", "cancelled"))
+                self.post(lambda: self._busy_ended(f"{what} cancelled; {after_cancel}", "cancelled"))
                 return
             except Exception as err:
-                log.error("accept failed:\n%s", traceback.format_exc())
-                msg = f"Accept failed: {act.describe_error(err)}"
+                log.error("%s failed:\n%s", key, traceback.format_exc())
+                msg = f"{what} failed: {act.describe_error(err)}"
                 self.post(lambda: self._busy_ended(msg, "failed"))
                 return
             ms = (time.perf_counter() - t0) * 1e3
-            self.post(lambda: self._accepted(S.AcceptedEdit(edit_json, str(out), rep), ms))
-        self.solver.submit("accept", job)
+            self.post(lambda: done(result, ms))
+        self.solver.submit(key, job)
         self._after(True)
 
     def _progress(self, value: float, text: str) -> None:
@@ -187,28 +194,13 @@ class Jobs:
                 self._progress(done / total, f"Simulating {scene.name}: {done}/{total} frames")
             self.post(upd)
 
-        def job():
-            t0 = time.perf_counter()
-            try:
-                act.simulate_scene(scene, out, progress, self.cancel_event.is_set)
-            except act.Cancelled:
-                self.post(lambda: self._busy_ended("Simulation cancelled; the frames so far are shown", "cancelled"))
-                return
-            except Exception as err:
-                log.error("simulation failed:\n%s", traceback.format_exc())
-                msg = f"Simulation failed: {act.describe_error(err)}"
-                self.post(lambda: self._busy_ended(msg, "failed"))
-                return
-            ms = (time.perf_counter() - t0) * 1e3
-
-            def done():
-                S.frames_grew(self.state, scene.frames, True)
-                S.busy_ended(self.state, f"Simulated {scene.name}: {scene.frames} frames in {ms / 1e3:.1f} s")
-                self.trace("simulated", out=str(out), ms=ms, stalls=dict(self.stalls))
-                self._after(True)
-            self.post(done)
-        self.solver.submit("simulate", job)
-        self._after(True)
+        def done(_, ms):
+            S.frames_grew(self.state, scene.frames, True)
+            S.busy_ended(self.state, f"Simulated {scene.name}: {scene.frames} frames in {ms / 1e3:.1f} s")
+            self.trace("simulated", out=str(out), ms=ms, stalls=dict(self.stalls))
+            self._after(True)
+        self._long_job("simulate", "Simulation", "the frames so far are shown",
+                       lambda: act.simulate_scene(scene, out, progress, self.cancel_event.is_set), done)
 
     def replay(self, edits) -> None:
         """Apply a session's edits one after another (one new sequence each, so each can be undone)."""

@@ -644,18 +644,69 @@ def apply_edits(seq_path, edits, out: Path, mode: str = "full", progress=None, c
     return [e.to_json() for e in session.edits], report
 
 
+def accept_plan(root: str, shown: str, history: list, obj: dict) -> tuple[str, list]:
+    """Where accepting ``obj`` applies it: (sequence, the accepted edits it re-applies with it).
+
+    ``history``: the accepted edits' session JSON in the order they were made; ``shown``: the sequence
+    they produced. An edit on or after every accepted edit's frame goes on ``shown`` alone (the frame
+    order the paper asks for). One before an accepted edit's frame re-applies the whole session, in
+    history order with ``obj`` last, on ``root``: what ``liquidctl edit ROOT session.json`` does with the
+    session the editor saves, so the window and the command line give the same frames (edits are applied
+    in frame order; an accepted edit whose keyframe the new one re-simulates is solved again there,
+    one that a restore splices back before is replayed on the frames it was made on).
+    """
+    if all(h["frame"] <= obj["frame"] for h in history):
+        return shown, []
+    return root, list(history)
+
+
+def accepted_edits(seq_path, obj: dict, n_frames: int, history=()) -> list:
+    """The parsed edits an accept applies (``history`` then ``obj``), checked against ``seq_path``'s
+    scene and ``n_frames``. Raises GuiInputError naming the accepted edit at fault."""
+    model = project(seq_path).model
+    edits = []
+    for h in history:
+        try:
+            edits.append(check_edit(h, model, n_frames))
+        except GuiInputError as err:
+            raise GuiInputError(f"the accepted edit on frame {h.get('frame')}: {err}") from None
+    return [*edits, check_edit(obj, model, n_frames)]
+
+
 def accept(seq_path, obj: dict, n_frames: int | None, out: Path, mode: str = "full", progress=None,
-           cancelled=None):
+           cancelled=None, history=()):
     """Accept an edit (session JSON with its solution) on the sequence ``seq_path``: (edit JSON, report).
 
-    The sequence may be incomplete (a simulation stopped for this accept; see :func:`apply_edits`);
-    ``n_frames`` None: the frames it has written now."""
-    model = project(seq_path).model
+    ``history``: accepted edits (session JSON) re-applied with it, from :func:`accept_plan`; the report
+    then lists them under ``reapplied`` (frame, solved again on new frames or not). The sequence may be
+    incomplete (a simulation stopped for this accept; see :func:`apply_edits`); ``n_frames`` None: the
+    frames it has written now."""
     if n_frames is None:
         n_frames = frames_written(seq_path)
-    edit = check_edit(obj, model, n_frames)
-    edits, report = apply_edits(seq_path, [edit], out, mode, progress, cancelled, require_complete=False)
-    return edits[0], report["edits"][0]
+    edits = accepted_edits(seq_path, obj, n_frames, history)
+    objs, report = apply_edits(seq_path, edits, out, mode, progress, cancelled, require_complete=False)
+    last = len(edits) - 1
+    rep = next(r for r in report["edits"] if r["edit"] == last)
+    if history:
+        rep = dict(rep, reapplied=[{"frame": r["frame"], "resolved_on_new_frames": bool(r.get("resolved_on_new_frames"))}
+                                   for r in report["edits"] if r["edit"] != last])
+    return objs[last], rep
+
+
+def replay_session(root, edits: list, work_dir, progress=None, cancelled=None):
+    """Accept a session's edits (parsed, in the file's order) one after another as the window does, one new
+    sequence each in ``work_dir`` (so each can be undone): yields (edit JSON, its sequence, its report).
+    The first failure raises (``progress(i, done, total, stage)``; ``cancelled()`` → Cancelled)."""
+    cur, made = str(root), []
+    for i, e in enumerate(edits):
+        obj = e.to_json()
+        seq, history = accept_plan(str(root), cur, made, obj)
+        out = new_out(work_dir, "edit")
+        cb = None if progress is None else (lambda done, total, stage, i=i: progress(i, done, total, stage))
+        new_obj, rep = accept(seq, obj, None, out, "full", cb, cancelled, history)
+        yield new_obj, out, rep
+        cur = str(out)
+        made.append(new_obj)
 
 
 def frames_written(seq_path) -> int:

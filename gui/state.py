@@ -732,21 +732,20 @@ def can_accept(state: EditorState) -> bool:
         return refuse(state, "Solve the edit first (Enter)" if not e.solving else "Wait for the solve to finish")
     if e.frame >= state.n_frames:
         return refuse(state, f"Frame {e.frame} is not written yet")
-    last = state.accepted[-1].edit["frame"] if state.accepted else -1
-    if e.frame < last:
-        return refuse(state, f"Edits go in frame order: this one is on frame {e.frame}, the last accepted "
-                             f"on frame {last} (undo that one first)")
     return True
 
 
-def accept_started(state: EditorState, total: int) -> None:
+def accept_started(state: EditorState, total: int, reapplied: int = 0) -> None:
     """The accept of the edit in progress began: the frames after its keyframe are stale until it ends
-    (in the full mode it re-simulates them; a running simulation is stopped first and resumed after)."""
+    (in the full mode it re-simulates them; a running simulation is stopped first and resumed after).
+    ``reapplied``: accepted edits applied again with it (an edit before one of their frames,
+    gui.actions.accept_plan)."""
     state.busy, state.progress = "accept", 0.0
     # only the full mode re-simulates after K (preview blends the window before it, keyframe edits K alone)
     state.stale_from = state.edit.frame + 1 if state.accept_mode == "full" else None
     state.progress_text = f"Accepting: 0/{total} frames"
-    say(state, f"Accepting the edit on frame {state.edit.frame} ({state.accept_mode})…")
+    again = f", applying the {reapplied} accepted edit(s) again in frame order" if reapplied else ""
+    say(state, f"Accepting the edit on frame {state.edit.frame} ({state.accept_mode}{again})…")
 
 
 def accept_finished(state: EditorState, accepted: AcceptedEdit) -> None:
@@ -756,8 +755,12 @@ def accept_finished(state: EditorState, accepted: AcceptedEdit) -> None:
     state.edit, state.preview, state.redo = None, None, []
     r = accepted.report
     status = str(r.get("status", ""))
+    again = r.get("reapplied", [])
+    solved = sorted(a["frame"] for a in again if a["resolved_on_new_frames"])
     say(state, f"Accepted the edit on frame {accepted.edit['frame']}: {accepted.sequence}"
-        + (f" ({status})" if status.startswith("failed") else ""))
+        + (f" ({status})" if status.startswith("failed") else "")
+        + (f"; applied the {len(again)} accepted edit(s) again" if again else "")
+        + (f", solved again on the new frame(s) {', '.join(map(str, solved))}" if solved else ""))
 
 
 def busy_ended(state: EditorState, message: str) -> None:
@@ -815,14 +818,12 @@ def toggle(state: EditorState, name: str) -> bool:
 
 # ----------------------------------------------------------------------------- sessions
 def session_edits(state: EditorState, include_pending: bool = True) -> list:
-    """The session JSON edits: the accepted ones, then the edit in progress when it is solved
-    and keeps the frame order."""
+    """The session JSON edits in the order they were made (``liquidctl edit`` applies them in frame
+    order): the accepted ones, then the edit in progress when it is solved."""
     edits = [a.edit for a in state.accepted]
     e = state.edit
     if include_pending and e is not None and e.solved and e.session_edit is not None:
-        last = state.accepted[-1].edit["frame"] if state.accepted else -1
-        if e.frame >= last:
-            edits.append(e.session_edit)
+        edits.append(e.session_edit)
     return edits
 
 

@@ -129,16 +129,19 @@ class Jobs:
         if not S.can_accept(st):
             return self._after(False)
         e = st.edit
-        obj, seq, n, mode = copy.deepcopy(e.session_edit), st.sequence, st.n_frames, st.accept_mode
+        obj, mode = copy.deepcopy(e.session_edit), st.accept_mode
+        # before an accepted edit's frame: the whole session again on the root (act.accept_plan)
+        seq, history = act.accept_plan(st.root, st.sequence, [a.edit for a in st.accepted], obj)
+        n = st.n_frames if not history else act.frames_written(seq)
         out = act.new_out(st.work_dir, "edit")
         try:
-            edit = act.check_edit(obj, act.project(seq).model, n)
+            total = sum(act.progress_total(ed, n, mode) for ed in act.accepted_edits(seq, obj, n, history))
         except act.GuiInputError as err:
             return self._after(S.refuse(st, f"Cannot accept: {err}"))
         simulating = st.simulating is not None
         if simulating:
             self._sim_stop.set()
-        S.accept_started(st, act.progress_total(edit, n, mode))
+        S.accept_started(st, total, reapplied=len(history))
         self.cancel_event.clear()
         self.trace("accept_started", edit=e.id, out=str(out), mode=mode, frame=e.frame, simulating=simulating,
                    frames=n, stale_from=st.stale_from)
@@ -151,7 +154,7 @@ class Jobs:
             while not self.simulator.wait_idle(0.5):
                 if self.closing or self.cancel_event.is_set():
                     raise act.Cancelled()
-            return act.accept(seq, obj, None, out, mode, progress, self.cancel_event.is_set)
+            return act.accept(seq, obj, None, out, mode, progress, self.cancel_event.is_set, history)
 
         self._long_job("accept", "Accept", "the edit is still in progress", run,
                        lambda res, ms: self._accepted(S.AcceptedEdit(res[0], str(out), res[1]), ms))
@@ -314,34 +317,34 @@ class Jobs:
             self._start_simulation(scene, Path(want), resume=True)
 
     def replay(self, edits) -> None:
-        """Apply a session's edits one after another (one new sequence each, so each can be undone)."""
+        """Apply a session's edits one after another (one new sequence each, so each can be undone), each
+        as accepting it in the window would (act.accept_plan: an edit before an earlier one's frame
+        applies the session so far again on the root, as ``liquidctl edit`` does)."""
         st = self.state
         root, work = st.root, st.work_dir
         S.replay_started(st, len(edits))
         self.cancel_event.clear()
 
         def job():
-            cur = root
-            for i, e in enumerate(edits):
-                out = act.new_out(work, "edit")
-
-                def progress(done, total, stage, i=i):
-                    self.post(lambda: self._progress((i + done / total) / len(edits),
-                                                     f"Replaying edit {i + 1}/{len(edits)}: {done}/{total}"))
-                try:
-                    objs, rep = act.apply_edits(cur, [e], out, "full", progress, self.cancel_event.is_set)
-                except act.Cancelled:
-                    self.post(lambda: self._busy_ended("Replay cancelled", "cancelled"))
-                    return
-                except Exception as err:
-                    log.error("replay failed:\n%s", traceback.format_exc())
-                    msg = f"Replay failed at edit {i + 1}: {act.describe_error(err)}"
-                    self.post(lambda msg=msg: self._busy_ended(msg, "failed"))
-                    return
-                a = S.AcceptedEdit(objs[0], str(out), rep["edits"][0])
-                self.post(lambda a=a: S.replay_added(self.state, a))
-                cur = out
+            i = 0
+            try:
+                for i, (obj, out, rep) in enumerate(act.replay_session(root, edits, work, progress,
+                                                                       self.cancel_event.is_set)):
+                    a = S.AcceptedEdit(obj, str(out), rep)
+                    self.post(lambda a=a: S.replay_added(self.state, a))
+            except act.Cancelled:
+                self.post(lambda: self._busy_ended("Replay cancelled", "cancelled"))
+                return
+            except Exception as err:
+                log.error("replay failed:\n%s", traceback.format_exc())
+                msg = f"Replay failed at edit {i + 1}: {act.describe_error(err)}"
+                self.post(lambda msg=msg: self._busy_ended(msg, "failed"))
+                return
             self.post(lambda: self._busy_ended(f"Replayed {len(edits)} edit(s)", "replayed"))
+
+        def progress(i, done, total, stage):
+            self.post(lambda: self._progress((i + done / total) / len(edits),
+                                             f"Replaying edit {i + 1}/{len(edits)}: {done}/{total}"))
         self.solver.submit("replay", job)
         self._after(True)
 

@@ -382,7 +382,7 @@ def cmd_edit(args) -> int:
                       f", not restored within {rr['frames']} frames (surface {rr['surface_max'][-1]:.2f} cells off, "
                       f"tolerance {rr['tolerance_cells']:g}): re-simulated to the end")
         if rep.get("resolved_on_new_frames"):
-            extra += ", re-solved on the new frames of an earlier edit's restore window"
+            extra += ", re-solved on the frame an edit applied before it re-simulated"
         if rep["kind"] == "velocity":
             vec = lambda c: "(" + ", ".join(f"{a:.3g}" for a in c) + ")"
             print(f"edit {rep['edit']} (frame {rep['frame']}, velocity): {rep['status']}, {rep['rounds']} projections, "

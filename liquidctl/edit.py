@@ -294,11 +294,13 @@ def edit_sequence(seq: Sequence, session: Session, out: Path, mode: str = "full"
     """Apply ``session`` to ``seq`` into the new sequence ``out``; returns the report.
 
     Edits are applied in frame order (stable: edits of one frame in the file's order); the saved
-    session keeps the file's order. In ``full`` mode an edit with ``restore`` > 0 hands the frames from
-    its splice on back unchanged (guided.py, the splice rule), and an edit whose keyframe an
-    earlier-applied edit's restore window re-simulated is solved again on the new frame (its stored
-    solution, made on other frames, is not replayed; ``resolved_on_new_frames`` in its report). With ``require_success`` a run in which every edit failed writes
-    nothing and raises :class:`SessionError` naming the failed edits.
+    session keeps the file's order, which is the user's history. In ``full`` mode an edit with
+    ``restore`` > 0 hands the frames from its splice on back unchanged (guided.py, the splice rule).
+    An edit whose keyframe an earlier-applied edit re-simulated is solved again on the new frame from
+    its controls (its stored solution is not replayed; ``resolved_on_new_frames`` in its report) when
+    that edit restores, or when it comes later in the history — then the stored solution was made on
+    frames without it. With ``require_success`` a run in which every edit failed writes nothing and
+    raises :class:`SessionError` naming the failed edits.
     """
     from .outputs import check_out, clean_stale, mark_partial, unmark
 
@@ -319,20 +321,22 @@ def edit_sequence(seq: Sequence, session: Session, out: Path, mode: str = "full"
     frames = Frames(seq, new)
     n = seq.frames_written
     reports = []
-    restored = []          # (K, last frame it changed) of the edits applied so far with a restore window
+    # (index, K, last frame it re-simulated, restores) of the full-mode edits applied so far
+    resimulated = []
     try:
         for i, e in session.in_frame_order():
             t0 = time.perf_counter()
             x, v = frames.read(e.frame)
-            # an edit whose keyframe an earlier edit's restore window re-simulated was made (or stored) on
-            # other frames: solve it again from its controls (world points, or pixels lifted on the new frame)
-            resolve = mode == "full" and any(k < e.frame <= last for k, last in restored)
+            # a keyframe that an edit applied before it re-simulated, where that edit restores or was made
+            # after this one (so this one's stored solution was made on other frames): solve it again from
+            # its controls (world points, or pixels lifted on the new frame)
+            resolve = any(k < e.frame <= last and (restores or j > i) for j, k, last, restores in resimulated)
             todo = replace(e, solution=None) if resolve and e.solution is not None else e
             if e.kind == "velocity":
                 rep = _velocity(model, scene, frames, e, i, session.source, x, v, mode, n, progress)
                 rep.update(resolved_on_new_frames=resolve, total_ms=(time.perf_counter() - t0) * 1e3)
-                if e.params.restore > 0 and mode == "full":
-                    restored.append((e.frame, rep["changed_frames"][1]))
+                if mode == "full":
+                    resimulated.append((i, e.frame, rep["changed_frames"][1], e.params.restore > 0))
                 reports.append(rep)
                 if progress:
                     progress("edit", rep)
@@ -347,8 +351,8 @@ def edit_sequence(seq: Sequence, session: Session, out: Path, mode: str = "full"
                 else:
                     theta = torch.tensor(sol["theta"], dtype=torch.float64)
                     rep.update(_propagate(model, scene, frames, e, theta, x_new, mode, n, progress))
-                    if e.params.restore > 0 and mode == "full":
-                        restored.append((e.frame, rep["changed_frames"][1]))
+                    if mode == "full":
+                        resimulated.append((i, e.frame, rep["changed_frames"][1], e.params.restore > 0))
             rep["total_ms"] = (time.perf_counter() - t0) * 1e3
             reports.append(rep)
             if progress:

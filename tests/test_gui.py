@@ -103,10 +103,13 @@ def test_params_undo_redo_and_session_order(tank):
     assert not S.undo(st) and "Nothing to undo" in st.status
     assert S.redo(st) and st.sequence == "/seq/a"
     assert S.redo(st) and st.edit is e and not S.redo(st)
-    # edits go in frame order: an edit before the last accepted frame cannot be accepted
+    # an edit before an accepted edit's frame is accepted too: the session again on the root, in history order
     st.accepted[-1].edit["frame"] = 2
     e.frame = 1
-    assert not S.can_accept(st) and "frame order" in st.status
+    assert S.can_accept(st) and S.session_edits(st)[-1] is e.session_edit
+    assert act.accept_plan(str(tank), st.sequence, [a.edit for a in st.accepted], {"frame": 1}) == \
+        (str(tank), [st.accepted[-1].edit])
+    assert act.accept_plan(str(tank), st.sequence, [a.edit for a in st.accepted], {"frame": 2}) == (st.sequence, [])
     # stale solve results are ignored
     assert not S.solve_preview(st, e.id, e.revision - 1, np.zeros((1, 2)), {})
 
@@ -171,6 +174,29 @@ def test_solve_save_accept_and_replay_match_liquidctl_edit(tank, tmp_path):
         act.read_session(tmp_path / "junk.json", tank)
     with pytest.raises(ValueError, match="not a liquidctl sequence|no such|unknown scene"):
         act.classify(str(tmp_path))
+
+
+def test_a_session_made_out_of_frame_order_replays_as_liquidctl_edit(tank, tmp_path):
+    """A session whose second edit lies before the first one's frame (the window's history after an
+    out-of-order accept): the window's replay accepts the first on the root, then the whole session again
+    on the root, and its last sequence is `liquidctl edit`'s, bit for bit."""
+    from liquidctl.cli import main as cli
+
+    edits = [{"frame": 2, "kind": "stroke", "target": "free_surface", "points": [[0.3, 0.5], [0.5, 0.56], [0.7, 0.5]]},
+             {"frame": 1, "kind": "drag", "from": [0.5, 0.3], "to": [0.5, 0.45]}]
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(act.session_object(edits)))
+    seen = []
+    done = list(act.replay_session(tank, act.read_session(path, tank), tmp_path / "work",
+                                   lambda i, d, t, stage: seen.append(i)))
+    assert [o["frame"] for o, _, _ in done] == [2, 1] and sorted(set(seen)) == [0, 1]
+    assert "reapplied" not in done[0][2]
+    assert done[1][2]["reapplied"] == [{"frame": 2, "resolved_on_new_frames": True}]
+    assert Sequence.open(done[1][1]).manifest["parent"] == str(Path(tank).resolve())
+    assert cli(["edit", str(tank), str(path), "--out", str(tmp_path / "cli")]) == 0
+    for k in range(3):
+        a, b = Sequence.open(tmp_path / "cli").read_frame(k), Sequence.open(done[1][1]).read_frame(k)
+        assert np.array_equal(a["x"], b["x"]) and np.array_equal(a["v"], b["v"])
 
 
 def test_a_running_solve_shows_previews_and_stops_when_superseded(tank, monkeypatch):
@@ -444,13 +470,28 @@ def test_window_stroke_drag_undo_accept_and_close(tank, tmp_path, xvfb, windows)
     win.wait("redo")
     assert changed(accepted, win.shot(), cam, win, (0.0, 0.0, 1.0, 1.0)) < 0.005
 
+    # D on frame 1, before the accepted stroke's frame: A applies the session again on the root (the stroke,
+    # whose frame the drag re-simulates, is solved again there)
+    win.key("Left")
+    win.wait("frame_loaded", lambda e: e["frame"] == 1)
+    win.key("d")
+    win.drag(world_to_window(win, cam, polyline_through([[0.5, 0.3], [0.5, 0.45]], 4)))
+    assert win.wait("stroke_done")["kind"] == "drag"
+    assert win.wait("solved")["ok"]
+    win.key("a")
+    acc2 = win.wait("accepted")
+    win.wait("autosaved")
+    assert acc2["report"]["reapplied"] == [{"frame": 2, "resolved_on_new_frames": True}], acc2["report"]
+    assert [e["frame"] for e in json.loads(session.read_text())["edits"]] == [2, 1]      # the history's order
+    assert Sequence.open(acc2["sequence"]).manifest["parent"] == str(tank.resolve())
+
     # the saved session replays with `liquidctl edit` to the very frames the window accepted
     from liquidctl.cli import main as cli
 
     assert cli(["edit", str(tank), str(session), "--out", str(tmp_path / "replayed")]) == 0
     for k in range(3):
         assert np.array_equal(Sequence.open(tmp_path / "replayed").read_frame(k)["x"],
-                              Sequence.open(out).read_frame(k)["x"])
+                              Sequence.open(acc2["sequence"]).read_frame(k)["x"])
 
     # playback: a few frames shown, then paused
     win.key("space")

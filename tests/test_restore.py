@@ -145,7 +145,8 @@ def test_restore_splices_back_into_the_parent(tank, restored_a):
 def test_edits_out_of_frame_order_equal_edits_in_order(tank, restored_a):
     """The user strokes frame 15 first (solved on the parent's frame 15), then drags frame 3: with restore the
     frame-3 edit hands frame 15 back unchanged, so replaying the first edit's stored solution gives the
-    frames of making the two edits in frame order. Without restore the same history differs."""
+    frames of making the two edits in frame order. Without restore the frame-3 edit re-simulates frame 15,
+    so the stroke made before it is solved again there: the same frames as in frame order, bit for bit."""
     tmp, seq, model = tank
     a, b = with_params(DRAG_A, window=2, restore=8), with_params(STROKE_B, window=2, restore=3)
     assert restored_a[0]["restore"]["splice"] <= STROKE_B["frame"] - 2        # the windows do not overlap
@@ -156,13 +157,21 @@ def test_edits_out_of_frame_order_equal_edits_in_order(tank, restored_a):
     assert [r["edit"] for r in history] == [1, 0] and history[1]["status"] == "replayed"
     assert not any(r["resolved_on_new_frames"] for r in history + in_order)
     assert same_frames(frames_of(tmp / "history"), frames_of(tmp / "in-order"))
-    # without restore frame 15 is re-simulated by the frame-3 edit, and the stored solution is stale there
+    # without restore frame 15 is re-simulated by the frame-3 edit: the stored solution, made on the parent's
+    # frame 15, is not replayed there (it would deform a liquid it was not made for) but solved again
     a0, b0 = with_params(DRAG_A, window=2), with_params(STROKE_B, window=2)
     edit_sequence(seq, session(model, b0), tmp / "b0-first", "keyframe")
     b0_solved = json.loads((tmp / "b0-first" / "session.json").read_text())["edits"][0]
-    edit_sequence(seq, session(model, b0_solved, a0), tmp / "history0", "full")
-    edit_sequence(seq, session(model, a0, b0), tmp / "in-order0", "full")
-    assert not same_frames(frames_of(tmp / "history0"), frames_of(tmp / "in-order0"))
+    history0 = edit_sequence(seq, session(model, b0_solved, a0), tmp / "history0", "full")["edits"]
+    in_order0 = edit_sequence(seq, session(model, a0, b0), tmp / "in-order0", "full")["edits"]
+    assert [r["resolved_on_new_frames"] for r in history0] == [False, True]
+    assert not any(r["resolved_on_new_frames"] for r in in_order0)
+    assert same_frames(frames_of(tmp / "history0"), frames_of(tmp / "in-order0"))
+    # replaying the stale solution instead (what the rule prevents) gives other frames
+    edit_sequence(seq, session(model, a0), tmp / "a0", "full")
+    stale = edit_sequence(Sequence.open(tmp / "a0"), session(model, b0_solved), tmp / "stale", "full")["edits"]
+    assert stale[0]["status"] == "replayed"
+    assert not same_frames(frames_of(tmp / "stale"), frames_of(tmp / "in-order0"))
 
 
 def test_an_edit_inside_a_restore_window_is_resolved_on_the_new_frames(tank, restored_a):
@@ -228,4 +237,4 @@ def test_cli_edit_says_where_it_restored_and_what_it_re_solved(tank, tmp_path):
     assert rc == 0, err
     lines = out.splitlines()
     assert "restored to the parent from frame" in next(l for l in lines if l.startswith("edit 1 "))
-    assert "re-solved on the new frames" in next(l for l in lines if l.startswith("edit 0 "))
+    assert "re-solved on the frame an edit applied before it re-simulated" in next(l for l in lines if l.startswith("edit 0 "))

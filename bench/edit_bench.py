@@ -53,6 +53,37 @@ def patch_controls(h: float, n_side=(30, 20)):
     return Control("stroke", pts, target="free_surface", laplacian=neighbour_laplacian(pts, 2.0))
 
 
+def near_solid_jet(repeats: int) -> dict:
+    """The keyframe solve's Jacobian (``BasisField.jet_blocks``) at points whose difference points lie
+    near solids, against ``jet_reference``, on the washer's CSG solids (agitator, partition, tubs) at
+    its preview grid: 240 points in a band of 0–3 cells around them, 10 bases near the partition,
+    float32 as the solver runs; interleaved, best of ``repeats`` + 2."""
+    scene = load_scene("washer").with_resolution(60)
+    model = scene.model().at(20 / scene.fps)
+    field = BasisField(model.solids, model.grid.dx, 3, EditParams().f0, EditParams().epsilon)
+    g = torch.Generator().manual_seed(0)
+    size = torch.tensor(model.grid.shape, dtype=torch.float64)
+    cand = 1 + torch.rand(20000, 3, dtype=torch.float64, generator=g) * (size - 2)
+    dist = model.solids.sdf(cand * model.grid.dx) / model.grid.dx
+    x = cand[(dist > 0) & (dist < 3)][:240]
+    theta = torch.randn(10, 10, dtype=torch.float64, generator=g) * 0.5
+    theta[:, :3] = x[torch.randperm(x.shape[0], generator=g)[:10]]
+    x, theta = x.float(), theta.float()
+    fast_ms, ref_ms = [], []
+    for _ in range(repeats + 2):
+        t0 = time.perf_counter()
+        fast = field.jet(x, theta)
+        fast_ms.append((time.perf_counter() - t0) * 1e3)
+        t0 = time.perf_counter()
+        ref = field.jet_reference(x, theta)
+        ref_ms.append((time.perf_counter() - t0) * 1e3)
+    diff = max(float((a - b).abs().max() / b.abs().max()) for a, b in zip(fast, ref))
+    near = field.near_solid(field._offsets(x)).view(x.shape[0], -1).any(1)
+    return {"points": int(x.shape[0]), "points_near": int(near.sum()), "bases": int(theta.shape[0]),
+            "fast_ms": min(fast_ms), "reference_ms": min(ref_ms), "speedup": min(ref_ms) / min(fast_ms),
+            "max_relative_difference": diff}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--resolution", type=int, default=64)
@@ -121,6 +152,8 @@ def main(argv=None):
                 "max_displacement_cells": float(((y_rk4 - full).norm(dim=1) / model.grid.dx).max()),
                 "volume_change_rk4": jacobian_volume_change(u, full, params.warp_steps, model.grid)}
 
+    near_solids = near_solid_jet(args.repeats)
+
     # lifting a screen stroke (§4) on the same frame: ray scene once per frame, then per stroke
     from liquidctl.lift import lift_stroke, ray_scene
     from liquidctl.camera import Camera, project
@@ -178,6 +211,7 @@ def main(argv=None):
                  "lifted_control_samples": int(lifted.points.shape[0])},
         "scipy_least_squares_fd": {"seconds": scipy_s, "iterations": scipy_iters, "ms_per_iteration": scipy_per_iter,
                                    "objective_after": scipy_obj, "residual_evaluations": calls["n"]},
+        "near_solid_jet": near_solids,
         "speedup_per_iteration": scipy_per_iter / ours_per_iter,
         "scipy_ms_for_our_iterations": scipy_per_iter * rep.iterations,
     }
@@ -203,6 +237,9 @@ def main(argv=None):
     print(f"  full-frame warp: node map {warp_map['map_ms']:.0f} ms vs RK4 of every particle {warp_map['rk4_ms']:.0f} ms "
           f"({warp_map['speedup']:.1f}x); distance to RK4 max {warp_map['max_cells_from_rk4']:.1e} cells, "
           f"rms {warp_map['rms_cells_from_rk4']:.1e} (displacements up to {warp_map['max_displacement_cells']:.1f} cells)")
+    print(f"  Jacobian near solids (washer's CSG, {near_solids['points']} points, {near_solids['bases']} bases): "
+          f"{near_solids['fast_ms']:.1f} ms vs {near_solids['reference_ms']:.1f} ms reference "
+          f"({near_solids['speedup']:.1f}x), largest difference {near_solids['max_relative_difference']:.1e} relative")
     atomic_write_json(Path(args.out), result)
     print(f"wrote {args.out}")
 

@@ -117,12 +117,41 @@ class BasisField:
     def ramp_matrix(self, y: torch.Tensor) -> torch.Tensor:
         """M(y) with H_R = M H: R·I + (1 − R)·N Nᵀ in 3D, R in 2D; (Q, c, c)."""
         x = y * self.h
-        R = ramp(self.solids.sdf(x) / self.h / self.epsilon)
         if self.dim == 2:
-            return R[:, None, None]
-        n = self.solids.normal(x, 0.25 * self.h)
+            return ramp(self.solids.sdf(x) / self.h / self.epsilon)[:, None, None]
+        # the distance and the normal's central differences (Solids.normal, spacing h/4) in one CSG
+        # evaluation: each is a few dozen small torch ops per shape, so one call on 7Q points costs
+        # about what one on Q points does for the solver's few hundred points
         eye = torch.eye(3, dtype=y.dtype, device=y.device)
+        dh = 0.25 * self.h
+        vals = self.solids.sdf(torch.cat([x[None], x[None] + dh * eye[:, None], x[None] - dh * eye[:, None]])
+                               .reshape(-1, 3)).view(7, -1)
+        R = ramp(vals[0] / self.h / self.epsilon)
+        g = ((vals[1:4] - vals[4:7]) / (2 * dh)).T
+        n = g / g.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         return R[:, None, None] * eye + (1 - R)[:, None, None] * n[:, :, None] * n[:, None, :]
+
+    def _ramp_jet(self, y: torch.Tensor, delta: float) -> tuple[torch.Tensor, list]:
+        """M (Q, c, c) and ∂M/∂y_a (d × (Q, c, c)) at points y (Q, d) cells, ∂M by a float64 central
+        difference at ``delta`` cells (as :meth:`jet_reference`). Only points within the ramp's band
+        (distance < ε plus a margin far above ``delta``) are evaluated further: elsewhere R = 1 at
+        y ± delta, so M = I and ∂M = 0 exactly — and the CSG solids' distance, a few dozen small ops
+        per shape, is most of a jet near solids."""
+        Q, d = y.shape
+        c = self.c
+        yq = y.double()
+        M = torch.eye(c, dtype=y.dtype, device=y.device).repeat(Q, 1, 1)
+        dM = [torch.zeros(Q, c, c, dtype=y.dtype, device=y.device) for _ in range(d)]
+        band = (self.solids.sdf(yq * self.h) < (self.epsilon + 0.05) * self.h).nonzero().squeeze(1)
+        if band.numel():
+            yb = yq[band]
+            e64 = torch.eye(d, dtype=torch.float64, device=y.device) * delta
+            Ms = self.ramp_matrix(torch.cat([yb[None], yb[None] + e64[:, None], yb[None] - e64[:, None]])
+                                  .reshape(-1, d)).view(2 * d + 1, -1, c, c)           # one CSG evaluation
+            M[band] = Ms[0].to(y.dtype)
+            for a in range(d):
+                dM[a][band] = ((Ms[1 + a] - Ms[1 + d + a]) / (2 * delta)).to(y.dtype)
+        return M, dM
 
     def _offsets(self, x: torch.Tensor) -> torch.Tensor:
         """The 2d central-difference points around each x: (P·2d, d), ordered (+e0, −e0, +e1, …)."""
@@ -249,8 +278,7 @@ class BasisField:
         Jx = torch.empty(d, d, P, dtype=x.dtype, device=x.device)
         Jp = torch.empty(d, k, N, P, dtype=x.dtype, device=x.device)
         close = near.nonzero().squeeze(1)
-        Vc, Jxc, Jpc = self.jet_reference(x[close], theta, delta)
-        V[close], Jx[..., close], Jp[..., close] = Vc, Jxc.permute(1, 2, 0), Jpc.permute(1, 3, 2, 0)
+        V[close], Jx[..., close], Jp[..., close] = self._jet_near(x[close], theta, delta)
         if not bool(near.all()):
             far = (~near).nonzero().squeeze(1)
             V[far], Jx[..., far], Jp[..., far] = self._jet_free(x[far], theta)
@@ -294,6 +322,51 @@ class BasisField:
         Jf = self._curl_list([diff(g * F) for g in G])
         cols = JC + JAc + JAw + [Jf]                                                 # k × [i] (N, P)
         Jp = torch.stack([torch.stack([col[i] for col in cols]) for i in range(d)])  # (d, k, N, P)
+        return V, Jx, Jp
+
+    def _jet_near(self, x: torch.Tensor, theta: torch.Tensor, delta: float = 1e-4):
+        """:meth:`jet_blocks` at points x (P, d) cells with difference points near a solid.
+
+        The ramp H_R = M H (eq. 4) acts per difference point before the central differences, so
+        the potential's derivatives are formed undifferenced at the 2d·P points, one component at
+        a time on (N, Q) tensors, combined by M there (and by ∂M/∂y, a float64 central difference
+        at ``delta`` cells as in :meth:`jet_reference`, for ∂V/∂x), then differenced and curled:
+        the reference's values without its (Q, N, c, k) broadcasts.
+        """
+        P, d = x.shape
+        N, k = theta.shape
+        c = self.c
+        y, r, dist, E, G = self._free_potential_parts(x, theta)                     # y (d, Q); (N, Q)
+        _, _, Aw, f = self._split(theta)
+        Aw, f = Aw.T[..., None], f[:, None]
+        Z = -(f * f + self.f0) * E / dist                                            # ∂E/∂y = Z r
+        if d == 2:                                                                   # dGdr[j][l] (N, 1)
+            dGdr = [[-Aw[1], Aw[0]]]
+            W = [[r[1] * E], [-r[0] * E]]                                            # ∂H/∂A_w,l: [l][j]
+        else:
+            zero = torch.zeros_like(Aw[0])
+            dGdr = [[Aw[(j + 1) % 3] if l == (j + 2) % 3 else -Aw[(j + 2) % 3] if l == (j + 1) % 3 else zero
+                     for l in range(3)] for j in range(3)]
+            W = [[None if j == l else (1 if (l - j) % 3 == 1 else -1) * r[3 - j - l] * E for j in range(3)]
+                 for l in range(3)]
+        dHdy = [[dGdr[j][l] * E + G[j] * Z * r[l] for j in range(c)] for l in range(d)]      # [l][j] (N, Q)
+        F = -2 * f * dist * E
+        cols = ([[-t for t in dHdy[l]] for l in range(d)]                            # ∂H_j/∂θ: k × [j]
+                + [[E if j == l else None for j in range(c)] for l in range(c)] + W + [[g * F for g in G]])
+        M, dM = self._ramp_jet(y.T, delta)
+
+        def ramped(T, Mq=M):                          # (M T)_i = Σ_j M_ij T_j at each point, T: [j] (…, Q)
+            return [sum(Mq[:, i, j] * T[j] for j in range(c) if T[j] is not None) for i in range(c)]
+
+        def curl(T):                                  # [j] (…, Q) potentials → d × (…, P)
+            return self._curl_list([self._diff(t, P) for t in T])
+
+        H = [(g * E).sum(0) for g in G]                                              # (Q,)
+        V = torch.stack(curl(ramped(H)), 1)                                          # (P, d)
+        # ∂H_R/∂y_l = M ∂H/∂y_l + (∂M/∂y_l) H: [l][i] (Q,)
+        dHR = [[a + b for a, b in zip(ramped([t.sum(0) for t in dHdy[l]]), ramped(H, dM[l]))] for l in range(d)]
+        Jx = torch.stack([torch.stack(curl(dHR[l])) for l in range(d)], 1)          # (d(i), d(l), P)
+        Jp = torch.stack([torch.stack(curl(ramped(col))) for col in cols], 1)        # (d, k, N, P)
         return V, Jx, Jp
 
     def _curl_list(self, D: list) -> list:

@@ -55,8 +55,10 @@ def wide_field(dim):
 @pytest.mark.parametrize("dim", [2, 3])
 def test_block_jet_equals_the_reference_jet_and_autograd(dim):
     """The solver's per-block jet (jet_blocks, and jet in the reference layout) against jet_reference:
-    1e-12 relative in float64, 1e-5 in float32; away from solids also against autograd of the
-    ramped potentials' curl (an independent derivative); the fast velocity against the ramped one."""
+    1e-12 relative in float64 (∂V/∂x 1e-10: near solids both take ∂M/∂y from a 1e-4-cell central
+    difference, ~1e-12 of rounding each, summed in another order; measured 4e-12), 1e-5 in float32;
+    away from solids also against autograd of the ramped potentials' curl (an independent derivative);
+    the fast velocity against the ramped one."""
     f = wide_field(dim)
     th = random_theta(dim, 5, lo=4, hi=28)
     x = 1 + torch.rand(300, dim, dtype=torch.float64, generator=torch.Generator().manual_seed(1)) * 30
@@ -64,8 +66,8 @@ def test_block_jet_equals_the_reference_jet_and_autograd(dim):
     assert 20 < int(near.sum()) < 280                          # both paths are exercised
     for dt, tol in ((torch.float64, 1e-12), (torch.float32, 1e-5)):
         fast, ref = f.jet(x.to(dt), th.to(dt)), f.jet_reference(x.to(dt), th.to(dt))
-        for a, b in zip(fast, ref):
-            assert (a - b).abs().max() <= tol * b.abs().max()
+        for a, b, t in zip(fast, ref, (tol, max(tol, 1e-10), tol)):
+            assert (a - b).abs().max() <= t * b.abs().max()
         ramped = f._curl(f.ramped_potential(f._offsets(x.to(dt)), th.to(dt)).view(300, 2 * dim, f.c))
         assert (f.velocity(x.to(dt), th.to(dt)) - ramped).abs().max() <= tol * ramped.abs().max()
         # Σ_n H_n as the grid discretisation evaluates it (a matrix product in float64) against potentials()

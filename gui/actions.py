@@ -358,18 +358,11 @@ def velocity_arrow(e: PendingEdit, model, frame) -> tuple[np.ndarray, np.ndarray
     if model.grid.dim == 2:
         pts = clip_to_domain([p for p in e.points if p is not None], model.grid.size)
         return pts[:1], np.stack([pts[0], pts[-1]])
-    from liquidctl.lift import LIQUID, first_hit, ray_scene
+    from liquidctl.lift import LIQUID, first_hit, frame_rays
 
     cam = Camera(**e.camera)
-    scene = getattr(frame, "_gui_rays", None)
-    if scene is None:                     # built once per preprocessed frame (embreex: ~0.1 s at 1M particles)
-        scene = ray_scene(model, frame)
-        try:
-            frame._gui_rays = scene
-        except AttributeError:
-            pass
     o, d = pixel_rays(cam, [px[0]])
-    t, name = first_hit(scene, o, d)
+    t, name = first_hit(frame_rays(model, frame), o, d)
     if name[0] != LIQUID:
         raise GuiInputError("region: the press point's ray does not meet the liquid first: press on the liquid")
     hit = o[0] + t[0] * d[0]
@@ -496,6 +489,9 @@ def prepare(model, x: np.ndarray, factor: int = 2, v: np.ndarray | None = None) 
 
     xt = torch.from_numpy(np.ascontiguousarray(x))
     fr = preprocess(model, xt)
+    lift = lift_module()
+    if lift is not None and model.grid.dim == 3:
+        lift.frame_rays(model, fr)            # built here, before the stroke: its release then only casts rays
     vt = None if v is None else torch.from_numpy(np.ascontiguousarray(v))
     return Prepared(xt, fr, downsample(model, xt, fr.phi, factor=factor), vt)
 
@@ -542,7 +538,7 @@ def solve(model, prep: Prepared, fin: Finalized, on_preview=None, stale=lambda: 
         now = time.perf_counter()
         if on_preview is None or (shown["t"] is not None and now - shown["t"] < PREVIEW_EVERY_S):
             return
-        pts = warp(model, params, theta, prep.preview).detach().numpy()
+        pts = warp(model, params, theta, prep.preview, exact=False).detach().numpy()      # V in float32
         on_preview(pts, {"iterations": iteration, "objective_after": E, "status": "solving"})
         shown["t"] = time.perf_counter()
 
@@ -612,7 +608,7 @@ def progress_total(edit, n_frames: int, mode: str) -> int:
 
 
 def apply_edits(seq_path, edits, out: Path, mode: str = "full", progress=None, cancelled=None,
-                require_complete: bool = True):
+                require_complete: bool = True, until: int | None = None):
     """``liquidctl edit`` of ``edits`` (parsed :class:`liquidctl.session.Edit`) into a new sequence ``out``.
 
     ``progress(done, total)`` after each frame; ``cancelled()`` → stop (the
@@ -622,13 +618,13 @@ def apply_edits(seq_path, edits, out: Path, mode: str = "full", progress=None, c
     its frames written (0 … frames_written − 1, re-simulated after the edit
     as ``liquidctl edit`` does) and the same frame count to reach, and is
     incomplete too — :func:`simulate_scene` with ``resume`` goes on from its
-    last frame.
+    last frame. ``until``: the frames written stop there (``liquidctl.edit.edit_sequence``).
     """
     from liquidctl.edit import edit_sequence
     from liquidctl.session import Session
 
     seq = Sequence.open(seq_path, require_complete=require_complete)
-    n = seq.frames_written
+    n = seq.frames_written if until is None else min(seq.frames_written, until)
     total = sum(progress_total(e, n, mode) for e in edits)
     done = [0]
 
@@ -640,7 +636,7 @@ def apply_edits(seq_path, edits, out: Path, mode: str = "full", progress=None, c
             progress(min(done[0], total), total, stage)
 
     session = Session(list(edits), "gui")
-    report = edit_sequence(seq, session, Path(out), mode=mode, progress=cb)
+    report = edit_sequence(seq, session, Path(out), mode=mode, progress=cb, until=until)
     return [e.to_json() for e in session.edits], report
 
 
@@ -673,18 +669,31 @@ def accepted_edits(seq_path, obj: dict, n_frames: int, history=()) -> list:
     return [*edits, check_edit(obj, model, n_frames)]
 
 
+def accept_until(obj: dict, history: list, mode: str, resumed: bool) -> int | None:
+    """K + 1 when the frames after the edit's keyframe K are left to the background simulation
+    (``resumed``: a scene's simulation is wanted, so it resumes the edited sequence from its last
+    frame — the frames ``liquidctl edit`` would re-simulate after K, bit for bit): the full mode,
+    no restore (a restore window reads the input's frames after K and may hand them back) and no
+    accepted edit re-applied with it. None otherwise: the accept writes every frame itself."""
+    if not resumed or mode != "full" or history or (obj.get("params") or {}).get("restore", 0):
+        return None
+    return int(obj["frame"]) + 1
+
+
 def accept(seq_path, obj: dict, n_frames: int | None, out: Path, mode: str = "full", progress=None,
-           cancelled=None, history=()):
+           cancelled=None, history=(), until: int | None = None):
     """Accept an edit (session JSON with its solution) on the sequence ``seq_path``: (edit JSON, report).
 
     ``history``: accepted edits (session JSON) re-applied with it, from :func:`accept_plan`; the report
     then lists them under ``reapplied`` (frame, solved again on new frames or not). The sequence may be
     incomplete (a simulation stopped for this accept; see :func:`apply_edits`); ``n_frames`` None: the
-    frames it has written now."""
+    frames it has written now. ``until``: write frames below it only (:func:`accept_until`), leaving
+    the rest to a resumed simulation."""
     if n_frames is None:
         n_frames = frames_written(seq_path)
     edits = accepted_edits(seq_path, obj, n_frames, history)
-    objs, report = apply_edits(seq_path, edits, out, mode, progress, cancelled, require_complete=False)
+    objs, report = apply_edits(seq_path, edits, out, mode, progress, cancelled, require_complete=False,
+                               until=until)
     last = len(edits) - 1
     rep = next(r for r in report["edits"] if r["edit"] == last)
     if history:

@@ -24,6 +24,10 @@ from .widgets import Panel
 STALL_MS = 100.0
 STARTUP_S = 1.5            # stalls are not counted while the window starts (Filament compiles its shaders)
 REDRAW_FOR_S, REDRAW_EVERY_S = 1.0, 0.1
+#: the keep-alive redraws' interval while a solve runs: a lavapipe frame takes 150–200 ms of both cores,
+#: so redrawing an unchanged view every 0.1 s took the solver's CPU (release → first preview 2.7× the
+#: solve's own time); what changes while it solves (a preview, the status) redraws when it comes
+REDRAW_SOLVING_EVERY_S = 0.5
 CLOSE_DECIDE_S = 0.2           # a close request this close to an Esc key came from the key
 
 
@@ -126,7 +130,8 @@ class Loop:
         # (Dear ImGui) only read input when they draw
         drawing_on = now < self._redraw_until or self._dialog is not None \
             or (self._draw_on is not None and os.path.exists(self._draw_on))
-        redraw = drawing_on and now - self._last_redraw >= REDRAW_EVERY_S
+        solving = st.edit is not None and st.edit.solving
+        redraw = drawing_on and now - self._last_redraw >= (REDRAW_SOLVING_EVERY_S if solving else REDRAW_EVERY_S)
         if redraw:
             self._last_redraw = now
         if self._solve_due is not None and now >= self._solve_due:

@@ -17,10 +17,11 @@ simulated on its own worker while the user plays, scrubs and edits the
 frames already written (``simulating`` names the sequence being written,
 ``busy`` stays None). Accepting an edit on frame K stops that simulation at
 the end of its current frame (the sequence on disk stays valid and
-resumable), re-simulates the frames after K in the accept (``busy`` =
-"accept", the only modal state; those frames are ``stale`` on the timeline
-until it ends), and then the simulation resumes on the edited sequence up to
-the scene's frame count. The rule behind it (:func:`simulation_wanted`): while
+resumable), writes the edit's frames up to K (``busy`` = "accept", the only
+modal state; the frames after K are ``stale`` on the timeline until it
+ends), and then the simulation resumes on the edited sequence from K to the
+scene's frame count (gui.actions.accept_until; an edit with restore, or one
+that re-applies accepted edits, re-simulates its frames in the accept). The rule behind it (:func:`simulation_wanted`): while
 ``simulate_wanted``, the sequence shown is simulated to its end whenever it
 is incomplete and no accept or replay runs; undo and redo therefore move the
 simulation to the sequence they show. Cancel (Esc) stops the accept in

@@ -133,9 +133,12 @@ class Jobs:
         # before an accepted edit's frame: the whole session again on the root (act.accept_plan)
         seq, history = act.accept_plan(st.root, st.sequence, [a.edit for a in st.accepted], obj)
         n = st.n_frames if not history else act.frames_written(seq)
+        # while a scene's simulation is wanted, the frames after K are the background simulation's to write
+        until = act.accept_until(obj, history, mode, st.simulate_wanted)
         out = act.new_out(st.work_dir, "edit")
         try:
-            total = sum(act.progress_total(ed, n, mode) for ed in act.accepted_edits(seq, obj, n, history))
+            total = sum(act.progress_total(ed, min(n, until or n), mode)
+                        for ed in act.accepted_edits(seq, obj, n, history))
         except act.GuiInputError as err:
             return self._after(S.refuse(st, f"Cannot accept: {err}"))
         simulating = st.simulating is not None
@@ -144,7 +147,7 @@ class Jobs:
         S.accept_started(st, total, reapplied=len(history))
         self.cancel_event.clear()
         self.trace("accept_started", edit=e.id, out=str(out), mode=mode, frame=e.frame, simulating=simulating,
-                   frames=n, stale_from=st.stale_from)
+                   frames=n, stale_from=st.stale_from, until=until)
 
         def progress(done, total, stage):
             self.post(lambda: self._progress(done / total, f"Accepting ({stage}): {done}/{total}"))
@@ -154,7 +157,7 @@ class Jobs:
             while not self.simulator.wait_idle(0.5):
                 if self.closing or self.cancel_event.is_set():
                     raise act.Cancelled()
-            return act.accept(seq, obj, None, out, mode, progress, self.cancel_event.is_set, history)
+            return act.accept(seq, obj, None, out, mode, progress, self.cancel_event.is_set, history, until)
 
         self._long_job("accept", "Accept", "the edit is still in progress", run,
                        lambda res, ms: self._accepted(S.AcceptedEdit(res[0], str(out), res[1]), ms))

@@ -93,7 +93,8 @@ MAP_TOL = 2e-3
 
 
 def post_warp(field: BasisField, theta: torch.Tensor, x: torch.Tensor, steps: int, grid: Grid,
-              solids: Solids | None = None, fraction: float = 1.0, map_tol: float = MAP_TOL) -> torch.Tensor:
+              solids: Solids | None = None, fraction: float = 1.0, map_tol: float = MAP_TOL,
+              exact: bool = True) -> torch.Tensor:
     """D(x) for particles x (N, d) metres: RK4 along the grid-discretised V for ``fraction`` of unit time.
 
     ``fraction`` < 1 is the attenuated warp of §5.1. V is evaluated once on
@@ -103,9 +104,9 @@ def post_warp(field: BasisField, theta: torch.Tensor, x: torch.Tensor, steps: in
     accurate to ``map_tol`` cells), a small one by RK4 of every particle.
     With ``solids``, any particle the discrete warp left inside a solid
     returns to where it started (V is tangent to solids, so this only
-    catches discretisation error).
+    catches discretisation error). ``exact``: see :func:`warp_velocity`.
     """
-    u = warp_velocity(field, theta, grid, x.dtype)
+    u = warp_velocity(field, theta, grid, x.dtype, exact)
     y = map_warp(u, x, steps, grid, fraction, map_tol)
     if solids is not None and y.shape[0]:
         y = torch.where((solids.sdf(y) < 0)[:, None], x, y)
@@ -173,10 +174,14 @@ def map_warp(u: list[torch.Tensor], x: torch.Tensor, steps: int, grid: Grid, fra
     return y
 
 
-def warp_velocity(field: BasisField, theta: torch.Tensor, grid: Grid, dtype: torch.dtype) -> list[torch.Tensor]:
-    """V on the MAC faces in m per unit fictitious time (list of d face tensors)."""
-    # V on the grid in float64 whatever θ's dtype, so a replay from JSON reproduces the solve bit for bit
-    return [ua.to(dtype) * grid.dx for ua in grid_velocity(field, theta.double(), grid)]
+def warp_velocity(field: BasisField, theta: torch.Tensor, grid: Grid, dtype: torch.dtype,
+                  exact: bool = True) -> list[torch.Tensor]:
+    """V on the MAC faces in m per unit fictitious time (list of d face tensors).
+
+    ``exact``: V in float64 whatever θ's dtype, so a replay from JSON reproduces the solve bit for bit;
+    otherwise in θ's dtype (an editor's previews: ~25 % less time, float32 rounding)."""
+    th = theta.double() if exact else theta
+    return [ua.to(dtype) * grid.dx for ua in grid_velocity(field, th, grid)]
 
 
 def integrate(u: list[torch.Tensor], x: torch.Tensor, steps: int, grid: Grid, fraction: float = 1.0) -> torch.Tensor:

@@ -36,7 +36,7 @@ MODES = ("keyframe", "preview", "full")
 
 def controls_for(edit: Edit, model, frame, index: int, source: str) -> list[ctl.Control]:
     """An edit → control particles in cells: world points directly, screen input lifted (§4), patches loaded."""
-    from .lift import LiftError, lift_drag, lift_stroke, ray_scene
+    from .lift import LiftError, frame_rays, lift_drag, lift_stroke
     from .patches import PatchError, load_patch, patch_control
     from .camera import Camera
 
@@ -48,7 +48,7 @@ def controls_for(edit: Edit, model, frame, index: int, source: str) -> list[ctl.
             return [patch_control(V, F, h, edit.target)]
         if edit.camera is not None:
             cam = Camera(**edit.camera)
-            scene = ray_scene(model, frame)
+            scene = frame_rays(model, frame)
             if edit.kind == "stroke":
                 return [lift_stroke(cam, np.array(edit.pixels, dtype=np.float64), model, frame, edit.target,
                                     edit.params.width, edit.params.depth_alpha, scene=scene)]
@@ -290,8 +290,13 @@ def _link_or_copy(src: Path, dst: Path) -> None:
 
 
 def edit_sequence(seq: Sequence, session: Session, out: Path, mode: str = "full", progress=None,
-                  require_success: bool = False) -> dict:
+                  require_success: bool = False, until: int | None = None) -> dict:
     """Apply ``session`` to ``seq`` into the new sequence ``out``; returns the report.
+
+    ``until``: write frames 0 … until − 1 only (every edit's keyframe below it): the edits' own
+    frames, and no frame re-simulated after that; the output is then incomplete and ``simulate
+    --resume`` goes on from its last frame to the same frames as without ``until`` (the editor hands
+    them to its background simulation).
 
     Edits are applied in frame order (stable: edits of one frame in the file's order); the saved
     session keeps the file's order, which is the user's history. In ``full`` mode an edit with
@@ -319,7 +324,9 @@ def edit_sequence(seq: Sequence, session: Session, out: Path, mode: str = "full"
     new = Sequence.create(tmp, manifest)
     mark_partial(tmp)
     frames = Frames(seq, new)
-    n = seq.frames_written
+    n = seq.frames_written if until is None else min(seq.frames_written, until)
+    if any(e.frame >= n for e in session.edits):
+        raise ValueError(f"edit_sequence: until={until} leaves out an edit's keyframe")
     reports = []
     # (index, K, last frame it re-simulated, restores) of the full-mode edits applied so far
     resimulated = []
@@ -370,7 +377,7 @@ def edit_sequence(seq: Sequence, session: Session, out: Path, mode: str = "full"
         atomic_write_json(tmp / "report.json", report)
         # the parent's per-frame stats, with the particle counts of the frames written here (a
         # re-simulated frame of a scene with sources or sinks may hold more or fewer particles)
-        stats = [dict(st) if isinstance(st, dict) else st for st in seq.manifest.get("stats", [])]
+        stats = [dict(st) if isinstance(st, dict) else st for st in seq.manifest.get("stats", [])[:n]]
         for k, count in frames.counts.items():
             if k < len(stats) and isinstance(stats[k], dict):
                 stats[k]["particles"] = count

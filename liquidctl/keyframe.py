@@ -102,9 +102,10 @@ def mean_spacing(x: torch.Tensor, max_queries: int = 200_000) -> float:
     return float(np.mean(d[:, 1]))
 
 
-def warp(model: Model, params: EditParams, theta: torch.Tensor, x: torch.Tensor, fraction: float = 1.0) -> torch.Tensor:
+def warp(model: Model, params: EditParams, theta: torch.Tensor, x: torch.Tensor, fraction: float = 1.0,
+         exact: bool = True) -> torch.Tensor:
     field = BasisField(model.solids, model.grid.dx, model.grid.dim, params.f0, params.epsilon)
-    return post_warp(field, theta, x, params.warp_steps, model.grid, model.solids, fraction)
+    return post_warp(field, theta, x, params.warp_steps, model.grid, model.solids, fraction, exact=exact)
 
 
 def edit_keyframe(model: Model, x: torch.Tensor, controls: list[Control], params: EditParams,

@@ -48,7 +48,7 @@ import torch
 from .controls import Control, neighbour_laplacian, resample_polyline
 from .camera import Camera
 
-__all__ = ["LiftError", "rays", "RayScene", "ray_scene", "first_hit", "LiftedStroke",
+__all__ = ["LiftError", "rays", "RayScene", "ray_scene", "frame_rays", "first_hit", "LiftedStroke",
            "lift_curve", "extrude", "lift_stroke", "lift_stroke_detail", "lift_drag", "sample_trilinear"]
 
 LIQUID, SOLID = "liquid", "solid"
@@ -145,6 +145,15 @@ def ray_scene(model, frame) -> RayScene:
     return RayScene({LIQUID: liquid_mesh_3d(phi, model.grid.dx), SOLID: solid_mesh(model)})
 
 
+def frame_rays(model, frame) -> RayScene:
+    """:func:`ray_scene` of a preprocessed ``frame``, built once and kept on it (``frame.rays``): every
+    stroke, drag and pick on the frame casts against the same surface, and building it (marching cubes,
+    the solids' mesh, embree's BVH) costs 0.1–0.3 s on a 1M-particle frame. ``model`` posed at the frame."""
+    if frame.rays is None:
+        frame.rays = ray_scene(model, frame)
+    return frame.rays
+
+
 def first_hit(scene: RayScene, origins: np.ndarray, directions: np.ndarray, t_max=None):
     """First surface along each ray: (t (M,) metres, inf where none; name (M,) object array, None where none)."""
     t, g = scene.intersect(origins, directions, t_max)
@@ -233,7 +242,7 @@ def lift_curve(camera: Camera, pixels, model, frame, target: str = "free_surface
     if target not in frame.distance:
         raise LiftError("target", f"must be one of {', '.join(frame.distance)}, got {target!r}")
     px = _check_pixels(camera, pixels, field)
-    scene = scene if scene is not None else ray_scene(model, frame)
+    scene = scene if scene is not None else frame_rays(model, frame)
     h = model.grid.dx
     o, d = rays(camera, px)
     feats = _ray_features(model, frame, scene, o, d, target, reach)
@@ -332,7 +341,7 @@ def lift_drag(camera: Camera, from_px, to_px, model, frame, *, scene: RayScene |
     b = _check_pixels(camera, to_px, "to")
     if len(a) != 1 or len(b) != 1:
         raise LiftError("from" if len(a) != 1 else "to", "must be a single (u, v) pixel")
-    scene = scene if scene is not None else ray_scene(model, frame)
+    scene = scene if scene is not None else frame_rays(model, frame)
     h = model.grid.dx
     o, d = rays(camera, np.concatenate([a, b]))
     t, name = first_hit(scene, o[:1], d[:1])

@@ -115,10 +115,10 @@ def levenberg_marquardt(fun, theta0: torch.Tensor, max_iter: int = 100, gtol: fl
             break
         theta = theta + step
         dE = E - E_new
+        if on_step is not None:           # before the next Jacobian: an editor's preview comes one evaluation sooner
+            on_step(it + 1, theta.view(shape).to(work), E_new)
         r, J = (t.double() for t in fun(theta.view(shape).to(work), True))
         E = float(r @ r)
-        if on_step is not None:
-            on_step(it + 1, theta.view(shape).to(work), E)
         if ptol > 0 and (dE < ftol * max(E, 1e-30) or E < etol * rep.objective_before):
             status = "converged"
             break

@@ -26,7 +26,8 @@ class Frame:
     x: (N, d) particles (m); phi: (*shape) opened level set (m);
     main: (N,) bool, particles of the main body; subsets: name → (N,) bool;
     distance: name → (*shape) unsigned distance to that subset (cells);
-    phi_full: (*shape) the level set before the opening (m): the liquid the user sees and picks.
+    phi_full: (*shape) the level set before the opening (m): the liquid the user sees and picks;
+    rays: its 3D ray scene for lifting screen input, built on first use (:func:`liquidctl.lift.frame_rays`).
     """
 
     x: torch.Tensor
@@ -35,6 +36,7 @@ class Frame:
     subsets: dict
     distance: dict
     phi_full: torch.Tensor | None = None
+    rays: object = None
 
 
 def unsigned_distance(model: Model, points: torch.Tensor, iterations: int | None = None) -> torch.Tensor:

@@ -214,7 +214,8 @@ def test_a_running_solve_shows_previews_and_stops_when_superseded(tank, monkeypa
     assert [r["iterations"] for r in running] == list(range(1, out.report["iterations"] + 1))
     assert shown[-1][1]["status"] == out.report["status"] and len(shown) == len(running) + 1
     assert np.abs(shown[0][0] - prep.preview.numpy()).max() > 0       # the first step already moved liquid
-    assert np.array_equal(shown[-2][0], shown[-1][0])                 # the last step is the result
+    # the last step is the result: the running previews take V in float32, the final one in float64
+    assert np.abs(shown[-2][0] - shown[-1][0]).max() < 1e-5 * p.model.grid.dx
     calls = []
     assert act.solve(p.model, prep, fin, on_preview=lambda pts, rep: calls.append(rep),
                      stale=lambda: len(calls) >= 1) is None
@@ -616,9 +617,10 @@ def test_window_velocity_arrow_accept_and_undo(tank, tmp_path, xvfb, windows):
 @needs_x
 def test_window_edits_while_it_simulates(tmp_path, xvfb, windows):
     """``liquidctl gui SCENE``: while the scene simulates, a drag on frame K of the frames written is solved
-    and accepted; the accept stops the simulation (its sequence stays valid, W frames), edits those frames,
-    and the simulation resumes on the edited sequence to the scene's last frame. The simulation is held at
-    W frames (the trace's ``.sim-hold`` file) so that it is still running whatever the machine's speed."""
+    and accepted; the accept stops the simulation (its sequence stays valid, W frames), writes the edit's
+    frames up to K, and the simulation resumes on the edited sequence from K to the scene's last frame.
+    The simulation is held at W frames (the trace's ``.sim-hold`` file) so that it is still running
+    whatever the machine's speed."""
     F, W, K = 14, 6, 3
     scene = tmp_path / "tiny.toml"
     scene.write_text((ROOT / "sim" / "scenes" / "tank2d.toml").read_text()
@@ -641,13 +643,14 @@ def test_window_edits_while_it_simulates(tmp_path, xvfb, windows):
     win.key("a")
     started = win.wait("accept_started")
     assert started["simulating"] and started["frame"] == K and started["stale_from"] == K + 1
+    assert started["until"] == K + 1                               # the frames after K: the simulation's
     (tmp_path / "simulating.trace.jsonl.sim-hold").unlink()        # the resumed simulation runs to the end
     stopped = win.wait("simulate_stopped", lambda e: e["out"] == str(root), new=False)
     acc = win.wait("accepted")
     out = Path(acc["sequence"])
-    assert acc["frames"] == W and acc["report"]["changed_frames"] == [1, W - 1]
+    assert acc["frames"] == K + 1 and acc["report"]["changed_frames"] == [1, K]
     resumed = win.wait("simulate_started", lambda e: e["resume"] and e["out"] == str(out))
-    assert resumed["start"] == W
+    assert resumed["start"] == K + 1
     end = win.wait("simulated", lambda e: e["out"] == str(out))
     win.key("ctrl+q")
     assert win.close() == 0
@@ -671,7 +674,7 @@ def test_window_edits_while_it_simulates(tmp_path, xvfb, windows):
     for k in range(F):
         assert np.array_equal(edited.read_frame(k)["x"], ref.read_frame(k)["x"]), k
     print(f"\nedit while simulating: frame {K} lifted up to {lift:.1f} cells; accept {acc['ms']:.0f} ms "
-          f"(simulation stopped at {W} frames, {stopped['ms']:.0f} ms run), resumed {F - W} frames in "
+          f"(simulation stopped at {W} frames, {stopped['ms']:.0f} ms run), resumed {F - K - 1} frames in "
           f"{end['ms']:.0f} ms; longest UI stall {end['stalls']['max_busy_ms']:.0f} ms")
 
 

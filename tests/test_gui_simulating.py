@@ -166,6 +166,20 @@ def test_accept_on_a_stopped_simulation_then_resume_equals_edit_after_simulating
     worst = max(float(np.abs(ed.read_frame(k)["x"] - ref.read_frame(k)["x"]).max()) for k in range(N_FRAMES))
     print(f"\nedit while simulating vs edit after simulating: max difference {worst:.2e} m over {N_FRAMES} frames")
     assert worst == 0.0
+    # the accept the window makes while the scene's simulation is wanted: frames 0 … K only, the
+    # rest left to the resumed simulation — the same frames again
+    assert act.accept_until(obj, [], "full", True) == K + 1
+    assert act.accept_until(obj, [], "full", False) is None and act.accept_until(obj, [obj], "full", True) is None
+    assert act.accept_until(dict(obj, params={"restore": 2}), [], "full", True) is None
+    _, rep_k = act.accept(str(partial), obj, None, tmp_path / "edit-k", "full", until=K + 1)
+    short = Sequence.open(tmp_path / "edit-k")
+    assert short.frames_written == K + 1 and not short.manifest["complete"]
+    assert rep_k["changed_frames"] == [rep["window"][0] + 1, K] and "resimulate_ms" in rep_k
+    act.simulate_scene(scene, tmp_path / "edit-k", resume=True)
+    short = Sequence.open(tmp_path / "edit-k", require_complete=True)
+    for k in range(N_FRAMES):
+        a, b = short.read_frame(k), ref.read_frame(k)
+        assert np.array_equal(a["x"], b["x"]) and np.array_equal(a["v"], b["v"]), k
 
 
 class Jobs:
@@ -249,10 +263,18 @@ def test_cancelling_the_accept_resumes_the_simulation_where_it_stopped(tmp_path,
         simulate(scene, tmp_path / "ref")
         ref, got = Sequence.open(tmp_path / "ref"), Sequence.open(root)
         assert all(np.array_equal(ref.read_frame(k)["x"], got.read_frame(k)["x"]) for k in range(N_FRAMES))
-        # now idle and complete: the edit is accepted as before, nothing to resume after it
+        # now idle and complete: the accept writes frames 0 … K and the simulation, still wanted, resumes
+        # the edited sequence from K — frame for frame the modal accept of every frame
         h.accept()
         h.pump(lambda: st.busy is None)
-        assert st.accepted and Sequence.open(st.sequence, require_complete=True).frames_written == N_FRAMES
-        assert st.simulating is None and S.simulation_wanted(st) is None
+        assert st.accepted and Sequence.open(st.sequence).frames_written == K + 1
+        h.pump(lambda: st.complete and st.simulating is None)
+        assert Sequence.open(st.sequence, require_complete=True).frames_written == N_FRAMES
+        assert S.simulation_wanted(st) is None
+        act.accept(root, st.accepted[-1].edit, None, tmp_path / "modal", "full")
+        modal, got = Sequence.open(tmp_path / "modal"), Sequence.open(st.sequence)
+        assert all(np.array_equal(modal.read_frame(k)["x"], got.read_frame(k)["x"]) for k in range(N_FRAMES))
+        events = [json.loads(line) for line in trace.read_text().splitlines()]
+        assert [e["until"] for e in events if e["event"] == "accept_started"] == [K + 1, K + 1]
     finally:
         h.stop()

@@ -52,9 +52,9 @@ TOOL_LABELS = {"camera": "Camera", "free_surface": "Surface stroke", "boundary":
 ARROW_GAIN = 5.0
 
 #: the params a velocity edit takes (liquidctl.session.VELOCITY_PARAMS; the rest belong to the keyframe solve)
-VELOCITY_PARAMS = ("radius", "restore", "open_cells")
+VELOCITY_PARAMS = ("radius", "restore", "restore_tol", "open_cells")
 #: params used only when an edit is accepted: changing one re-writes the edit's session JSON, not its solve
-ACCEPT_ONLY = ("restore",)
+ACCEPT_ONLY = ("restore", "restore_tol")
 
 _DEFAULTS = EditParams()
 
@@ -86,6 +86,8 @@ PARAMS = (
     ParamSpec("ramp_slope", "ramp F'(1)", False, 0.0, 3.0, "end slope of the blend ramp F (Fig. 10)"),
     ParamSpec("restore", "restore r", True, 0, 200, "frames after the keyframe pulled back to the parent "
               "when accepted (0: none; issue 13)"),
+    ParamSpec("restore_tol", "restore tol", False, 0.1, 4.0, "cells: how close the restored surface must come "
+              "to the parent's before the parent's frames take over"),
     ParamSpec("radius", "V radius", False, 0.5, 16.0, "velocity arrow (V): cells around the press point the "
               "target velocity reaches"),
 )

@@ -22,7 +22,7 @@ from sim.flip import State, advance_to
 from sim.sequence import Sequence, SequenceError, atomic_write_json, frame_name
 
 from . import controls as ctl
-from .guided import levelset, restore_window, resimulate_window
+from .guided import RESTORE_TOL, RESTORE_VELOCITY_TOL, levelset, restore_window, resimulate_window
 from .locality import realised_change, surface_distance
 from .keyframe import edit_keyframe
 from .simulate import id_arrays, state_from_frame
@@ -202,7 +202,9 @@ def _resume(model, scene, frames: Frames, K: int, p, state: State, parent_K: tup
     t2 = time.perf_counter()
     resume = K + 1
     if p.restore > 0:
-        state, rrep = restore_window(model, state, frames.read, K, p.restore, n_frames - 1, fps, parent_K,
+        # the velocity tolerance scales with the surface's (0.1 cells a frame at the default 0.5 cells)
+        tols = dict(tol=p.restore_tol, vtol=p.restore_tol * RESTORE_VELOCITY_TOL / RESTORE_TOL)
+        state, rrep = restore_window(model, state, frames.read, K, p.restore, n_frames - 1, fps, parent_K, **tols,
                                      write=frames.write_state, progress=progress, open_cells=p.open_cells,
                                      read_ids=frames.ids if scene.has_ids else None)
         rrep["restore_ms"] = (time.perf_counter() - t2) * 1e3

@@ -40,6 +40,7 @@ class EditParams:
     gtol: float = 1e-3          # stop at ‖∇E‖ < gtol …
     plateau: float = 2e-3       # … or when 5 iterations lower E by less than this, relative (0: off)
     restore: int = 0            # frames after K pulled back to the parent (issue 13; 0: none, today's behaviour)
+    restore_tol: float = 0.5    # cells: how close the restored surface must come to the parent's to splice back
     radius: float = 3.0         # velocity edits: cells around the brushed region the target reaches (issue 13 §3)
 
     @classmethod

@@ -20,7 +20,7 @@ from .keyframe import EditParams
 TARGETS = ("free_surface", "boundary", "medial")
 KINDS = ("stroke", "drag", "patch", "velocity")
 SOLVED = ("stroke", "drag", "patch")         # the kinds designed by the keyframe solve (Algorithm 1)
-VELOCITY_PARAMS = ("radius", "restore", "open_cells")    # the params a velocity edit reads (the rest are the solve's)
+VELOCITY_PARAMS = ("radius", "restore", "restore_tol", "open_cells")    # the params a velocity edit reads (the rest are the solve's)
 MAX_REGION = 10_000            # points of a velocity edit's region (its distance is a loop over the segments)
 SCREEN_ONLY = ("width", "depth_alpha")       # the extrusion of a lifted 3D stroke (§4, Fig. 15)
 INTEGERS = ("n_a", "n_bases", "window", "warp_steps", "max_iter", "restore")
@@ -31,7 +31,7 @@ RANGES = {"f0": (0.0, 100.0, False), "width": (0.0, 64.0, False), "depth_alpha":
           "w_r": (0.0, 1e6, True), "w_l": (0.0, 1e6, True), "w_a": (0.0, 1e6, True), "ramp_slope": (0.0, 3.0, True),
           "n_a": (1, 1000, True), "n_bases": (1, 1000, True), "window": (1, 100_000, True),
           "warp_steps": (1, 1000, True), "max_iter": (1, 10_000, True), "restore": (0, 100_000, True),
-          "open_cells": (0.0, 32.0, True), "plateau": (0.0, 1.0, True), "radius": (0.0, 64.0, False)}
+          "restore_tol": (0.0, 32.0, False), "open_cells": (0.0, 32.0, True), "plateau": (0.0, 1.0, True), "radius": (0.0, 64.0, False)}
 EDIT_KEYS = {"stroke": {"target", "points", "pixels", "camera"}, "drag": {"from", "to", "camera"},
              "patch": {"mesh", "transform", "target"}, "velocity": {"region", "velocity", "camera"}}
 COMMON_KEYS = {"frame", "kind", "params"}

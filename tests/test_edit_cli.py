@@ -88,6 +88,8 @@ BAD = {
     "restore fraction": ({**STROKE, "params": {"restore": 2.5}}, "edits[0].params.restore"),
     "restore huge": ({**STROKE, "params": {"restore": 10 ** 7}}, "edits[0].params.restore"),
     "restore text": ({**STROKE, "params": {"restore": "5"}}, "edits[0].params.restore"),
+    "restore_tol zero": ({**STROKE, "params": {"restore": 3, "restore_tol": 0}}, "edits[0].params.restore_tol"),
+    "restore_tol nan": ({**STROKE, "params": {"restore_tol": float("nan")}}, "edits[0].params.restore_tol"),
 }
 
 

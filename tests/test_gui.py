@@ -562,6 +562,38 @@ def test_window_simulates_a_scene_first(tmp_path, xvfb, windows):
 
 
 @needs_x
+def test_window_draws_moving_solids_at_each_frames_pose(tmp_path, xvfb, windows):
+    """A box translating at 0.3 m/s (issue 10): the window draws it where it is in the frame shown — at
+    frame 6 (0.2 s) 0.06 m right of frame 0's (2D solids are drawn cell by cell, 1/32 m here)."""
+    from sim.scene import parse_scene
+
+    scene = parse_scene({"dim": 2, "size": [1.0, 1.0], "resolution": 32, "fps": 30, "frames": 7,
+                         "liquid": [{"box": {"min": [0.0, 0.0], "max": [0.3, 0.3]}}],
+                         "solid": [{"box": {"min": [0.5, 0.4], "max": [0.7, 0.6]},
+                                    "motion": {"translate": {"velocity": [0.3, 0.0]}}}]}, "moving.toml")
+    seq = simulate(scene, tmp_path / "moving")
+    win = Window(xvfb, [seq.path], tmp_path, "moving")
+    windows.append(win)
+    _, _, vw, vh = win.layout["view"]
+    cam = default_camera(2, (1.0, 1.0), vw, vh)
+    first = win.wait("frame_loaded", lambda e: e["frame"] == 0, new=False)
+    at0 = win.shot(tmp_path / "moving0.png", after=first)
+    win.key("End")
+    at6 = win.shot(tmp_path / "moving6.png", after=win.wait("frame_loaded", lambda e: e["frame"] == 6))
+    bg = np.round(np.asarray(BACKGROUND_RGB) * 255)
+    (x0, y0), (x1, y1) = world_to_window(win, cam, [(0.505, 0.42), (0.545, 0.58)])
+    assert (np.abs(at0[y1:y0, x0:x1] - bg).sum(-1) > 60).mean() > 0.9, "no solid where frame 0 has the box"
+    left = changed(at0, at6, cam, win, (0.505, 0.42, 0.545, 0.58))      # the box's left edge moved off
+    right = changed(at0, at6, cam, win, (0.715, 0.42, 0.745, 0.58))     # and its right edge on
+    middle = changed(at0, at6, cam, win, (0.58, 0.42, 0.68, 0.58))      # inside the box at both poses
+    print(f"\nmoving solid: changed at the left edge {left:.2f}, right edge {right:.2f}, middle {middle:.3f}")
+    assert left > 0.9 and right > 0.9 and middle < 0.05
+    win.key("ctrl+q")
+    assert win.close() == 0
+    assert "Traceback" not in win.err_path.read_text()
+
+
+@needs_x
 def test_window_velocity_arrow_accept_and_undo(tank, tmp_path, xvfb, windows):
     """V: an arrow dragged over the liquid of frame 1 becomes a velocity edit (checked on release, drawn
     as the arrow and its region); A re-simulates the frames after it and autosaves the session."""

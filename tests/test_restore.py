@@ -142,6 +142,25 @@ def test_restore_splices_back_into_the_parent(tank, restored_a):
         assert not np.array_equal(frames[k]["x"], seq.read_frame(k)["x"])
 
 
+def test_restore_tolerance_is_a_parameter(tank, restored_a):
+    """``restore_tol`` sets how close the surface must come before the splice (the velocity tolerance
+    scales with it): a looser one splices no later, a tighter one no earlier, and the report says which."""
+    tmp, seq, model = tank
+    s = restored_a[0]["restore"]["splice"]
+    rr = restored_a[0]["restore"]
+    assert rr["tolerance_cells"] == RESTORE_TOL and rr["velocity_tolerance_cells_per_frame"] == RESTORE_VELOCITY_TOL
+    loose = edit_sequence(seq, session(model, with_params(DRAG_A, window=2, restore=8, restore_tol=2.0)),
+                          tmp / "loose", "full")["edits"][0]["restore"]
+    tight = edit_sequence(seq, session(model, with_params(DRAG_A, window=2, restore=8, restore_tol=0.05)),
+                          tmp / "tight", "full")["edits"][0]["restore"]
+    assert loose["tolerance_cells"] == 2.0 and loose["velocity_tolerance_cells_per_frame"] == pytest.approx(0.4)
+    assert loose["splice"] is not None and loose["splice"] <= s
+    assert tight["splice"] is None or tight["splice"] >= s
+    assert loose["splice"] < s or tight["splice"] != s, (loose["splice"], s, tight["splice"])   # it acts
+    k = loose["splice"] - DRAG_A["frame"] - 1                     # the frame it spliced at was within 2 cells
+    assert loose["surface_max"][k] <= 2.0 and loose["velocity_rms"][k] <= 0.4
+
+
 def test_edits_out_of_frame_order_equal_edits_in_order(tank, restored_a):
     """The user strokes frame 15 first (solved on the parent's frame 15), then drags frame 3: with restore the
     frame-3 edit hands frame 15 back unchanged, so replaying the first edit's stored solution gives the

@@ -44,10 +44,6 @@ class Loop:
         self.scene.scene.show_axes(False)
         self.scene.scene.set_lighting(rendering.Open3DScene.LightingProfile.NO_SHADOWS,
                                       np.array([-0.35, -1.0, -0.55], np.float32))
-        # the 3D view is rendered again only when its content or camera changes (every such change calls
-        # force_redraw); the window's other redraws (status, progress, panel) reuse the last image: on
-        # lavapipe one 3D frame of a 1M-particle tank costs ~150 ms of both cores
-        self.scene.enable_scene_caching(True)
         self.scene.set_on_mouse(self._on_mouse)
         w.add_child(self.scene)
 

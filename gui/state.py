@@ -21,8 +21,8 @@ resumable), writes the edit's frames up to K (``busy`` = "accept", the only
 modal state; the frames after K are ``stale`` on the timeline until it
 ends), and then the simulation resumes on the edited sequence from K to the
 scene's frame count (gui.actions.accept_until; an edit with restore, or one
-that re-applies accepted edits, re-simulates its frames in the accept). The rule behind it (:func:`simulation_wanted`): while
-``simulate_wanted``, the sequence shown is simulated to its end whenever it
+that re-applies accepted edits, re-simulates its frames in the accept). The
+rule behind it (:func:`simulation_wanted`): while ``simulate_wanted``, the sequence shown is simulated to its end whenever it
 is incomplete and no accept or replay runs; undo and redo therefore move the
 simulation to the sequence they show. Cancel (Esc) stops the accept in
 progress if there is one (the simulation then resumes where it was), else the

@@ -328,26 +328,26 @@ class Jobs:
         S.replay_started(st, len(edits))
         self.cancel_event.clear()
 
+        def progress(i, done, total, stage):
+            self.post(lambda: self._progress((i + done / total) / len(edits),
+                                             f"Replaying edit {i + 1}/{len(edits)}: {done}/{total}"))
+
         def job():
-            i = 0
+            added = 0
             try:
-                for i, (obj, out, rep) in enumerate(act.replay_session(root, edits, work, progress,
-                                                                       self.cancel_event.is_set)):
+                for obj, out, rep in act.replay_session(root, edits, work, progress, self.cancel_event.is_set):
                     a = S.AcceptedEdit(obj, str(out), rep)
                     self.post(lambda a=a: S.replay_added(self.state, a))
+                    added += 1
             except act.Cancelled:
                 self.post(lambda: self._busy_ended("Replay cancelled", "cancelled"))
                 return
             except Exception as err:
                 log.error("replay failed:\n%s", traceback.format_exc())
-                msg = f"Replay failed at edit {i + 1}: {act.describe_error(err)}"
+                msg = f"Replay failed at edit {added + 1}: {act.describe_error(err)}"
                 self.post(lambda msg=msg: self._busy_ended(msg, "failed"))
                 return
             self.post(lambda: self._busy_ended(f"Replayed {len(edits)} edit(s)", "replayed"))
-
-        def progress(i, done, total, stage):
-            self.post(lambda: self._progress((i + done / total) / len(edits),
-                                             f"Replaying edit {i + 1}/{len(edits)}: {done}/{total}"))
         self.solver.submit("replay", job)
         self._after(True)
 

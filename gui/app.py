@@ -237,6 +237,14 @@ def main(target: str | None = None, session_path: str | None = None) -> int:
 
         raise InputError("gui: no display (DISPLAY is not set); run it under X, or headless with "
                          "xvfb-run -a -s '-screen 0 1280x800x24' liquidctl gui ...")
+    if os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
+        from liquidctl.errors import InputError
+
+        from .xdisplay import reachable
+
+        if reachable(os.environ["DISPLAY"]) is False:         # Open3D would run on headless, with no window
+            raise InputError(f"gui: cannot open the display DISPLAY={os.environ['DISPLAY']}: is its X server "
+                             "running? (headless: xvfb-run -a -s '-screen 0 1280x800x24' liquidctl gui ...)")
     _warm_up()
     work = act.make_work_dir(session_path, "edits")
     trace = Trace(os.environ.get("LIQUIDCTL_GUI_TRACE"))

@@ -331,14 +331,31 @@ needs_x = pytest.mark.skipif(not _have_display_tools(), reason="needs Xvfb, xdot
 
 
 @pytest.fixture(scope="module")
-def xvfb():
-    started = start_xvfb()
-    if started is None:
-        pytest.skip("Xvfb did not start")
-    proc, display = started
-    yield display
-    proc.terminate()
-    proc.wait(10)
+def _xserver():
+    """The module's Xvfb (started by the first window test); stopped at the module's end."""
+    server = {"proc": None, "display": None}
+    yield server
+    if server["proc"] is not None:
+        server["proc"].terminate()
+        server["proc"].wait(10)
+
+
+@pytest.fixture
+def xvfb(_xserver):
+    """A display for one window test: the module's Xvfb, started again if it has died or stopped taking
+    clients (seen once in a fresh-clone run: an editor then found no display and ran windowless)."""
+    from gui.xdisplay import reachable
+
+    proc = _xserver["proc"]
+    if proc is None or proc.poll() is not None or reachable(_xserver["display"]) is False:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        started = start_xvfb()
+        if started is None:
+            pytest.skip("Xvfb did not start")
+        _xserver["proc"], _xserver["display"] = started
+    return _xserver["display"]
 
 
 @pytest.fixture
@@ -717,6 +734,11 @@ def test_bad_targets_exit_2_with_one_line(tmp_path, tank):
         assert r.returncode == 2, r.stderr
         lines = [ln for ln in r.stderr.splitlines() if ln.startswith("liquidctl gui: error")]
         assert len(lines) == 1 and "Traceback" not in r.stderr
+    # a display that no X server serves: one line, not a windowless editor waiting for ever
+    r = subprocess.run([PY, "-m", "gui", str(tank)], check=False, cwd=ROOT, capture_output=True, text=True,
+                       env=dict(os.environ, DISPLAY=":4093"), timeout=120)
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("liquidctl gui: error")]
+    assert r.returncode == 2 and len(lines) == 1 and "cannot open the display" in lines[0], r.stderr
 
 
 def _dome_obj(path: Path, width=0.3, height=0.12, n=7) -> Path:

@@ -119,16 +119,9 @@ class BasisField:
         x = y * self.h
         if self.dim == 2:
             return ramp(self.solids.sdf(x) / self.h / self.epsilon)[:, None, None]
-        # the distance and the normal's central differences (Solids.normal, spacing h/4) in one CSG
-        # evaluation: each is a few dozen small torch ops per shape, so one call on 7Q points costs
-        # about what one on Q points does for the solver's few hundred points
+        phi, n = self.solids.sdf_and_normal(x, 0.25 * self.h)
+        R = ramp(phi / self.h / self.epsilon)
         eye = torch.eye(3, dtype=y.dtype, device=y.device)
-        dh = 0.25 * self.h
-        vals = self.solids.sdf(torch.cat([x[None], x[None] + dh * eye[:, None], x[None] - dh * eye[:, None]])
-                               .reshape(-1, 3)).view(7, -1)
-        R = ramp(vals[0] / self.h / self.epsilon)
-        g = ((vals[1:4] - vals[4:7]) / (2 * dh)).T
-        n = g / g.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         return R[:, None, None] * eye + (1 - R)[:, None, None] * n[:, :, None] * n[:, None, :]
 
     def _ramp_jet(self, y: torch.Tensor, delta: float) -> tuple[torch.Tensor, list]:
@@ -293,12 +286,7 @@ class BasisField:
         Aw, f = Aw.T[..., None], f[:, None]                                          # (d, N, 1), (N, 1)
         s = f * f + self.f0
         Z = -s * E / dist                                                            # ∂E/∂y = Z r
-        zero = torch.zeros_like(Aw[0])
-        if d == 2:                                   # dGdr[j][l] = ∂G_j/∂r_l (N, 1)
-            dGdr = [[-Aw[1], Aw[0]]]
-        else:
-            dGdr = [[Aw[(j + 1) % 3] if l == (j + 2) % 3 else -Aw[(j + 2) % 3] if l == (j + 1) % 3 else zero
-                     for l in range(3)] for j in range(3)]
+        dGdr = self._dGdr(Aw)
 
         def diff(T):
             return self._diff(T, P)
@@ -324,6 +312,14 @@ class BasisField:
         Jp = torch.stack([torch.stack([col[i] for col in cols]) for i in range(d)])  # (d, k, N, P)
         return V, Jx, Jp
 
+    def _dGdr(self, Aw: torch.Tensor) -> list:
+        """∂G_j/∂r_l of G = A_c + A_w × r per basis: [j][l] (N, 1), from A_w as (d, N, 1)."""
+        if self.dim == 2:
+            return [[-Aw[1], Aw[0]]]
+        zero = torch.zeros_like(Aw[0])
+        return [[Aw[(j + 1) % 3] if l == (j + 2) % 3 else -Aw[(j + 2) % 3] if l == (j + 1) % 3 else zero
+                 for l in range(3)] for j in range(3)]
+
     def _jet_near(self, x: torch.Tensor, theta: torch.Tensor, delta: float = 1e-4):
         """:meth:`jet_blocks` at points x (P, d) cells with difference points near a solid.
 
@@ -340,13 +336,10 @@ class BasisField:
         _, _, Aw, f = self._split(theta)
         Aw, f = Aw.T[..., None], f[:, None]
         Z = -(f * f + self.f0) * E / dist                                            # ∂E/∂y = Z r
-        if d == 2:                                                                   # dGdr[j][l] (N, 1)
-            dGdr = [[-Aw[1], Aw[0]]]
-            W = [[r[1] * E], [-r[0] * E]]                                            # ∂H/∂A_w,l: [l][j]
+        dGdr = self._dGdr(Aw)
+        if d == 2:                                                                   # ∂H/∂A_w,l: [l][j]
+            W = [[r[1] * E], [-r[0] * E]]
         else:
-            zero = torch.zeros_like(Aw[0])
-            dGdr = [[Aw[(j + 1) % 3] if l == (j + 2) % 3 else -Aw[(j + 2) % 3] if l == (j + 1) % 3 else zero
-                     for l in range(3)] for j in range(3)]
             W = [[None if j == l else (1 if (l - j) % 3 == 1 else -1) * r[3 - j - l] * E for j in range(3)]
                  for l in range(3)]
         dHdy = [[dGdr[j][l] * E + G[j] * Z * r[l] for j in range(c)] for l in range(d)]      # [l][j] (N, Q)

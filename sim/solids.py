@@ -153,12 +153,23 @@ class Solids:
 
     def normal(self, x: torch.Tensor, h: float) -> torch.Tensor:
         """Unit outward normal (N, d) of the solid field by central differences at spacing h."""
+        return self._stencil(x, h, with_centre=False)[1]
+
+    def sdf_and_normal(self, x: torch.Tensor, h: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`sdf` (N,) and :meth:`normal` (N, d) at x from one evaluation of the solids on the
+        2d + 1 points: the CSG is a few dozen small torch ops per shape, so for a few hundred points
+        one call costs about what each of the two did."""
+        return self._stencil(x, h, with_centre=True)
+
+    def _stencil(self, x: torch.Tensor, h: float, with_centre: bool):
         d = x.shape[1]
         eye = torch.eye(d, dtype=x.dtype, device=x.device) * h
-        pts = torch.cat([x[None] + eye[:, None], x[None] - eye[:, None]], dim=0).reshape(-1, d)
-        vals = self.sdf(pts).view(2, d, -1)
-        g = ((vals[0] - vals[1]) / (2 * h)).T
-        return g / g.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        sets = [x[None]] if with_centre else []
+        vals = self.sdf(torch.cat(sets + [x[None] + eye[:, None], x[None] - eye[:, None]]).reshape(-1, d))
+        vals = vals.view(-1, x.shape[0])
+        off = 1 if with_centre else 0
+        g = ((vals[off:off + d] - vals[off + d:]) / (2 * h)).T
+        return (vals[0] if with_centre else None), g / g.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 
     def push_out(self, x: torch.Tensor, v: torch.Tensor, x_safe: torch.Tensor, margin: float, h: float):
         """Move particles that ended inside a solid back out; remove their inward velocity.

@@ -15,66 +15,117 @@ import torch
 
 
 def r_union(a: torch.Tensor, b: torch.Tensor, alpha: float) -> torch.Tensor:
-    """φ_{A∪B} of §6."""
-    return (a + b - torch.sqrt((a * a + b * b - 2 * alpha * a * b).clamp_min(0))) / (1 + alpha)
+    """φ_{A∪B} of §6: (a + b − √(a² + b² − 2αab)) / (1 + α), with a² + b² − 2αab written as
+    (a + b)² − 2(1 + α)ab (seven tensor ops instead of eleven: a CSG query is a few hundred points)."""
+    s = a + b
+    disc = torch.addcmul(s * s, a, b, value=-2.0 * (1.0 + alpha)).clamp_min(0)
+    return (s - disc.sqrt()) * (1.0 / (1.0 + alpha))
 
 
 def r_intersection(a: torch.Tensor, b: torch.Tensor, alpha: float) -> torch.Tensor:
-    """φ_{A∩B} of §6."""
-    return (a + b + torch.sqrt((a * a + b * b - 2 * alpha * a * b).clamp_min(0))) / (1 + alpha)
+    """φ_{A∩B} of §6: (a + b + √(a² + b² − 2αab)) / (1 + α)."""
+    s = a + b
+    disc = torch.addcmul(s * s, a, b, value=-2.0 * (1.0 + alpha)).clamp_min(0)
+    return (s + disc.sqrt()) * (1.0 / (1.0 + alpha))
+
+
+def _box_distance(q: torch.Tensor) -> torch.Tensor:
+    """Exact box distance (...,) from q = |x − centre| − half extent (..., d)."""
+    return q.clamp_min(0).norm(dim=-1) + q.amax(dim=-1).clamp_max(0)
+
+
+PRIMITIVES = ("box", "sphere", "cylinder", "halfspace")
+OPERATORS = ("union", "intersection", "difference")
 
 
 @dataclass
 class Shape:
-    """A CSG node: ``kind`` is a primitive or an operator, ``params`` its data."""
+    """A CSG node: ``kind`` is a primitive or an operator, ``params`` its data.
+
+    :meth:`sdf` evaluates a tree compiled once per dtype, device and alpha
+    (constants as tensors, sibling boxes in one batched evaluation): the
+    solids are queried thousands of times per edit on a few hundred points,
+    where each torch op's fixed cost, not the arithmetic, is the time. The
+    tree and its params are not to be changed after the first query.
+    """
 
     kind: str
     params: dict = field(default_factory=dict)
     children: list["Shape"] = field(default_factory=list)
+    _compiled: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def sdf(self, x: torch.Tensor, alpha: float = 0.6) -> torch.Tensor:
         """Signed distance (N,) metres at points x (N, d) metres."""
+        return self.sdf_fn(x.dtype, x.device, alpha)(x)
+
+    def _compile(self, dtype, device, alpha: float):
+        """A function x (N, d) → (N,) for this node."""
+        def t(v):
+            return torch.as_tensor(v, dtype=dtype, device=device)
+
         p = self.params
         if self.kind == "box":
-            lo = torch.as_tensor(p["min"], dtype=x.dtype, device=x.device)
-            hi = torch.as_tensor(p["max"], dtype=x.dtype, device=x.device)
-            q = (x - (lo + hi) / 2).abs() - (hi - lo) / 2
-            return q.clamp_min(0).norm(dim=-1) + q.max(dim=-1).values.clamp_max(0)
+            lo, hi = t(p["min"]), t(p["max"])
+            c, h = (lo + hi) / 2, (hi - lo) / 2
+            return lambda x: _box_distance((x - c).abs() - h)
         if self.kind == "sphere":
-            c = torch.as_tensor(p["center"], dtype=x.dtype, device=x.device)
-            return (x - c).norm(dim=-1) - p["radius"]
+            c, r = t(p["center"]), p["radius"]
+            return lambda x: (x - c).norm(dim=-1) - r
         if self.kind == "cylinder":
-            c = torch.as_tensor(p["center"], dtype=x.dtype, device=x.device)
-            a = p["axis"]
-            rel = x - c
-            radial = torch.cat([rel[:, :a], rel[:, a + 1:]], dim=1).norm(dim=-1) - p["radius"]
-            if p.get("height") is None:
-                return radial
-            along = rel[:, a].abs() - p["height"] / 2
-            q = torch.stack([radial, along], dim=-1)
-            return q.clamp_min(0).norm(dim=-1) + q.max(dim=-1).values.clamp_max(0)
+            c, a, r, height = t(p["center"]), p["axis"], p["radius"], p.get("height")
+            others = torch.tensor([i for i in range(len(p["center"])) if i != a], device=device)
+
+            def cylinder(x):
+                rel = x - c
+                radial = rel.index_select(1, others).norm(dim=-1) - r
+                if height is None:
+                    return radial
+                return _box_distance(torch.stack([radial, rel[:, a].abs() - height / 2], dim=-1))
+            return cylinder
         if self.kind == "halfspace":
-            n = torch.as_tensor(p["normal"], dtype=x.dtype, device=x.device)
+            n = t(p["normal"])
             n = n / n.norm()
-            pt = torch.as_tensor(p["point"], dtype=x.dtype, device=x.device)
-            return (x - pt) @ n
-        vals = [c.sdf(x, alpha) for c in self.children]
-        if self.kind == "union":
+            pt = t(p["point"])
+            return lambda x: (x - pt) @ n
+        if self.kind not in OPERATORS:
+            raise ValueError(f"unknown shape kind {self.kind!r}")
+        # children in order, runs of boxes evaluated together ((B, N, d) → (B, N))
+        parts = []
+        for ch in self.children:
+            if ch.kind == "box" and parts and isinstance(parts[-1], list):
+                parts[-1].append(ch)
+            else:
+                parts.append([ch] if ch.kind == "box" else ch.sdf_fn(dtype, device, alpha))
+        evals = []
+        for part in parts:
+            if not isinstance(part, list):
+                evals.append(part)
+                continue
+            lo = t([b.params["min"] for b in part])
+            hi = t([b.params["max"] for b in part])
+            c, h = ((lo + hi) / 2)[:, None], ((hi - lo) / 2)[:, None]
+            evals.append((lambda c, h: lambda x: _box_distance((x[None] - c).abs() - h))(c, h))
+        combine = r_union if self.kind == "union" else r_intersection
+        sign = -1.0 if self.kind == "difference" else 1.0
+
+        def node(x):
+            vals = []
+            for f in evals:
+                v = f(x)
+                vals.extend(v.unbind(0) if v.dim() == 2 else (v,))
             out = vals[0]
             for v in vals[1:]:
-                out = r_union(out, v, alpha)
+                out = combine(out, v if sign > 0 else -v, alpha)
             return out
-        if self.kind == "intersection":
-            out = vals[0]
-            for v in vals[1:]:
-                out = r_intersection(out, v, alpha)
-            return out
-        if self.kind == "difference":
-            out = vals[0]
-            for v in vals[1:]:
-                out = r_intersection(out, -v, alpha)
-            return out
-        raise ValueError(f"unknown shape kind {self.kind!r}")
+        return node
+
+    def sdf_fn(self, dtype, device, alpha: float):
+        """The compiled :meth:`sdf` of this node for one dtype, device and alpha."""
+        key = (dtype, device, alpha)
+        f = self._compiled.get(key)
+        if f is None:
+            f = self._compiled[key] = self._compile(dtype, device, alpha)
+        return f
 
 
 class Solids:
@@ -97,6 +148,7 @@ class Solids:
         if len(self.motions) != len(self.shapes):
             raise ValueError("one motion (or None) per shape")
         self.t = float(t)
+        self._size_t: dict = {}                    # the domain's size as a tensor, per (dtype, device)
 
     @property
     def moving(self) -> bool:
@@ -141,7 +193,10 @@ class Solids:
         return max((m.max_speed(self.size) for m in self.motions if m is not None), default=0.0)
 
     def walls_sdf(self, x: torch.Tensor) -> torch.Tensor:
-        hi = torch.as_tensor(self.size, dtype=x.dtype, device=x.device)
+        key = (x.dtype, x.device)
+        hi = self._size_t.get(key)
+        if hi is None:
+            hi = self._size_t[key] = torch.as_tensor(self.size, dtype=x.dtype, device=x.device)
         return torch.minimum(x, hi - x).amin(dim=-1)
 
     def sdf(self, x: torch.Tensor) -> torch.Tensor:

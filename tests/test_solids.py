@@ -48,3 +48,25 @@ def test_walls_are_solids_and_push_out_never_leaves_particles_inside():
     assert bool((solids.sdf(x2) >= 0).all())
     moved = (x2 - x).norm(dim=1) > 0
     assert bool((solids.sdf(x[~moved]) >= 1e-3).all())
+
+
+def test_compiled_tree_with_batched_boxes_equals_folding_its_children_one_by_one():
+    """Sibling boxes are evaluated in one batch; the fold keeps the children's order (the smooth R-functions
+    are not associative), so the tree equals its children's distances combined by hand."""
+    torch.manual_seed(3)
+    boxes = [Shape("box", {"min": [0.1 * k, 0.2, 0.0], "max": [0.1 * k + 0.3, 0.6, 0.5]}) for k in range(3)]
+    ball = Shape("sphere", {"center": [0.5, 0.5, 0.5], "radius": 0.2})
+    kids = [boxes[0], ball, boxes[1], boxes[2]]
+    x = torch.rand(257, 3, dtype=torch.float64)
+    alpha = 0.6
+    for kind, combine, sign in (("union", r_union, 1.0), ("intersection", r_intersection, 1.0),
+                                ("difference", r_intersection, -1.0)):
+        tree = Shape(kind, {}, kids)
+        vals = [k.sdf(x, alpha) for k in kids]
+        want = vals[0]
+        for v in vals[1:]:
+            want = combine(want, sign * v, alpha)
+        assert torch.allclose(tree.sdf(x, alpha), want, rtol=0, atol=1e-15), kind
+        # compiled once per dtype: a float32 query after the float64 one is answered in float32
+        got32 = tree.sdf(x.float(), alpha)
+        assert got32.dtype == torch.float32 and torch.allclose(got32.double(), want, atol=1e-6)

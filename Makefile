@@ -30,7 +30,7 @@ $(STAMP): pyproject.toml
 setup: system $(STAMP)
 
 test: setup
-	$(PY) -m pytest -q -p no:cacheprovider -n 2 --dist loadfile tests
+	$(PY) -m pytest -q -p no:cacheprovider -n 2 --dist loadfile --no-loadscope-reorder tests
 
 demo: setup
 	$(PY) scripts/demo.py $(DEMO_DIR)

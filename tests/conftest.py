@@ -10,6 +10,19 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
     torch.set_num_threads(1)
 
 
+#: the modules that take a minute or more on the two workers, longest first. `make test` schedules whole
+#: modules (--dist loadfile) in collection order (--no-loadscope-reorder), so these start first and the
+#: many short modules fill in behind them; by default xdist orders modules by their number of tests,
+#: which left a 100 s module for the end of one worker while the other idled
+SLOW_FIRST = ("test_gui.py", "test_reproduce.py", "test_volume.py", "test_edit_cli.py", "test_cli.py",
+              "test_highres.py", "test_propagate.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))     # stable: order within a module kept
+
+
 def pytest_addoption(parser):
     parser.addoption("--device", default="cpu", help="torch device for the suite (cpu or cuda)")
 

@@ -72,6 +72,7 @@ from . import actions as act
 from . import state as S
 from .camera import CameraControl
 from .commands import Commands
+from .compute import Compute
 from .dialogs import Dialogs
 from .display import Display
 from .files import Files
@@ -97,14 +98,14 @@ class Editor(Loop, Display, CameraControl, Frames, Input, Commands, Playback, Fi
         self.app = gui.Application.instance
         self.closing = False
         self.cancel_event = threading.Event()
-        self.solver = Worker("solve")
+        self.solver = Worker("solve")                 # its jobs hand the work to the solver process:
+        self.compute = Compute()                      # preprocessing and solves (gui.compute)
         self.loader = Worker("load")
         self.simulator = Worker("simulate")           # the background simulation (gui.tasks), beside the solves
         self._sim_stop = threading.Event()            # set: the running simulation stops after its frame
         self.pending_replay = None                    # a --session's edits for a scene: replayed once simulated
         # gui.frames and gui.tasks
         self.views: OrderedDict = OrderedDict()       # (sequence, frame) → actions.FrameView
-        self._prep: OrderedDict = OrderedDict()       # solver thread only: (sequence, frame) → Prepared
         self._view_wanted = None
         # gui.display
         self.shown: dict = {}                         # scene layer → key of what it shows
@@ -128,6 +129,7 @@ class Editor(Loop, Display, CameraControl, Frames, Input, Commands, Playback, Fi
         self._quitting, self._close_asked, self._escape_t = False, None, -1e9
         self._last_tick = self._first_tick = None
         self._redraw_until = self._last_redraw = 0.0
+        self._hold_until = 0.0                        # gui.loop.hold_draws
         # gui.tasks: the solve in flight and the preview's latency
         self._solve_due = None
         self._latest = None                           # (edit id, revision) of the newest solve
@@ -191,16 +193,11 @@ def _warm_up() -> None:
     GIL, which would freeze the window the first time a solve runs, and pymeshlab loaded by a worker
     while the window draws corrupts the heap (the process aborts at exit; measured). On a machine with few cores,
     leave one for drawing the window (torch's pool is shared by the solve and the simulation)."""
-    import importlib
-
     import torch
 
-    for m in ("liquidctl.keyframe", "liquidctl.preprocess", "liquidctl.edit", "liquidctl.lift",
-              "liquidctl.render_sequence", "scipy.spatial", "skimage.measure", "embreex.rtcore_scene", "pymeshlab"):
-        try:
-            importlib.import_module(m)
-        except ImportError:
-            pass
+    from .compute import import_solver_modules
+
+    import_solver_modules(("liquidctl.edit", "liquidctl.render_sequence"))
     cores = os.cpu_count() or 1
     if cores <= 4 and torch.get_num_threads() >= cores > 1:
         torch.set_num_threads(cores - 1)

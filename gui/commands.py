@@ -52,11 +52,14 @@ class Commands:
 
     def _after(self, ok: bool) -> None:
         """Log the status of an action (a refusal included) and refresh the window."""
+        self._log_status(ok)
+        self.apply_state()
+
+    def _log_status(self, ok: bool) -> None:
         if self.state.messages and self.state.messages[-1] != getattr(self, "_logged", None):
             self._logged = self.state.messages[-1]
             log.info("%s", self._logged)
             self.trace("status", text=self._logged, ok=bool(ok))
-        self.apply_state()
 
     def set_tool(self, tool: str) -> None:
         ok = S.set_tool(self.state, tool)

@@ -37,7 +37,8 @@ class Display:
         self.window.title = f"liquidctl editor - {name}"
         self._apply_scene()
         self.window.set_needs_layout()
-        self.window.post_redraw()
+        if not self.draws_held():
+            self.window.post_redraw()
         # A redraw can be dropped: Filament skips frames while it thinks the (CPU-emulated) GPU is
         # behind, and nothing asks again. So the tick keeps redrawing for a moment after every change.
         self.touch()

@@ -31,6 +31,8 @@ class Input:
         K = gui.KeyName
         down = ev.type == gui.KeyEvent.Type.DOWN
         self.touch(keep_drawing=down)
+        if down:
+            self.hold_draws(0)
         if ev.key == K.ESCAPE:
             self._escape_t = time.perf_counter()
         if ev.key in CTRL_KEYS:
@@ -103,6 +105,8 @@ class Input:
         f = self.scene.frame
         px = (float(ev.x - f.x), float(ev.y - f.y))
         self.touch(keep_drawing=ev.type != T.MOVE)
+        if ev.type in (T.BUTTON_DOWN, T.DRAG, T.WHEEL):
+            self.hold_draws(0)                         # the user acts again: draw what they do
         if ev.type in (T.DRAG, T.WHEEL):
             self._moving_until = time.perf_counter() + MOVING_S
         if ev.type in (T.BUTTON_DOWN, T.BUTTON_UP):
@@ -142,9 +146,11 @@ class Input:
             self.trace("stroke_done", ok=ok, pixel=px, kind=e.kind if e else None,
                        pixels=e.pixels if ok else None, points=e.points if ok else None,
                        camera=e.camera if ok else None)
-            self._after(ok)
             if ok and st.auto_solve:
-                self.request_solve()
+                self._log_status(ok)
+                self.request_solve()        # refreshes the window itself, after the first step (gui.loop.HOLD_FIRST_STEP_S)
+            else:
+                self._after(ok)
         return R.CONSUMED
 
     def _patch_mouse(self, ev, px):

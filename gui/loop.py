@@ -28,6 +28,10 @@ REDRAW_FOR_S, REDRAW_EVERY_S = 1.0, 0.1
 #: so redrawing an unchanged view every 0.1 s took the solver's CPU (release → first preview 2.7× the
 #: solve's own time); what changes while it solves (a preview, the status) redraws when it comes
 REDRAW_SOLVING_EVERY_S = 0.5
+#: no draw from a solve's submission until its first preview (at most this long): Open3D draws with the
+#: GIL held, so the solver thread stops for the whole of each draw (a release's redraw took 300 ms of
+#: the first step's ~600 ms, measured); the preview's draw shows the new status as well
+HOLD_FIRST_STEP_S = 0.6
 CLOSE_DECIDE_S = 0.2           # a close request this close to an Esc key came from the key
 
 
@@ -117,7 +121,9 @@ class Loop:
                 self.stalls["max_idle_ms"] = max(self.stalls["max_idle_ms"], gap)
         self._last_tick = now
         self._draws_ended(now)
-        self._set_detail(now)
+        held = self.draws_held(now)
+        if not held:
+            self._set_detail(now)
         if self._close_asked is not None and now - self._close_asked > CLOSE_DECIDE_S:
             esc = abs(self._escape_t - self._close_asked) < CLOSE_DECIDE_S
             self._close_asked = None
@@ -143,6 +149,7 @@ class Loop:
                 redraw = True
         if self._play_tick(now):
             redraw = True
+        redraw &= not held
         self._tick_ms = (time.perf_counter() - now) * 1e3
         if redraw and os.environ.get("LIQUIDCTL_GUI_DEBUG"):
             self.trace("tick_redraw", frame=st.frame, status=st.status[:40])
@@ -150,6 +157,13 @@ class Loop:
             # every draw, whoever asked for it, then runs _on_layout, which is how draws are seen
             self.window.set_needs_layout()
         return redraw
+
+    def hold_draws(self, seconds: float) -> None:
+        """No redraw for ``seconds`` (0: end the hold now; see :data:`HOLD_FIRST_STEP_S`)."""
+        self._hold_until = time.perf_counter() + seconds if seconds > 0 else 0.0
+
+    def draws_held(self, now: float | None = None) -> bool:
+        return (time.perf_counter() if now is None else now) < self._hold_until
 
     def _draws_ended(self, now: float) -> None:
         """The draws since the last tick have ended (Open3D's loop: wait for events, in which the window
@@ -189,7 +203,9 @@ class Loop:
         self.cancel_event.set()
         self._sim_stop.set()
         t0 = time.perf_counter()
+        self.compute.latest(None)                      # a running solve stops at its next step
         ok = self.simulator.stop(timeout) & self.solver.stop(timeout) & self.loader.stop(5.0)
+        self.compute.close()
         pl = self.play_intervals
         self.trace("summary", workers_stopped=ok, shutdown_ms=(time.perf_counter() - t0) * 1e3,
                    stalls=self.stalls, preview_latency_ms=self.preview_latency,

@@ -18,6 +18,8 @@ from pathlib import Path
 
 from . import actions as act
 from . import state as S
+from .compute import SolveFailed, SolverGone
+from .loop import HOLD_FIRST_STEP_S
 
 log = logging.getLogger("liquidctl.gui")
 
@@ -39,57 +41,42 @@ class Jobs:
                                            False, e.id, e.revision, patch=e.patch))
         seq, n = st.sequence, st.n_frames
         self._latest = (e.id, e.revision)
+        self.compute.latest(self._latest)
         S.solve_started(st)
         self.trace("solve_submitted", edit=e.id, revision=e.revision)
+        self.hold_draws(HOLD_FIRST_STEP_S)
         self.solver.submit("solve", lambda: self._solve_job(seq, n, snap))
         self._after(True)
 
-    def _prepared(self, seq: str, frame: int):
-        key = (seq, frame)
-        p = self._prep.get(key)
-        if p is None:
-            t0 = time.perf_counter()
-            proj = act.project(seq)
-            x, v = proj.frame_xv(frame)
-            p = act.prepare(proj.model_at(frame), x, v=v)
-            self._prep[key] = p
-            self.trace("prepared", sequence=seq, frame=frame, ms=(time.perf_counter() - t0) * 1e3,
-                       particles=len(p.x), preview=len(p.preview))
-            while len(self._prep) > 4:
-                self._prep.popitem(last=False)
-        return p
+    def _prepared(self, seq: str, frame: int) -> None:
+        """Preprocess a frame in the solver process (gui.compute), ahead of its solves (solver thread)."""
+        try:
+            info = self.compute.prepare(seq, frame)
+        except (SolveFailed, SolverGone) as err:
+            log.error("preprocessing frame %s failed: %s", frame, err)
+            return
+        if info is not None:
+            self.trace("prepared", **info)
 
     def _solve_job(self, seq: str, n_frames: int, snap: S.PendingEdit) -> None:
         key = (snap.id, snap.revision)
-
-        def stale():
-            return self.closing or self._latest != key
-
-        if stale():
+        if self.closing or self._latest != key:
             return
+
+        def on_preview(pts, rep, dt):
+            self.post(lambda: self._on_preview(snap, pts, rep, dt))
+
         t0 = time.perf_counter()
         try:
-            proj = act.project(seq)
-            prep = self._prepared(seq, snap.frame)
-            t1 = time.perf_counter()
-            model = proj.model_at(snap.frame)
-            fin = act.finalize_edit(snap, model, prep.frame, n_frames, fps=float(proj.scene.fps))
-            t2 = time.perf_counter()
-            parts = {"prepare_ms": (t1 - t0) * 1e3, "controls_ms": (t2 - t1) * 1e3}
-
-            def on_preview(pts, rep):
-                dt = (time.perf_counter() - t0) * 1e3
-                rep = dict(rep, **parts)
-                self.post(lambda: self._on_preview(snap, pts, rep, dt))
-
-            out = act.solve(model, prep, fin, on_preview=on_preview, stale=stale)
+            out, info, result = self.compute.solve(key, seq, n_frames, snap, on_preview)
+            if info is not None:
+                self.trace("prepared", **info)
             if out is None:
                 return
-            result = act.frame_view(model, out.x) if out.x is not None else None
             if result is not None:
                 self.geometry(result)
-        except act.GuiInputError as err:
-            msg = f"Cannot solve: {err}"
+        except SolveFailed as err:
+            msg = f"Cannot solve: {err}" if err.kind == "input" else f"Solve error: {err}"
             self.post(lambda: self._solve_failed(snap, msg))
             return
         except Exception as err:
@@ -101,6 +88,7 @@ class Jobs:
         self.post(lambda: self._on_solved(snap, out, result, total))
 
     def _on_preview(self, snap, pts, rep, dt_ms) -> None:
+        self.hold_draws(0)
         if S.solve_preview(self.state, snap.id, snap.revision, pts, rep):
             since = (time.perf_counter() - self._release_t) * 1e3 if self._release_t else None
             self._await_draw.append(("preview", since, snap.id, self.revision))
@@ -108,6 +96,7 @@ class Jobs:
                        points=len(pts), report=rep)
 
     def _on_solved(self, snap, out, result, total_ms) -> None:
+        self.hold_draws(0)
         ok = S.solve_finished(self.state, snap.id, snap.revision, out.solution, out.report, result,
                               out.lifted, out.obj if out.solution is not None else None)
         since = (time.perf_counter() - self._release_t) * 1e3 if self._release_t else None
@@ -116,6 +105,7 @@ class Jobs:
         self._after(ok)
 
     def _solve_failed(self, snap, msg) -> None:
+        self.hold_draws(0)
         S.solve_failed(self.state, snap.id, snap.revision, msg)
         self.trace("solve_failed", edit=snap.id, message=msg)
         self._after(False)

@@ -1,0 +1,86 @@
+"""The editor's solver process (gui.compute): the same solve as in process, superseded solves, errors, a
+solver that died."""
+import copy
+
+import numpy as np
+import pytest
+
+from gui import actions as act
+from gui import state as S
+from gui.compute import Compute, SolveFailed
+from liquidctl.camera import default_camera, project
+from liquidctl.simulate import simulate
+from sim.scene import load_scene
+
+
+@pytest.fixture(scope="module")
+def tank(tmp_path_factory):
+    out = tmp_path_factory.mktemp("compute") / "tank"
+    simulate(load_scene("tank2d").with_resolution(24).with_frames(3), out)
+    return out
+
+
+@pytest.fixture
+def compute(monkeypatch):
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")        # the child's torch threads, as the test's (one_thread)
+    c = Compute()
+    yield c
+    c.close()
+
+
+def stroke(tank) -> S.PendingEdit:
+    p = act.project(tank)
+    st = S.EditorState(work_dir=str(tank.parent))
+    S.load_sequence(st, str(tank), p.dim, p.size, p.seq.frames_written, 30.0, True)
+    st.frame = 2
+    cam = default_camera(2, st.size, 400, 300)
+    world = np.array([[0.3, 0.5, 0.0], [0.5, 0.56, 0.0], [0.7, 0.5, 0.0]])
+    px = project(cam, world)
+    pts = act.pixels_to_world(cam, px, st.dim, st.size)
+    S.set_tool(st, "free_surface")
+    assert S.begin_edit(st, px[0], pts[0], act.camera_dict(cam))
+    for q, w in zip(px[1:], pts[1:]):
+        S.extend_edit(st, q, w)
+    assert S.finish_edit(st)
+    return copy.deepcopy(st.edit)
+
+
+def test_a_solve_in_the_solver_process_equals_one_in_process(tank, compute, one_thread):
+    e = stroke(tank)
+    token = (e.id, e.revision)
+    info = compute.prepare(str(tank), 2)
+    assert info["frame"] == 2 and info["particles"] > info["preview"] > 0
+    assert compute.prepare(str(tank), 2) is None                        # kept: not preprocessed again
+    compute.latest(token)
+    previews = []
+    out, info, view = compute.solve(token, str(tank), 3, e, lambda pts, rep, ms: previews.append((pts, rep, ms)))
+    assert info is None and previews and previews[-1][1]["status"] != "solving"
+    p = act.project(tank)
+    prep = act.prepare(p.model, p.frame_x(2))
+    here = act.solve(p.model, prep, act.finalize_edit(e, p.model, prep.frame, 3))
+    assert out.solution["theta"] == here.solution["theta"]
+    assert out.report["iterations"] == here.report["iterations"]
+    assert out.x is None and np.array_equal(view.x, here.x.astype(np.float32))        # the frame comes meshed
+    assert view.mesh is not None and np.array_equal(view.mesh[0], act.frame_view(p.model, here.x).mesh[0])
+
+
+def test_a_superseded_solve_answers_none_and_the_next_one_runs(tank, compute):
+    e = stroke(tank)
+    compute.latest(("another edit", 1))
+    assert compute.solve((e.id, e.revision), str(tank), 3, e) == (None, None, None)
+    compute.latest((e.id, e.revision))
+    out, _, _ = compute.solve((e.id, e.revision), str(tank), 3, e)
+    assert out.solution is not None
+
+
+def test_bad_edits_are_refused_and_a_dead_solver_is_started_again(tank, compute):
+    e = stroke(tank)
+    e.points = [[5.0, 5.0], [6.0, 6.0]]                              # outside the 1 m domain
+    compute.latest((e.id, e.revision))
+    with pytest.raises(SolveFailed) as err:
+        compute.solve((e.id, e.revision), str(tank), 3, e)
+    assert err.value.kind == "input" and str(err.value).startswith("points:")         # the user's to fix
+    first = compute.proc
+    first.kill()
+    first.wait(10)
+    assert compute.prepare(str(tank), 1)["frame"] == 1 and compute.proc is not first

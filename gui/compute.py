@@ -2,9 +2,9 @@
 
 Open3D draws the window with the GIL held, so a solver *thread* in the window's
 process stops for the whole of every draw: on this 2-core machine a thread of
-small torch ops ran at a third of its speed while a window drew (a core to
-spare, lavapipe on one thread), and a solve's first step waited out a 300 ms
-draw. The editor (:class:`gui.tasks.Jobs`) therefore hands preprocessing and
+small torch ops keeps 15–27 % of its pace while a window draws, with a core to
+spare (``bench/gil_bench.py``), and a solve's first step waited out the redraw
+that follows the mouse release. The editor (:class:`gui.tasks.Jobs`) therefore hands preprocessing and
 solves to one child process through :class:`Compute`; the child keeps the
 prepared frames (the four newest) and answers one request at a time. No
 Open3D here or in the child.
@@ -218,7 +218,7 @@ class _Server:
 
             out = act.solve(model, prep, fin, on_preview=on_preview, stale=stale)
             # the surface of the warped frame is meshed here too: in the window's process the meshing
-            # waited out every draw (13 s instead of 1.4 s for 1.3M particles, measured)
+            # (a second or more for a million particles) would wait out every draw as well
             view = act.frame_view(model, out.x) if out is not None and out.x is not None else None
             if out is not None:
                 out = dataclasses.replace(out, x=None)

@@ -28,9 +28,9 @@ REDRAW_FOR_S, REDRAW_EVERY_S = 1.0, 0.1
 #: so redrawing an unchanged view every 0.1 s took the solver's CPU (release → first preview 2.7× the
 #: solve's own time); what changes while it solves (a preview, the status) redraws when it comes
 REDRAW_SOLVING_EVERY_S = 0.5
-#: no draw from a solve's submission until its first preview (at most this long): Open3D draws with the
-#: GIL held, so the solver thread stops for the whole of each draw (a release's redraw took 300 ms of
-#: the first step's ~600 ms, measured); the preview's draw shows the new status as well
+#: no draw of ours from a solve's submission until its first preview (at most this long): each draw
+#: takes both cores on lavapipe, the solver process runs at a lower priority, and the preview's draw
+#: shows the new status as well
 HOLD_FIRST_STEP_S = 0.6
 CLOSE_DECIDE_S = 0.2           # a close request this close to an Esc key came from the key
 

@@ -49,12 +49,13 @@ their order does not matter:
 :mod:`gui.playback`    the timeline: go to, step, play
 :mod:`gui.files`       opening sequences, sessions, scenes, mesh patches; saving the session
 :mod:`gui.dialogs`     the path dialog (Ctrl+O, P)
-:mod:`gui.tasks`       the long jobs: solve, accept, simulate, replay
+:mod:`gui.tasks`       the long jobs: solve (via gui.compute), accept, simulate, replay
 =====================  ==================================================================
 
 Below them: :mod:`gui.state` (EditorState, no Open3D), :mod:`gui.actions`
 (the liquidctl calls), :mod:`gui.widgets` (the panel), :mod:`gui.scene_view`
-(Open3D geometry), :mod:`gui.jobs` (worker threads), :mod:`gui.trace` and
+(Open3D geometry), :mod:`gui.jobs` (worker threads), :mod:`gui.compute` (the
+solver process the solve jobs hand their work to), :mod:`gui.trace` and
 :mod:`gui.stamp` (what the tests read).
 """
 from __future__ import annotations

@@ -75,6 +75,7 @@ class Compute:
         self.proc = None                         # started by the first request (a window that never solves
         self.conn = None                         # costs no process)
         self._latest = None
+        self.closed = False
 
     def _start(self) -> None:
         ours, theirs = socket.socketpair()
@@ -98,6 +99,8 @@ class Compute:
             raise SolverGone(f"the solver process ended ({self.proc.poll()})") from err
 
     def _ensure(self) -> None:
+        if self.closed:
+            raise SolverGone("the editor is closing")
         if self.proc is not None and self.proc.poll() is not None:
             log.warning("the solver process ended (exit %s); starting a new one", self.proc.returncode)
             self.conn.close()
@@ -144,6 +147,8 @@ class Compute:
             return msg
 
     def close(self, timeout: float = 5.0) -> None:
+        """Ask the child to quit; kill it if it has not within ``timeout`` s (it may be mid-request)."""
+        self.closed = True
         if self.proc is None:
             return
         try:

@@ -203,9 +203,10 @@ class Loop:
         self.cancel_event.set()
         self._sim_stop.set()
         t0 = time.perf_counter()
-        self.compute.latest(None)                      # a running solve stops at its next step
+        # the solver process holds only caches: it goes at once (a frame's preprocessing takes seconds),
+        # and the solver thread waiting on it ends with it
+        self.compute.close(timeout=0.5)
         ok = self.simulator.stop(timeout) & self.solver.stop(timeout) & self.loader.stop(5.0)
-        self.compute.close()
         pl = self.play_intervals
         self.trace("summary", workers_stopped=ok, shutdown_ms=(time.perf_counter() - t0) * 1e3,
                    stalls=self.stalls, preview_latency_ms=self.preview_latency,

@@ -501,7 +501,7 @@ class SolveOutcome:
     obj: dict                         # the edit's session JSON, with "solution" when it succeeded
     solution: dict | None
     report: dict
-    x: np.ndarray | None              # the post-warped frame (N, d) m
+    x: np.ndarray | None              # the post-warped frame (N, d) m (the solver process sends it meshed instead)
     lifted: np.ndarray | None
 
 

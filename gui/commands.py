@@ -87,7 +87,7 @@ class Commands:
         if st.tool == "camera" or not st.loaded or st.playing or st.busy:
             return
         seq, frame = st.sequence, st.frame
-        self.solver.submit("prepare", lambda: None if self.closing else self._prepared(seq, frame))
+        self.solver.submit("prepare", lambda: None if self.closing else self._prepare_job(seq, frame))
 
     def set_param(self, name: str, value) -> None:
         if S.set_param(self.state, name, value):

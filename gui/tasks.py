@@ -48,7 +48,7 @@ class Jobs:
         self.solver.submit("solve", lambda: self._solve_job(seq, n, snap))
         self._after(True)
 
-    def _prepared(self, seq: str, frame: int) -> None:
+    def _prepare_job(self, seq: str, frame: int) -> None:
         """Preprocess a frame in the solver process (gui.compute), ahead of its solves (solver thread)."""
         try:
             info = self.compute.prepare(seq, frame)

@@ -123,8 +123,11 @@ def test_memory_limit_refuses_before_allocating(tmp_path):
     """A scene needing more memory than the machine has: refused at once, in a process that stays small."""
     f = tmp_path / "huge.toml"
     f.write_text(HEAD3.replace("resolution = 8", "resolution = 3000") + LIQ3)
-    code = ("import resource, sys; from liquidctl.cli import main; rc = main(sys.argv[1:]); "
-            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); sys.exit(rc)")
+    # the child's own high-water mark (VmHWM, kB): ru_maxrss of a forked-and-exec'd process also holds the
+    # forking process's size (Linux records the old address space's peak at exec), here a pytest worker's
+    code = ("import sys; from liquidctl.cli import main; rc = main(sys.argv[1:]); "
+            "print(next(l.split()[1] for l in open('/proc/self/status') if l.startswith('VmHWM:'))); "
+            "sys.exit(rc)")
     p = subprocess.run([sys.executable, "-c", code, "simulate", str(f), "--out", str(tmp_path / "out")],
                        capture_output=True, text=True, timeout=120)
     refused(p.returncode, p.stderr, f, "resolution", "needs ~", "this machine has")

@@ -140,10 +140,10 @@ class Compute:
     def _answer(self, token):
         while True:
             msg = self._recv()
+            if msg[0] in ("preview", "solved", "failed") and msg[1] != token:
+                continue                         # an older request's last words
             if msg[0] == "failed":
                 raise SolveFailed(msg[2], msg[3])
-            if msg[0] in ("preview", "solved") and msg[1] != token:
-                continue                         # an older request's last words
             return msg
 
     def close(self, timeout: float = 5.0) -> None:
@@ -159,7 +159,10 @@ class Compute:
             self.proc.wait(timeout)
         except subprocess.TimeoutExpired:
             self.proc.kill()
-            self.proc.wait(timeout)
+            try:
+                self.proc.wait(30)              # a big process under load takes a while to be torn down
+            except subprocess.TimeoutExpired:
+                log.warning("the solver process (pid %s) did not end when killed", self.proc.pid)
         self.conn.close()
 
 
@@ -261,10 +264,6 @@ class _Server:
 
 def _main(argv) -> int:
     fd, nice = int(argv[0]), int(argv[1])
-    try:
-        os.nice(nice)                  # the window's drawing goes first
-    except OSError:
-        pass
     import torch
 
     cores = os.cpu_count() or 1
@@ -273,6 +272,11 @@ def _main(argv) -> int:
         # made a solve 3x slower: OpenMP's threads wait for each other while one of them is preempted)
         torch.set_num_threads(cores - 1)
     import_solver_modules()
+    try:
+        # lowered once the imports are done: at nice 10 they would wait behind any other load
+        os.nice(nice)                  # the window's drawing goes first
+    except OSError:
+        pass
     conn = Connection(fd)
     try:
         _Server(conn).serve()

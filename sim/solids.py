@@ -58,6 +58,10 @@ class Shape:
         """Signed distance (N,) metres at points x (N, d) metres."""
         return self.sdf_fn(x.dtype, x.device, alpha)(x)
 
+    def __getstate__(self):
+        # the compiled closures stay behind (plain pickle cannot take them); the copy compiles its own
+        return {k: v for k, v in self.__dict__.items() if k != "_compiled"} | {"_compiled": {}}
+
     def _compile(self, dtype, device, alpha: float):
         """A function x (N, d) → (N,) for this node."""
         def t(v):

@@ -70,3 +70,15 @@ def test_compiled_tree_with_batched_boxes_equals_folding_its_children_one_by_one
         # compiled once per dtype: a float32 query after the float64 one is answered in float32
         got32 = tree.sdf(x.float(), alpha)
         assert got32.dtype == torch.float32 and torch.allclose(got32.double(), want, atol=1e-6)
+
+
+def test_a_queried_tree_still_pickles():
+    """Solids travel to Dask workers and processes: the compiled closures are not part of a shape's state."""
+    import pickle
+
+    tree = Shape("difference", {}, [Shape("box", {"min": [0.0, 0.0], "max": [2.0, 1.0]}),
+                                    Shape("sphere", {"center": [1.0, 1.0], "radius": 0.5})])
+    x = pts([0.2, 0.2], [1.0, 0.9])
+    want = tree.sdf(x)
+    copy = pickle.loads(pickle.dumps(tree))
+    assert copy == tree and torch.equal(copy.sdf(x), want)

@@ -492,8 +492,22 @@ def prepare(model, x: np.ndarray, factor: int = 2, v: np.ndarray | None = None) 
     lift = lift_module()
     if lift is not None and model.grid.dim == 3:
         lift.frame_rays(model, fr)            # built here, before the stroke: its release then only casts rays
+    warm_node_ramp(model, xt.device)
     vt = None if v is None else torch.from_numpy(np.ascontiguousarray(v))
     return Prepared(xt, fr, downsample(model, xt, fr.phi, factor=factor), vt)
+
+
+def warm_node_ramp(model, device) -> None:
+    """Compute the ramp at the grid's nodes for the default ramp width (:func:`liquidctl.deform.node_ramp`)
+    with the frame's preprocessing, so the first preview of a solve does not wait for it (~40 ms of
+    CSG distances at the editor benchmark's 74-cell tank)."""
+    from liquidctl.basis import BasisField
+    from liquidctl.deform import node_ramp
+    from liquidctl.keyframe import EditParams
+
+    field = BasisField(model.solids, model.grid.dx, model.grid.dim, epsilon=EditParams().epsilon)
+    for dtype in (torch.float32, torch.float64):       # the previews' V, then the replayed frame's
+        node_ramp(field, model.grid, dtype, device)
 
 
 @dataclass
@@ -510,6 +524,10 @@ SOLUTION_REPORT = ("iterations", "objective_before", "objective_after", "gradien
 
 #: Seconds between the previews a running solve draws (each costs a warp of the preview set).
 PREVIEW_EVERY_S = 0.3
+#: RK4 steps of the previews drawn while LM runs (the last preview and the frame take the edit's
+#: ``warp_steps``): on the editor benchmark's stroke 4 steps are within 0.0013 cells of 10 (largest
+#: displacement 1.7 cells) in two thirds of the time
+PREVIEW_WARP_STEPS = 4
 
 
 class _Superseded(Exception):
@@ -538,7 +556,8 @@ def solve(model, prep: Prepared, fin: Finalized, on_preview=None, stale=lambda: 
         now = time.perf_counter()
         if on_preview is None or (shown["t"] is not None and now - shown["t"] < PREVIEW_EVERY_S):
             return
-        pts = warp(model, params, theta, prep.preview, exact=False).detach().numpy()      # V in float32
+        pts = warp(model, params, theta, prep.preview, exact=False,          # V in float32, fewer steps
+                   steps=min(params.warp_steps, PREVIEW_WARP_STEPS)).detach().numpy()
         on_preview(pts, {"iterations": iteration, "objective_after": E, "status": "solving"})
         shown["t"] = time.perf_counter()
 

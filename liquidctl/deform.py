@@ -73,18 +73,57 @@ def grid_velocity(field: BasisField, theta: torch.Tensor, grid: Grid, chunk: int
     H_R is sampled at the grid nodes (3D: averaged onto the edges) and its
     discrete curl taken onto the faces (:func:`sim.grid.curl_to_faces`), so
     the face field is divergence-free to round-off and has no flux through
-    the domain walls (tangential H_R vanishes there).
+    the domain walls (tangential H_R vanishes there). The ramp matrices of
+    the nodes near solids depend on the solids and the grid only, so they are
+    computed once per pose, grid and dtype (:func:`node_ramp`).
     """
     d = grid.dim
-    axes = [torch.arange(n + 1, dtype=theta.dtype, device=theta.device) for n in grid.shape]
-    nodes = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, d)
-    H = torch.cat([field.ramped_potential(nodes[i:i + chunk], theta) for i in range(0, nodes.shape[0], chunk)])
+    nodes = _nodes(grid, theta.dtype, theta.device)
+    H = torch.cat([field.potential_sum(nodes[i:i + chunk], theta) for i in range(0, nodes.shape[0], chunk)])
+    near, M = node_ramp(field, grid, theta.dtype, theta.device, chunk)
+    if near.numel():
+        H[near] = (M @ H[near][:, :, None])[..., 0]
     H = H.view(*[n + 1 for n in grid.shape], field.c)
     if d == 2:
         return curl_to_faces(H[..., 0], 1.0)
     edges = [(H[1:, :, :, 0] + H[:-1, :, :, 0]) / 2, (H[:, 1:, :, 1] + H[:, :-1, :, 1]) / 2,
              (H[:, :, 1:, 2] + H[:, :, :-1, 2]) / 2]
     return curl_to_faces(edges, 1.0)
+
+
+def _nodes(grid: Grid, dtype: torch.dtype, device) -> torch.Tensor:
+    """The grid's nodes ((n + 1)^d, d) in cells, first axis slowest."""
+    axes = [torch.arange(n + 1, dtype=dtype, device=device) for n in grid.shape]
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, grid.dim)
+
+
+#: the most matrix entries (nodes × c²) :func:`node_ramp` keeps per solids, grid and dtype (64 Mi:
+#: 0.5 GB in float64, a 240×160×400 grid with a third of its nodes near solids)
+NODE_RAMP_MAX = 1 << 26
+
+
+def node_ramp(field: BasisField, grid: Grid, dtype: torch.dtype, device, chunk: int = 65536):
+    """The grid nodes where the ramp of eq. 4 acts, (Q,) flat indices, and its matrices M (Q, c, c).
+
+    Kept in ``field.solids.derived`` (the solids at one pose) per grid, ramp width and dtype, so
+    every solve, preview and whole-frame warp of a keyframe after the first skips the CSG
+    distance of the nodes near solids (a third of a grid_velocity); the values are the ones
+    computed without the cache, chunk by chunk as before."""
+    key = ("node_ramp", tuple(grid.shape), float(grid.dx), float(field.epsilon), dtype, str(device))
+    hit = field.solids.derived.get(key)
+    if hit is not None:
+        return hit
+    nodes = _nodes(grid, dtype, device)
+    near, M = [], []
+    for i in range(0, nodes.shape[0], chunk):
+        y = nodes[i:i + chunk]
+        idx = field.near_solid(y).nonzero().squeeze(1)
+        near.append(idx + i)
+        M.append(field.ramp_matrix(y[idx]))
+    out = (torch.cat(near), torch.cat(M))
+    if out[1].numel() <= NODE_RAMP_MAX:
+        field.solids.derived[key] = out
+    return out
 
 
 #: Interpolation error (cells) up to which a particle takes its displacement from the node map:

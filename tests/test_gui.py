@@ -214,8 +214,13 @@ def test_a_running_solve_shows_previews_and_stops_when_superseded(tank, monkeypa
     assert [r["iterations"] for r in running] == list(range(1, out.report["iterations"] + 1))
     assert shown[-1][1]["status"] == out.report["status"] and len(shown) == len(running) + 1
     assert np.abs(shown[0][0] - prep.preview.numpy()).max() > 0       # the first step already moved liquid
-    # the last step is the result: the running previews take V in float32, the final one in float64
-    assert np.abs(shown[-2][0] - shown[-1][0]).max() < 1e-5 * p.model.grid.dx
+    # the last step is the result: the running previews take V in float32 and PREVIEW_WARP_STEPS RK4
+    # steps (of the edit's 10), the final one in float64: 4 steps leave 1.4e-3 cells here
+    assert np.abs(shown[-2][0] - shown[-1][0]).max() < 5e-3 * p.model.grid.dx
+    monkeypatch.setattr(act, "PREVIEW_WARP_STEPS", fin.edit.params.warp_steps)
+    same_steps = []
+    act.solve(p.model, prep, fin, on_preview=lambda pts, rep: same_steps.append(pts))
+    assert np.abs(same_steps[-2] - same_steps[-1]).max() < 1e-5 * p.model.grid.dx     # float32 alone
     calls = []
     assert act.solve(p.model, prep, fin, on_preview=lambda pts, rep: calls.append(rep),
                      stale=lambda: len(calls) >= 1) is None

@@ -115,6 +115,40 @@ def test_curl_of_h_is_divergence_free(dim):
 
 
 @pytest.mark.parametrize("dim", [2, 3])
+def test_grid_velocity_reuses_the_node_ramp_and_equals_the_ramped_potential(dim, monkeypatch):
+    """V on the grid takes the solids' ramp at the nodes from the solids' cache after the first call: the
+    same faces bit for bit as H_R of every node (BasisField.ramped_potential, chunk by chunk), no
+    solid distance at the nodes on a second call, and no cache in a pickled copy of the solids."""
+    import pickle
+
+    from liquidctl import deform
+    from sim.grid import Grid, curl_to_faces
+
+    n = 12
+    g = Grid((n,) * dim, 0.5 / n)
+    f = BasisField(Solids([Shape("sphere", {"center": [0.25] * dim, "radius": 0.1})], g.size), g.dx, dim)
+    th = random_theta(dim, lo=1.0, hi=n - 1.0)
+    nodes = torch.stack(torch.meshgrid(*[torch.arange(n + 1.0, dtype=torch.float64)] * dim, indexing="ij"), -1)
+    chunk = 500                                                 # several chunks of nodes
+    flat = nodes.reshape(-1, dim)
+    H = torch.cat([f.ramped_potential(flat[i:i + chunk], th) for i in range(0, flat.shape[0], chunk)])
+    H = H.view(*nodes.shape[:-1], f.c)
+    if dim == 2:
+        ref = curl_to_faces(H[..., 0], 1.0)
+    else:
+        ref = curl_to_faces([(H[1:, :, :, 0] + H[:-1, :, :, 0]) / 2, (H[:, 1:, :, 1] + H[:, :-1, :, 1]) / 2,
+                             (H[:, :, 1:, 2] + H[:, :, :-1, 2]) / 2], 1.0)
+    first = deform.grid_velocity(f, th, g, chunk=chunk)
+    assert all(torch.equal(a, b) for a, b in zip(first, ref))
+    assert len(f.solids.derived) == 1
+    calls = []
+    monkeypatch.setattr(BasisField, "ramp_matrix", lambda self, y: calls.append(y) or 1 / 0)
+    again = deform.grid_velocity(f, th, g, chunk=chunk)
+    assert not calls and all(torch.equal(a, b) for a, b in zip(again, ref))
+    assert pickle.loads(pickle.dumps(f.solids)).derived == {}
+
+
+@pytest.mark.parametrize("dim", [2, 3])
 def test_ramp_makes_velocity_tangent_to_walls_and_solids(dim):
     # its own draws: on the global generator the points depended on which tests ran before it in
     # the worker; the free field crosses the ball at 0.44 of its top speed with these draws, 0.3 asked

@@ -659,20 +659,63 @@ def apply_edits(seq_path, edits, out: Path, mode: str = "full", progress=None, c
     return [e.to_json() for e in session.edits], report
 
 
-def accept_plan(root: str, shown: str, history: list, obj: dict) -> tuple[str, list]:
+def accept_plan(root: str, shown: str, history: list, obj: dict, mode: str = "full") -> tuple[str, list]:
     """Where accepting ``obj`` applies it: (sequence, the accepted edits it re-applies with it).
 
     ``history``: the accepted edits' session JSON in the order they were made; ``shown``: the sequence
     they produced. An edit on or after every accepted edit's frame goes on ``shown`` alone (the frame
-    order the paper asks for). One before an accepted edit's frame re-applies the whole session, in
-    history order with ``obj`` last, on ``root``: what ``liquidctl edit ROOT session.json`` does with the
-    session the editor saves, so the window and the command line give the same frames (edits are applied
-    in frame order; an accepted edit whose keyframe the new one re-simulates is solved again there,
-    one that a restore splices back before is replayed on the frames it was made on).
+    order the paper asks for). One before an accepted edit's frame gives the frames of
+    ``liquidctl edit ROOT session.json`` for the session the editor saves (history order, ``obj``
+    last; edits are applied in frame order, an accepted edit whose keyframe the new one re-simulates
+    is solved again there, one that a restore splices back before is replayed on the frames it was
+    made on). When :func:`reuses_shown` holds, that is ``obj`` and the accepted edits after its frame
+    applied on ``shown``, whose frames up to ``obj``'s are already those of the edits before it;
+    otherwise the whole session again on ``root``.
     """
     if all(h["frame"] <= obj["frame"] for h in history):
         return shown, []
+    if reuses_shown(root, shown, history, obj, mode):
+        return shown, [h for h in history if h["frame"] > obj["frame"]]
     return root, list(history)
+
+
+def _effective_params(obj: dict):
+    """An edit JSON's parameters as the accept applies them (a stored solution's own, else the edit's)."""
+    from liquidctl.keyframe import EditParams
+
+    raw = (obj.get("solution") or {}).get("params") or obj.get("params") or {}
+    return EditParams.from_dict({**EditParams().as_dict(), **raw})
+
+
+def first_changed_frame(obj: dict) -> int:
+    """The first frame an edit writes: its keyframe for a velocity edit, else the frame after its
+    blend window's start (liquidctl.edit: ``changed_frames``)."""
+    from liquidctl.propagate import window_start
+
+    if obj.get("kind") == "velocity":
+        return int(obj["frame"])
+    return window_start(int(obj["frame"]), _effective_params(obj)) + 1
+
+
+def reuses_shown(root: str, shown: str, history: list, obj: dict, mode: str = "full") -> bool:
+    """Whether an edit before an accepted edit's frame may go on ``shown`` with only the accepted edits
+    after its frame K re-applied, writing the frames the whole session on ``root`` gives, bit for bit.
+
+    The run on the root applies the edits at or before K first (their frames are ``shown``'s up to the
+    first frame a later edit writes), then ``obj``, which re-simulates every frame after K when it does
+    not restore; each later edit is then solved again on those frames (``obj`` re-simulated its keyframe
+    and was made after it) and reads only frames ``obj`` wrote. So it holds in the full mode when:
+    ``obj`` does not restore; every later edit writes only frames after K (its blend window starts at
+    or after K); no earlier edit restores (its re-simulated frames reaching K would make the root's run
+    solve ``obj`` again); and ``shown`` has as many frames as ``root``."""
+    K = int(obj["frame"])
+    if mode != "full" or _effective_params(obj).restore > 0:
+        return False
+    if any(_effective_params(h).restore > 0 for h in history if h["frame"] < K):
+        return False
+    if any(first_changed_frame(h) <= K for h in history if h["frame"] > K):
+        return False
+    return frames_written(shown) == frames_written(root)
 
 
 def accepted_edits(seq_path, obj: dict, n_frames: int, history=()) -> list:
@@ -728,7 +771,7 @@ def replay_session(root, edits: list, work_dir, progress=None, cancelled=None):
     cur, made = str(root), []
     for i, e in enumerate(edits):
         obj = e.to_json()
-        seq, history = accept_plan(str(root), cur, made, obj)
+        seq, history = accept_plan(str(root), cur, made, obj, "full")
         out = new_out(work_dir, "edit")
         cb = None if progress is None else (lambda done, total, stage, i=i: progress(i, done, total, stage))
         new_obj, rep = accept(seq, obj, None, out, "full", cb, cancelled, history)

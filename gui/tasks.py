@@ -120,8 +120,9 @@ class Jobs:
             return self._after(False)
         e = st.edit
         obj, mode = copy.deepcopy(e.session_edit), st.accept_mode
-        # before an accepted edit's frame: the whole session again on the root (act.accept_plan)
-        seq, history = act.accept_plan(st.root, st.sequence, [a.edit for a in st.accepted], obj)
+        # before an accepted edit's frame: the accepted edits after it again, on the frames shown or the
+        # root (act.accept_plan)
+        seq, history = act.accept_plan(st.root, st.sequence, [a.edit for a in st.accepted], obj, mode)
         n = st.n_frames if not history else act.frames_written(seq)
         # while a scene's simulation is wanted, the frames after K are the background simulation's to write
         until = act.accept_until(obj, history, mode, st.simulate_wanted)

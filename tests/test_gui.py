@@ -227,6 +227,44 @@ def test_a_running_solve_shows_previews_and_stops_when_superseded(tank, monkeypa
     assert len(calls) == 1                                            # stopped at the next step
 
 
+def test_an_out_of_order_accept_reuses_the_frames_shown(tmp_path):
+    """An edit before an accepted edit's frame, when the later edit's window starts after it: only the later
+    edit is re-applied, on the frames shown (the earlier edit's frames are taken as they are), and the
+    frames are `liquidctl edit ROOT session.json`'s, bit for bit. Where it cannot be the same (a restore,
+    a later edit's window reaching back to K, another mode) the session goes again on the root."""
+    from liquidctl.cli import main as cli
+
+    root = tmp_path / "tank6"
+    simulate(load_scene("tank2d").with_resolution(24).with_frames(6), root)
+    w1 = {"window": 1}
+    edits = [{"frame": 1, "kind": "stroke", "target": "free_surface", "points": [[0.3, 0.5], [0.5, 0.56], [0.7, 0.5]],
+              "params": w1},
+             {"frame": 4, "kind": "drag", "from": [0.5, 0.3], "to": [0.6, 0.4], "params": w1},
+             {"frame": 2, "kind": "drag", "from": [0.3, 0.3], "to": [0.3, 0.45], "params": w1}]
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(act.session_object(edits)))
+    done = list(act.replay_session(root, act.read_session(path, root), tmp_path / "work"))
+    assert [o["frame"] for o, _, _ in done] == [1, 4, 2]
+    assert Sequence.open(done[2][1]).manifest["parent"] == str(Path(done[1][1]).resolve())     # on the frames shown
+    assert done[2][2]["reapplied"] == [{"frame": 4, "resolved_on_new_frames": True}]          # the first one is not
+    assert cli(["edit", str(root), str(path), "--out", str(tmp_path / "cli")]) == 0
+    for k in range(6):
+        a, b = Sequence.open(tmp_path / "cli").read_frame(k), Sequence.open(done[2][1]).read_frame(k)
+        assert np.array_equal(a["x"], b["x"]) and np.array_equal(a["v"], b["v"])
+    history = [o for o, _, _ in done[:2]]
+    shown, new = str(done[1][1]), done[2][0]
+    assert act.accept_plan(str(root), shown, history, new) == (shown, [history[1]])
+
+    def with_params(obj, **kw):                  # a solved edit is applied with its solution's parameters
+        return dict(obj, solution=dict(obj["solution"], params=dict(obj["solution"]["params"], **kw)))
+
+    reaching = [history[0], with_params(history[1], window=3)]           # it writes frames 2 on
+    restoring = [with_params(history[0], restore=1), history[1]]
+    for hist, obj, mode in [(reaching, new, "full"), (restoring, new, "full"),
+                            (history, with_params(new, restore=2), "full"), (history, new, "preview")]:
+        assert act.accept_plan(str(root), shown, hist, obj, mode) == (str(root), hist)
+
+
 def test_work_dirs_never_reuse_user_paths(tmp_path):
     s = tmp_path / "my.json"
     a = act.make_work_dir(str(s))

@@ -45,6 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from gui import actions as act  # noqa: E402
 from gui import state as S  # noqa: E402
 from gui.driver import Window, have_display_tools, start_xvfb  # noqa: E402
+from gui.loop import SAMPLES  # noqa: E402
 from liquidctl.camera import Camera, project  # noqa: E402
 from liquidctl.simulate import simulate  # noqa: E402
 from sim.scene import load_scene  # noqa: E402
@@ -86,7 +87,8 @@ def headless(seq: Path, frame: int, stroke: dict) -> dict:
 def render_costs(seq: Path, frame: int, width: int, height: int, repeats: int = 5) -> dict:
     """Offscreen draw time (ms, median, read-back included) of the frame's surface with the lit shader and
     tone mapping (what ``liquidctl render`` draws) against the window's unlit baked shading without
-    post-processing, and of an empty scene (the fixed cost of a frame and its read-back)."""
+    post-processing, and of an empty scene (the fixed cost of a frame and its read-back), at the
+    window's MSAA samples (gui.loop.SAMPLES); the level-of-detail surface also at 4 samples."""
     from open3d.visualization import rendering
 
     from gui import scene_view as sv
@@ -113,13 +115,17 @@ def render_costs(seq: Path, frame: int, width: int, height: int, repeats: int = 
             r.scene.add_geometry("liquid", mesh, mat)
         r.setup_camera(cam.fov_deg, np.asarray(cam.target, np.float32), np.asarray(cam.eye, np.float32),
                        np.asarray(cam.up, np.float32))
-        r.render_to_image()                                  # the first frame compiles shaders
-        ts = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            r.render_to_image()
-            ts.append((time.perf_counter() - t0) * 1e3)
-        out[name + "_ms"] = statistics.median(ts)
+        # at the window's MSAA samples, and the level-of-detail surface also at Open3D's default 4
+        for samples, key in [(SAMPLES, name)] + ([(4, name + "_4_samples")] if name == "baked_unlit_lod" else []):
+            r.scene.view.set_sample_count(samples)
+            r.render_to_image()                              # the first frame compiles shaders
+            ts = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                r.render_to_image()
+                ts.append((time.perf_counter() - t0) * 1e3)
+            out[key + "_ms"] = statistics.median(ts)
+    out["samples"] = SAMPLES
     out["triangles"], out["triangles_lod"] = len(view.mesh[1]), len(sv.lod_mesh(view.mesh)[1])
     return out
 

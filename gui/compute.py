@@ -69,8 +69,7 @@ class Compute:
     """The window's side: starts the child, sends requests, reads the answers (from one thread at a time:
     the editor's solver worker); :meth:`latest` may be called from any thread."""
 
-    def __init__(self, nice: int = 10):
-        self.nice = nice
+    def __init__(self):
         self._send_lock = threading.Lock()
         self.proc = None                         # started by the first request (a window that never solves
         self.conn = None                         # costs no process)
@@ -81,7 +80,7 @@ class Compute:
         ours, theirs = socket.socketpair()
         fd = theirs.fileno()
         with self._send_lock:
-            self.proc = subprocess.Popen([sys.executable, "-m", "gui.compute", str(fd), str(self.nice)],
+            self.proc = subprocess.Popen([sys.executable, "-m", "gui.compute", str(fd)],
                                          pass_fds=[fd], cwd=ROOT, stdin=subprocess.DEVNULL)
             theirs.close()
             self.conn = Connection(ours.detach())
@@ -263,20 +262,17 @@ class _Server:
 
 
 def _main(argv) -> int:
-    fd, nice = int(argv[0]), int(argv[1])
+    fd = int(argv[0])
     import torch
 
     cores = os.cpu_count() or 1
     if cores <= 4 and torch.get_num_threads() >= cores > 1:
-        # leave a core for drawing the window (two torch threads at nice 10 beside the window's drawing
-        # made a solve 3x slower: OpenMP's threads wait for each other while one of them is preempted)
+        # leave a core for drawing the window (lavapipe draws on every core it has; two torch threads
+        # beside the drawing wait for each other whenever one of them is preempted). The child keeps the
+        # normal priority: at nice 10 a frame's preprocessing took minutes beside any other load (a
+        # background simulation, `stress -c 2`), and one thread cannot take the window's core anyway
         torch.set_num_threads(cores - 1)
     import_solver_modules()
-    try:
-        # lowered once the imports are done: at nice 10 they would wait behind any other load
-        os.nice(nice)                  # the window's drawing goes first
-    except OSError:
-        pass
     conn = Connection(fd)
     try:
         _Server(conn).serve()

@@ -22,6 +22,7 @@ KEY_NAMES = {int(v): n for n, v in gui.KeyName.__members__.items()}
 CTRL_KEYS = (gui.KeyName.LEFT_CONTROL, gui.KeyName.RIGHT_CONTROL)
 SHIFT_KEYS = (gui.KeyName.LEFT_SHIFT, gui.KeyName.RIGHT_SHIFT)
 MOVING_S = 0.3                 # the view counts as moving this long after a drag or wheel event
+SAMPLES_AFTER_S = 0.1          # the view's sample count is put back this long after a drag or wheel event
 
 
 class Input:
@@ -116,6 +117,10 @@ class Input:
         if st.dim == 2 and self._cam2d is not None and (st.tool == "camera" or ev.type == T.WHEEL):
             return self._camera_2d(ev, px)
         if st.tool == "camera" or ev.type == T.WHEEL:
+            if ev.type != T.MOVE:
+                # the widget navigates at 1 sample (gui.loop.SAMPLES): back to SAMPLES once the button is
+                # up, or a little after the last wheel or drag event (the widget's own return is 0.2 s)
+                self._samples_due = time.perf_counter() + (0.0 if ev.type == T.BUTTON_UP else SAMPLES_AFTER_S)
             return R.IGNORED
         if st.tool == "patch":
             return self._patch_mouse(ev, px)

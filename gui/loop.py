@@ -33,6 +33,11 @@ REDRAW_SOLVING_EVERY_S = 0.5
 #: shows the new status as well
 HOLD_FIRST_STEP_S = 0.6
 CLOSE_DECIDE_S = 0.2           # a close request this close to an Esc key came from the key
+#: MSAA samples of the view. Open3D's SceneWidget draws with 4 ("best"), drops to 1 while the user
+#: navigates and goes back to 4 0.2 s later with a redraw of its own; it takes any count but 1 for
+#: "best". On lavapipe 4 samples cost 1.7-2x one (the level-of-detail surface 140-175 ms against
+#: 85-130, bench/gui_bench.py's offscreen part); 2 keep the edges smooth for about half of that.
+SAMPLES = 2
 
 
 class Loop:
@@ -49,6 +54,8 @@ class Loop:
         self.scene.scene.set_lighting(rendering.Open3DScene.LightingProfile.NO_SHADOWS,
                                       np.array([-0.35, -1.0, -0.55], np.float32))
         self.scene.set_on_mouse(self._on_mouse)
+        self.scene.scene.view.set_sample_count(SAMPLES)
+        self._samples_due = None       # when to put SAMPLES back after the widget's navigation (see input)
         w.add_child(self.scene)
 
         self.widgets = Panel(w, self, em)
@@ -148,6 +155,12 @@ class Loop:
                 self.request_solve()
                 redraw = True
         if self._play_tick(now):
+            redraw = True
+        if self._samples_due is not None and now >= self._samples_due:
+            # before the widget's own tick (Window::OnTickEvent ticks it after this callback): it then
+            # sees "best" and does not redraw at 4 samples; the view is drawn once more at SAMPLES
+            self._samples_due = None
+            self.scene.scene.view.set_sample_count(SAMPLES)
             redraw = True
         redraw &= not held
         self._tick_ms = (time.perf_counter() - now) * 1e3

@@ -35,8 +35,8 @@ HOLD_FIRST_STEP_S = 0.6
 CLOSE_DECIDE_S = 0.2           # a close request this close to an Esc key came from the key
 #: MSAA samples of the view. Open3D's SceneWidget draws with 4 ("best"), drops to 1 while the user
 #: navigates and goes back to 4 0.2 s later with a redraw of its own; it takes any count but 1 for
-#: "best". On lavapipe 4 samples cost 1.7-2x one (the level-of-detail surface 140-175 ms against
-#: 85-130, bench/gui_bench.py's offscreen part); 2 keep the edges smooth for about half of that.
+#: "best". On lavapipe 4 samples cost about twice 2 (the level-of-detail surface offscreen, in
+#: bench/gui_bench.py: 129-149 ms against 60-74 ms), and 2 still smooth the edges.
 SAMPLES = 2
 
 

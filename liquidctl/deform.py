@@ -133,7 +133,7 @@ MAP_TOL = 2e-3
 
 def post_warp(field: BasisField, theta: torch.Tensor, x: torch.Tensor, steps: int, grid: Grid,
               solids: Solids | None = None, fraction: float = 1.0, map_tol: float = MAP_TOL,
-              exact: bool = True) -> torch.Tensor:
+              exact: bool = True, u: list[torch.Tensor] | None = None) -> torch.Tensor:
     """D(x) for particles x (N, d) metres: RK4 along the grid-discretised V for ``fraction`` of unit time.
 
     ``fraction`` < 1 is the attenuated warp of §5.1. V is evaluated once on
@@ -143,9 +143,11 @@ def post_warp(field: BasisField, theta: torch.Tensor, x: torch.Tensor, steps: in
     accurate to ``map_tol`` cells), a small one by RK4 of every particle.
     With ``solids``, any particle the discrete warp left inside a solid
     returns to where it started (V is tangent to solids, so this only
-    catches discretisation error). ``exact``: see :func:`warp_velocity`.
+    catches discretisation error). ``exact``: see :func:`warp_velocity`; ``u``: its result, when the
+    caller has it already.
     """
-    u = warp_velocity(field, theta, grid, x.dtype, exact)
+    if u is None:
+        u = warp_velocity(field, theta, grid, x.dtype, exact)
     y = map_warp(u, x, steps, grid, fraction, map_tol)
     if solids is not None and y.shape[0]:
         y = torch.where((solids.sdf(y) < 0)[:, None], x, y)

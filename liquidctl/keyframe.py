@@ -126,15 +126,16 @@ def edit_keyframe(model: Model, x: torch.Tensor, controls: list[Control], params
             solve["preprocess_ms"] = preprocess_ms
     else:
         solve = {"status": "replayed"}
-    t2 = time.perf_counter()
-    x_new = warp(model, params, theta, x)
-    warp_ms = (time.perf_counter() - t2) * 1e3
     grid = model.grid
+    t2 = time.perf_counter()
+    field = BasisField(model.solids, grid.dx, grid.dim, params.f0, params.epsilon)
+    u = warp_velocity(field, theta, grid, x.dtype)          # the warp's V, also the volume check's
+    x_new = post_warp(field, theta, x, params.warp_steps, grid, model.solids, u=u)
+    warp_ms = (time.perf_counter() - t2) * 1e3
     v0 = volume(redistance(particle_levelset(grid, x), grid.dx, 8), grid.dx)
     v1 = volume(redistance(particle_levelset(grid, x_new), grid.dx, 8), grid.dx)
     s0, s1 = mean_spacing(x), mean_spacing(x_new)
-    field = BasisField(model.solids, grid.dx, grid.dim, params.f0, params.epsilon)
-    dv = jacobian_volume_change(warp_velocity(field, theta, grid, x.dtype), x, params.warp_steps, grid)
+    dv = jacobian_volume_change(u, x, params.warp_steps, grid)
     report = dict(solve, warp_ms=warp_ms, volume_change=dv,
                   levelset_volume_change=(v1 - v0) / v0, spacing_change=(s1 - s0) / s0,
                   max_displacement=float((x_new - x).norm(dim=1).max()) if x.shape[0] else 0.0)

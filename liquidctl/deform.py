@@ -97,9 +97,10 @@ def _nodes(grid: Grid, dtype: torch.dtype, device) -> torch.Tensor:
     return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, grid.dim)
 
 
-#: the most matrix entries (nodes × c²) :func:`node_ramp` keeps per solids, grid and dtype (64 Mi:
-#: 0.5 GB in float64, a 240×160×400 grid with a third of its nodes near solids)
-NODE_RAMP_MAX = 1 << 26
+#: the most matrix entries (nodes × c²) :func:`node_ramp` keeps per solids, grid and dtype (32 Mi:
+#: 256 MB in float64, a 240×160×400 grid with a fifth of its nodes near solids); above it the
+#: matrices are computed for each call, as without the cache
+NODE_RAMP_MAX = 1 << 25
 
 
 def node_ramp(field: BasisField, grid: Grid, dtype: torch.dtype, device, chunk: int = 65536):

@@ -146,6 +146,11 @@ def test_grid_velocity_reuses_the_node_ramp_and_equals_the_ramped_potential(dim,
     again = deform.grid_velocity(f, th, g, chunk=chunk)
     assert not calls and all(torch.equal(a, b) for a, b in zip(again, ref))
     assert pickle.loads(pickle.dumps(f.solids)).derived == {}
+    monkeypatch.undo()
+    monkeypatch.setattr(deform, "NODE_RAMP_MAX", 0)              # over the cap: computed, not kept
+    big = BasisField(Solids(f.solids.shapes, g.size), g.dx, dim)
+    assert all(torch.equal(a, b) for a, b in zip(deform.grid_velocity(big, th, g, chunk=chunk), ref))
+    assert big.solids.derived == {}
 
 
 @pytest.mark.parametrize("dim", [2, 3])

@@ -45,7 +45,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from gui import actions as act  # noqa: E402
 from gui import state as S  # noqa: E402
 from gui.driver import Window, have_display_tools, start_xvfb  # noqa: E402
-from gui.loop import SAMPLES  # noqa: E402
 from liquidctl.camera import Camera, project  # noqa: E402
 from liquidctl.simulate import simulate  # noqa: E402
 from sim.scene import load_scene  # noqa: E402
@@ -92,6 +91,7 @@ def render_costs(seq: Path, frame: int, width: int, height: int, repeats: int = 
     from open3d.visualization import rendering
 
     from gui import scene_view as sv
+    from gui.loop import SAMPLES
     from liquidctl.camera import default_camera
     from liquidctl.render import WATER_RGB
 

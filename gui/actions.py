@@ -659,7 +659,8 @@ def apply_edits(seq_path, edits, out: Path, mode: str = "full", progress=None, c
     return [e.to_json() for e in session.edits], report
 
 
-def accept_plan(root: str, shown: str, history: list, obj: dict, mode: str = "full") -> tuple[str, list]:
+def accept_plan(root: str, shown: str, history: list, obj: dict, mode: str = "full",
+                reuse: bool = True) -> tuple[str, list]:
     """Where accepting ``obj`` applies it: (sequence, the accepted edits it re-applies with it).
 
     ``history``: the accepted edits' session JSON in the order they were made; ``shown``: the sequence
@@ -668,13 +669,14 @@ def accept_plan(root: str, shown: str, history: list, obj: dict, mode: str = "fu
     ``liquidctl edit ROOT session.json`` for the session the editor saves (history order, ``obj``
     last; edits are applied in frame order, an accepted edit whose keyframe the new one re-simulates
     is solved again there, one that a restore splices back before is replayed on the frames it was
-    made on). When :func:`reuses_shown` holds, that is ``obj`` and the accepted edits after its frame
-    applied on ``shown``, whose frames up to ``obj``'s are already those of the edits before it;
-    otherwise the whole session again on ``root``.
+    made on). When ``reuse`` and :func:`reuses_shown` hold, that is ``obj`` and the accepted edits
+    after its frame applied on ``shown``, whose frames up to ``obj``'s are already those of the edits
+    before it; otherwise the whole session again on ``root``. (``reuse`` False: ``shown`` may still
+    be growing, a background simulation writes it.)
     """
     if all(h["frame"] <= obj["frame"] for h in history):
         return shown, []
-    if reuses_shown(root, shown, history, obj, mode):
+    if reuse and reuses_shown(root, shown, history, obj, mode):
         return shown, [h for h in history if h["frame"] > obj["frame"]]
     return root, list(history)
 
@@ -707,7 +709,9 @@ def reuses_shown(root: str, shown: str, history: list, obj: dict, mode: str = "f
     and was made after it) and reads only frames ``obj`` wrote. So it holds in the full mode when:
     ``obj`` does not restore; every later edit writes only frames after K (its blend window starts at
     or after K); no earlier edit restores (its re-simulated frames reaching K would make the root's run
-    solve ``obj`` again); and ``shown`` has as many frames as ``root``."""
+    solve ``obj`` again); every accept from ``root`` to ``shown`` was made in the full mode (an
+    earlier edit accepted in another mode did not re-simulate what the root's run re-simulates);
+    and ``shown`` has as many frames as ``root``."""
     K = int(obj["frame"])
     if mode != "full" or _effective_params(obj).restore > 0:
         return False
@@ -715,7 +719,21 @@ def reuses_shown(root: str, shown: str, history: list, obj: dict, mode: str = "f
         return False
     if any(first_changed_frame(h) <= K for h in history if h["frame"] > K):
         return False
-    return frames_written(shown) == frames_written(root)
+    return frames_written(shown) == frames_written(root) and _accepted_in_full_mode(root, shown)
+
+
+def _accepted_in_full_mode(root: str, shown: str) -> bool:
+    """Whether each edited sequence from ``shown`` back to ``root`` (its manifest's ``parent``) was made in
+    the full mode (its ``edit_mode``)."""
+    root_p, cur = Path(root).resolve(), Path(shown).resolve()
+    seen = set()
+    while cur != root_p:
+        m = Sequence.open(cur).manifest
+        if m.get("edit_mode") != "full" or not m.get("parent") or cur in seen:
+            return False
+        seen.add(cur)
+        cur = Path(m["parent"]).resolve()
+    return True
 
 
 def accepted_edits(seq_path, obj: dict, n_frames: int, history=()) -> list:

@@ -94,8 +94,12 @@ class Compute:
     def _recv(self):
         try:
             return self.conn.recv()
-        except (EOFError, OSError) as err:
-            raise SolverGone(f"the solver process ended ({self.proc.poll()})") from err
+        except Exception as err:
+            # closing the connection under a blocked recv (close() from the window's thread) can raise
+            # other errors than EOF from inside multiprocessing; the child is gone either way
+            if self.closed or isinstance(err, (EOFError, OSError)):
+                raise SolverGone(f"the solver process ended ({self.proc.poll()})") from err
+            raise
 
     def _ensure(self) -> None:
         if self.closed:

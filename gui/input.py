@@ -117,7 +117,7 @@ class Input:
         if st.dim == 2 and self._cam2d is not None and (st.tool == "camera" or ev.type == T.WHEEL):
             return self._camera_2d(ev, px)
         if st.tool == "camera" or ev.type == T.WHEEL:
-            if ev.type != T.MOVE:
+            if ev.type in (T.DRAG, T.WHEEL, T.BUTTON_UP):
                 # the widget navigates at 1 sample (gui.loop.SAMPLES): back to SAMPLES once the button is
                 # up, or a little after the last wheel or drag event (the widget's own return is 0.2 s)
                 self._samples_due = time.perf_counter() + (0.0 if ev.type == T.BUTTON_UP else SAMPLES_AFTER_S)

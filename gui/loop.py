@@ -29,7 +29,7 @@ REDRAW_FOR_S, REDRAW_EVERY_S = 1.0, 0.1
 #: solve's own time); what changes while it solves (a preview, the status) redraws when it comes
 REDRAW_SOLVING_EVERY_S = 0.5
 #: no draw of ours from a solve's submission until its first preview (at most this long): each draw
-#: takes both cores on lavapipe, the solver process runs at a lower priority, and the preview's draw
+#: takes both cores on lavapipe, which the solve's first step needs too, and the preview's draw
 #: shows the new status as well
 HOLD_FIRST_STEP_S = 0.6
 CLOSE_DECIDE_S = 0.2           # a close request this close to an Esc key came from the key
@@ -159,9 +159,11 @@ class Loop:
         if self._samples_due is not None and now >= self._samples_due:
             # before the widget's own tick (Window::OnTickEvent ticks it after this callback): it then
             # sees "best" and does not redraw at 4 samples; the view is drawn once more at SAMPLES
-            self._samples_due = None
+            # (while draws are held, at the first tick after the hold)
             self.scene.scene.view.set_sample_count(SAMPLES)
-            redraw = True
+            if not held:
+                self._samples_due = None
+                redraw = True
         redraw &= not held
         self._tick_ms = (time.perf_counter() - now) * 1e3
         if redraw and os.environ.get("LIQUIDCTL_GUI_DEBUG"):

@@ -53,7 +53,8 @@ class Jobs:
         try:
             info = self.compute.prepare(seq, frame)
         except (SolveFailed, SolverGone) as err:
-            log.error("preprocessing frame %s failed: %s", frame, err)
+            if not self.closing:
+                log.error("preprocessing frame %s failed: %s", frame, err)
             return
         if info is not None:
             self.trace("prepared", **info)
@@ -77,6 +78,13 @@ class Jobs:
                 self.geometry(result)
         except SolveFailed as err:
             msg = f"Cannot solve: {err}" if err.kind == "input" else f"Solve error: {err}"
+            self.post(lambda: self._solve_failed(snap, msg))
+            return
+        except SolverGone as err:
+            if self.closing:                 # closed while it solved: the editor stopped the solver process
+                return
+            log.error("solve failed: %s", err)
+            msg = f"Solve error: {err}"
             self.post(lambda: self._solve_failed(snap, msg))
             return
         except Exception as err:
@@ -122,7 +130,9 @@ class Jobs:
         obj, mode = copy.deepcopy(e.session_edit), st.accept_mode
         # before an accepted edit's frame: the accepted edits after it again, on the frames shown or the
         # root (act.accept_plan)
-        seq, history = act.accept_plan(st.root, st.sequence, [a.edit for a in st.accepted], obj, mode)
+        simulating = st.simulating is not None
+        seq, history = act.accept_plan(st.root, st.sequence, [a.edit for a in st.accepted], obj, mode,
+                                       reuse=not simulating)
         n = st.n_frames if not history else act.frames_written(seq)
         # while a scene's simulation is wanted, the frames after K are the background simulation's to write
         until = act.accept_until(obj, history, mode, st.simulate_wanted)
@@ -132,7 +142,6 @@ class Jobs:
                         for ed in act.accepted_edits(seq, obj, n, history))
         except act.GuiInputError as err:
             return self._after(S.refuse(st, f"Cannot accept: {err}"))
-        simulating = st.simulating is not None
         if simulating:
             self._sim_stop.set()
         S.accept_started(st, total, reapplied=len(history))
@@ -313,7 +322,7 @@ class Jobs:
     def replay(self, edits) -> None:
         """Apply a session's edits one after another (one new sequence each, so each can be undone), each
         as accepting it in the window would (act.accept_plan: an edit before an earlier one's frame
-        applies the session so far again on the root, as ``liquidctl edit`` does)."""
+        gives the frames ``liquidctl edit`` gives for the session so far)."""
         st = self.state
         root, work = st.root, st.work_dir
         S.replay_started(st, len(edits))

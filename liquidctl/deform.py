@@ -7,6 +7,8 @@ frame with more, smaller (RK4) steps.
 """
 from __future__ import annotations
 
+from collections import OrderedDict
+
 import torch
 
 from sim.grid import Grid, curl_to_faces
@@ -75,7 +77,7 @@ def grid_velocity(field: BasisField, theta: torch.Tensor, grid: Grid, chunk: int
     the face field is divergence-free to round-off and has no flux through
     the domain walls (tangential H_R vanishes there). The ramp matrices of
     the nodes near solids depend on the solids and the grid only, so they are
-    computed once per pose, grid and dtype (:func:`node_ramp`).
+    kept from one call to the next (:func:`node_ramp`).
     """
     d = grid.dim
     nodes = _nodes(grid, theta.dtype, theta.device)
@@ -97,22 +99,29 @@ def _nodes(grid: Grid, dtype: torch.dtype, device) -> torch.Tensor:
     return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, grid.dim)
 
 
-#: the most matrix entries (nodes × c²) :func:`node_ramp` keeps per solids, grid and dtype (32 Mi:
-#: 256 MB in float64, a 240×160×400 grid with a fifth of its nodes near solids); above it the
-#: matrices are computed for each call, as without the cache
-NODE_RAMP_MAX = 1 << 25
+#: the most matrix entries (nodes × c²) one entry of :func:`node_ramp`'s cache holds (16 Mi: 128 MB in
+#: float64); above it the matrices are computed for each call, as without the cache
+NODE_RAMP_MAX = 1 << 24
+#: how many (solids, grid, dtype) entries the cache keeps, the most recently used
+NODE_RAMP_KEEP = 4
+_NODE_RAMPS: OrderedDict = OrderedDict()
 
 
 def node_ramp(field: BasisField, grid: Grid, dtype: torch.dtype, device, chunk: int = 65536):
     """The grid nodes where the ramp of eq. 4 acts, (Q,) flat indices, and its matrices M (Q, c, c).
 
-    Kept in ``field.solids.derived`` (the solids at one pose) per grid, ramp width and dtype, so
-    every solve, preview and whole-frame warp of a keyframe after the first skips the CSG
-    distance of the nodes near solids (a third of a grid_velocity); the values are the ones
-    computed without the cache, chunk by chunk as before."""
-    key = ("node_ramp", tuple(grid.shape), float(grid.dx), float(field.epsilon), dtype, str(device))
-    hit = field.solids.derived.get(key)
+    They depend on the solids at their pose and the grid only, so they are kept (the
+    :data:`NODE_RAMP_KEEP` most recent) per solids, pose, grid, ramp width, chunk and dtype: every
+    solve, preview, blend-window frame and whole-frame warp of a keyframe after the first skips the
+    CSG distances of the nodes near solids (a third of a grid_velocity). Sequences of one scene
+    share an entry (the key is the solids' description, not the object). The values are those
+    computed chunk by chunk without the cache, bit for bit."""
+    s = field.solids
+    key = (repr((s.shapes, s.size, s.alpha, s.motions, s.t)), tuple(grid.shape), float(grid.dx), float(field.h),
+           float(field.epsilon), chunk, dtype, str(device))
+    hit = _NODE_RAMPS.get(key)
     if hit is not None:
+        _NODE_RAMPS.move_to_end(key)
         return hit
     nodes = _nodes(grid, dtype, device)
     near, M = [], []
@@ -123,7 +132,9 @@ def node_ramp(field: BasisField, grid: Grid, dtype: torch.dtype, device, chunk: 
         M.append(field.ramp_matrix(y[idx]))
     out = (torch.cat(near), torch.cat(M))
     if out[1].numel() <= NODE_RAMP_MAX:
-        field.solids.derived[key] = out
+        _NODE_RAMPS[key] = out
+        while len(_NODE_RAMPS) > NODE_RAMP_KEEP:
+            _NODE_RAMPS.popitem(last=False)
     return out
 
 

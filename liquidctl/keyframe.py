@@ -108,7 +108,7 @@ def warp(model: Model, params: EditParams, theta: torch.Tensor, x: torch.Tensor,
     """D(x) of the bases θ for particles x (N, d) m (:func:`liquidctl.deform.post_warp`), in
     ``steps`` RK4 steps (default ``params.warp_steps``)."""
     field = BasisField(model.solids, model.grid.dx, model.grid.dim, params.f0, params.epsilon)
-    return post_warp(field, theta, x, steps or params.warp_steps, model.grid, model.solids, fraction, exact=exact)
+    return post_warp(field, theta, x, params.warp_steps if steps is None else steps, model.grid, model.solids, fraction, exact=exact)
 
 
 def edit_keyframe(model: Model, x: torch.Tensor, controls: list[Control], params: EditParams,

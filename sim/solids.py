@@ -153,12 +153,6 @@ class Solids:
             raise ValueError("one motion (or None) per shape")
         self.t = float(t)
         self._size_t: dict = {}                    # the domain's size as a tensor, per (dtype, device)
-        #: what callers derive from these solids at this pose and may reuse (e.g. the ramp of
-        #: liquidctl.deform at a grid's nodes), keyed by the caller; dropped when pickled
-        self.derived: dict = {}
-
-    def __getstate__(self):
-        return dict(self.__dict__, _size_t={}, derived={})
 
     @property
     def moving(self) -> bool:

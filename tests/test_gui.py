@@ -263,6 +263,11 @@ def test_an_out_of_order_accept_reuses_the_frames_shown(tmp_path):
     for hist, obj, mode in [(reaching, new, "full"), (restoring, new, "full"),
                             (history, with_params(new, restore=2), "full"), (history, new, "preview")]:
         assert act.accept_plan(str(root), shown, hist, obj, mode) == (str(root), hist)
+    assert act.accept_plan(str(root), shown, history, new, reuse=False) == (str(root), history)  # still simulating
+    # the first edit accepted in the preview mode: the root's run re-simulates what its frames do not hold
+    first, _ = act.accept(str(root), history[0], None, tmp_path / "pv", "preview")
+    second, _ = act.accept(str(tmp_path / "pv"), history[1], None, tmp_path / "pv2", "full")
+    assert act.accept_plan(str(root), str(tmp_path / "pv2"), [first, second], new) == (str(root), [first, second])
 
 
 def test_work_dirs_never_reuse_user_paths(tmp_path):

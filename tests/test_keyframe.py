@@ -116,17 +116,17 @@ def test_curl_of_h_is_divergence_free(dim):
 
 @pytest.mark.parametrize("dim", [2, 3])
 def test_grid_velocity_reuses_the_node_ramp_and_equals_the_ramped_potential(dim, monkeypatch):
-    """V on the grid takes the solids' ramp at the nodes from the solids' cache after the first call: the
+    """V on the grid takes the solids' ramp at the nodes from node_ramp's cache after the first call: the
     same faces bit for bit as H_R of every node (BasisField.ramped_potential, chunk by chunk), no
-    solid distance at the nodes on a second call, and no cache in a pickled copy of the solids."""
-    import pickle
-
+    solid distance at the nodes on a second call (nor for other solids objects describing the same
+    solids: another sequence of the scene), and over the cap's size nothing kept."""
     from liquidctl import deform
     from sim.grid import Grid, curl_to_faces
 
     n = 12
     g = Grid((n,) * dim, 0.5 / n)
-    f = BasisField(Solids([Shape("sphere", {"center": [0.25] * dim, "radius": 0.1})], g.size), g.dx, dim)
+    ball = Shape("sphere", {"center": [0.25] * dim, "radius": 0.1})
+    f = BasisField(Solids([ball], g.size), g.dx, dim)
     th = random_theta(dim, lo=1.0, hi=n - 1.0)
     nodes = torch.stack(torch.meshgrid(*[torch.arange(n + 1.0, dtype=torch.float64)] * dim, indexing="ij"), -1)
     chunk = 500                                                 # several chunks of nodes
@@ -138,19 +138,23 @@ def test_grid_velocity_reuses_the_node_ramp_and_equals_the_ramped_potential(dim,
     else:
         ref = curl_to_faces([(H[1:, :, :, 0] + H[:-1, :, :, 0]) / 2, (H[:, 1:, :, 1] + H[:, :-1, :, 1]) / 2,
                              (H[:, :, 1:, 2] + H[:, :, :-1, 2]) / 2], 1.0)
+    monkeypatch.setattr(deform, "_NODE_RAMPS", type(deform._NODE_RAMPS)())
     first = deform.grid_velocity(f, th, g, chunk=chunk)
-    assert all(torch.equal(a, b) for a, b in zip(first, ref))
-    assert len(f.solids.derived) == 1
+    assert all(torch.equal(a, b) for a, b in zip(first, ref)) and len(deform._NODE_RAMPS) == 1
     calls = []
-    monkeypatch.setattr(BasisField, "ramp_matrix", lambda self, y: calls.append(y) or 1 / 0)
-    again = deform.grid_velocity(f, th, g, chunk=chunk)
-    assert not calls and all(torch.equal(a, b) for a, b in zip(again, ref))
-    assert pickle.loads(pickle.dumps(f.solids)).derived == {}
-    monkeypatch.undo()
-    monkeypatch.setattr(deform, "NODE_RAMP_MAX", 0)              # over the cap: computed, not kept
-    big = BasisField(Solids(f.solids.shapes, g.size), g.dx, dim)
-    assert all(torch.equal(a, b) for a, b in zip(deform.grid_velocity(big, th, g, chunk=chunk), ref))
-    assert big.solids.derived == {}
+    with monkeypatch.context() as m:
+        m.setattr(BasisField, "ramp_matrix", lambda self, y: calls.append(y) or 1 / 0)
+        again = deform.grid_velocity(f, th, g, chunk=chunk)
+        same = BasisField(Solids([Shape("sphere", {"center": [0.25] * dim, "radius": 0.1})], g.size), g.dx, dim)
+        other = deform.grid_velocity(same, th, g, chunk=chunk)
+    assert not calls and all(torch.equal(a, b) and torch.equal(a, c) for a, b, c in zip(again, ref, other))
+    moved = BasisField(Solids([Shape("sphere", {"center": [0.26] * dim, "radius": 0.1})], g.size), g.dx, dim)
+    deform.grid_velocity(moved, th, g, chunk=chunk)
+    assert len(deform._NODE_RAMPS) == 2                         # other solids: their own entry
+    monkeypatch.setattr(deform, "NODE_RAMP_MAX", 0)             # over the cap: computed, not kept
+    monkeypatch.setattr(deform, "_NODE_RAMPS", type(deform._NODE_RAMPS)())
+    assert all(torch.equal(a, b) for a, b in zip(deform.grid_velocity(f, th, g, chunk=chunk), ref))
+    assert len(deform._NODE_RAMPS) == 0
 
 
 @pytest.mark.parametrize("dim", [2, 3])

@@ -728,7 +728,10 @@ def _accepted_in_full_mode(root: str, shown: str) -> bool:
     root_p, cur = Path(root).resolve(), Path(shown).resolve()
     seen = set()
     while cur != root_p:
-        m = Sequence.open(cur).manifest
+        try:
+            m = Sequence.open(cur).manifest
+        except (SequenceError, OSError):                 # a link of the chain is gone: no reuse
+            return False
         if m.get("edit_mode") != "full" or not m.get("parent") or cur in seen:
             return False
         seen.add(cur)

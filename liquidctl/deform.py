@@ -172,59 +172,148 @@ def _pool(x: torch.Tensor, kernel: int, padding: int) -> torch.Tensor:
     return pool(x[None, None], kernel, stride=1, padding=padding)[0, 0]
 
 
-def _second_difference(f: torch.Tensor, axis: int, edge: float, combine=lambda l, c, r: l - 2 * c + r):
-    """``combine`` of the left, centre and right neighbours along ``axis``, same shape as f; ``edge`` at both ends."""
-    m = f.shape[axis] - 2
-    inner = combine(f.narrow(axis, 0, m), f.narrow(axis, 1, m), f.narrow(axis, 2, m))
-    end = torch.full_like(inner.narrow(axis, 0, 1), edge)
+def _lattice(n: int, stride: int, dtype, device) -> torch.Tensor:
+    """The map's node coordinates (cells) along an axis of n cells: the walls, the planes half a
+    cell inside them, and every ``stride``-th grid node between (and n − 1): at stride 1, 0, ½, 1,
+    2, …, n − 1, n − ½, n.
+
+    The MAC interpolant of V is clamped at the walls, so its tangential components kink on the
+    planes half a cell inside them; nodes on those planes keep the kinks on lattice planes, where
+    multilinear interpolation follows them, so the wall cells' particles can use the map.
+    """
+    inner = list(range(1, n, stride))
+    if inner[-1] != n - 1:
+        inner.append(n - 1)
+    return torch.tensor([0.0, 0.5] + inner + [n - 0.5, float(n)], dtype=dtype, device=device)
+
+
+def _fine_position(c: torch.Tensor, n: int) -> torch.Tensor:
+    """Positions c (cells) along an axis of n cells → fractional indices into the stride-1 :func:`_lattice`."""
+    c = c.clamp(0, n)
+    return c + 1 + (c - 1).clamp(max=0) + (c - (n - 1)).clamp(min=0)
+
+
+def _fractional_index(q: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+    """Positions q (P,) cells → fractional indices into the increasing coordinates c (K,), in [0, K − 1]."""
+    q = q.clamp(float(c[0]), float(c[-1]))
+    i = (torch.searchsorted(c, q, right=True) - 1).clamp(0, c.shape[0] - 2)
+    return i + (q - c[i]) / (c[i + 1] - c[i])
+
+
+def _interval_bound(D: torch.Tensor, coords: torch.Tensor, axis: int) -> torch.Tensor:
+    """Per node, a bound (cells) on the error of linear interpolation of D (d, *nodes) along ``axis``
+    over the intervals beside the node: max(L_l, L_r)² / 8 · |f''| with f'' the second divided
+    difference of the three nodes at ``coords`` (uniform spacing 1: |Δ²D| / 8). 0 at the two end
+    nodes: their one interval is covered by its other end's stencil."""
+    L = coords[1:] - coords[:-1]
+    left, right = L[:-1], L[1:]
+    shape = [1] * (D.dim() - 1)
+    shape[axis] = -1
+    wl, wr = (2 / (left * (left + right))).view(shape), (2 / (right * (left + right))).view(shape)
+    k = D.shape[axis + 1] - 2
+    l, c, r = (D.narrow(axis + 1, i, k) for i in range(3))
+    inner = (wl * l + wr * r - (wl + wr) * c).abs().amax(0) * (torch.maximum(left, right) ** 2 / 8).view(shape)
+    end = torch.zeros_like(inner.narrow(axis, 0, 1))
     return torch.cat([end, inner, end], axis)
 
 
+#: the map's lattice strides, coarsest first (:func:`map_warp`)
+MAP_STRIDES = (4, 2, 1)
+
+
 def map_warp(u: list[torch.Tensor], x: torch.Tensor, steps: int, grid: Grid, fraction: float = 1.0,
-             tol: float = MAP_TOL) -> torch.Tensor:
-    """The warp of particles x (N, d) m through the flow map of V sampled on the grid nodes.
+             tol: float = MAP_TOL, strides: tuple[int, ...] = MAP_STRIDES) -> torch.Tensor:
+    """The warp of particles x (N, d) m through the flow map of V sampled on a lattice of nodes.
 
     V is steady, so its unit-time flow map D is a fixed function of position:
-    RK4 (:func:`integrate`) of the grid nodes around the occupied cells gives
-    D at the nodes, and multilinear interpolation of the node displacement
-    gives every particle's — a few integrations per node instead of one per
-    particle (a 3D frame holds ~8 particles per cell). Where the liquid is
-    strongly sheared, D bends within a cell and interpolation is not
-    accurate, so the interpolation error is bounded per cell from the
-    nodes' second differences, |D − I D| ≤ Σ_a max|Δ²_a D| / 8 (cells), and
-    the particles of cells above ``tol`` are integrated directly. Frames with
-    fewer particles than three times the node count are all integrated
-    directly (the map would cost more than it saves).
+    RK4 (:func:`integrate`) of the nodes around the occupied cells gives D
+    there, and multilinear interpolation of the node displacement gives every
+    particle's — a few integrations per node instead of one per particle (a
+    3D frame holds ~8 particles per cell). Where the liquid is strongly
+    sheared, D bends within a cell and interpolation is not accurate, so its
+    error is bounded per particle from the nodes' second divided differences,
+    Σ_a t_a(1 − t_a)/2 · L_a² max|∂²_a D| (cells; t_a: the particle's place in
+    its cell of sides L_a, the max over the cell's corners,
+    :func:`_interval_bound`).
+    The lattice (:func:`_lattice`) is refined where needed: each of
+    ``strides``, coarsest first, integrates only the nodes around the
+    particles the coarser ones left (reusing those it shares with them) and
+    maps the particles of its cells within ``tol``; those of cells above
+    ``tol`` at stride 1 are integrated directly. Frames with fewer particles
+    than three times the stride-1 node count are all integrated directly (the
+    map would cost more than it saves).
     """
     d, h = grid.dim, grid.dx
     n = list(grid.shape)
-    cell = torch.stack([(x[:, a] / h).floor().long().clamp(0, n[a] - 1) for a in range(d)], 1)
-    flat = cell[:, 0]
-    for a in range(1, d):
-        flat = flat * n[a] + cell[:, a]
-    occupied = torch.zeros(n, dtype=x.dtype, device=x.device)
-    occupied.view(-1)[flat] = 1
-    near = _pool(occupied, 2, 1)                         # nodes (n + 1)^d: corners of occupied cells
-    nodes = _pool(near, 3, 1) > 0                        # and one ring more, for the second differences
-    idx = nodes.nonzero()
-    if 3 * idx.shape[0] > x.shape[0]:
+    if min(n) < 2:
         return integrate(u, x, steps, grid, fraction)
-    p = idx.to(x.dtype) * h
-    D = torch.zeros((d,) + tuple(nodes.shape), dtype=x.dtype, device=x.device)
-    D[(slice(None),) + tuple(idx.T)] = ((integrate(u, p, steps, grid, fraction) - p) / h).T
-    bound = torch.zeros(nodes.shape, dtype=x.dtype, device=x.device)
-    for a in range(d):
-        # no bound at the domain's edge nodes: the border-clamped MAC interpolant of V kinks half a
-        # cell inside the walls, so the wall cells' particles are always integrated directly
-        second = _second_difference(D, a + 1, float("inf")).abs().amax(0)
-        # nor where a node's three-node stencil was not all integrated
-        seen = _second_difference(nodes[None].to(x.dtype), a + 1, 0.0, lambda l, c, r: l * c * r)[0] > 0
-        bound = bound + torch.where(seen, second / 8, torch.full_like(second, float("inf")))
-    exact = (_pool(bound, 2, 0) > tol).reshape(-1)[flat]  # the worst corner of each particle's cell
-    y = x + interpolate(D, x, h, [0.0] * d).T * h
-    if bool(exact.any()):
-        y[exact] = integrate(u, x[exact], steps, grid, fraction)
+    fine_si = torch.stack([_fine_position(x[:, a] / h, n[a]) for a in range(d)], 1)   # (N, d)
+    fine_cells = [k + 2 for k in n]
+
+    def locate(stride, rows):
+        """The stride's node coordinates per axis, and the particles' fractional indices and cells in it."""
+        cs = [_lattice(k, stride, x.dtype, x.device) for k in n]
+        si = fine_si[rows] if stride == 1 else torch.stack(
+            [_fractional_index(x[rows, a] / h, cs[a]) for a in range(d)], 1)
+        cells = [c.shape[0] - 1 for c in cs]
+        return cs, si, cells, torch.minimum(si.floor().long(), torch.tensor(cells, device=x.device) - 1)
+
+    fine_cell = torch.minimum(fine_si.floor().long(), torch.tensor(fine_cells, device=x.device) - 1)
+    if 3 * int(_nodes_around(fine_cell, fine_cells).sum()) > x.shape[0]:
+        return integrate(u, x, steps, grid, fraction)
+    shape = [c + 1 for c in fine_cells]
+    D = torch.zeros([d] + shape, dtype=x.dtype, device=x.device)       # stride-1 lattice, cells
+    have = torch.zeros(shape, dtype=torch.bool, device=x.device)
+    inf = torch.tensor(float("inf"), dtype=x.dtype, device=x.device)
+    y = x.clone()
+    left = torch.arange(x.shape[0], device=x.device)                  # the particles not mapped yet
+    for stride in strides:
+        if not left.numel():
+            break
+        cs, si, cells, cell = locate(stride, left)
+        ix = tuple(_fine_position(cs[a], n[a]).round().long().view([-1 if b == a else 1 for b in range(d)])
+                   for a in range(d))
+        new = _nodes_around(cell, cells) & ~have[ix]
+        idx = new.nonzero()
+        if idx.shape[0]:
+            p = torch.stack([cs[a][idx[:, a]] for a in range(d)], 1) * h
+            at = tuple(ix[a].reshape(-1)[idx[:, a]] for a in range(d))
+            D[(slice(None),) + at] = ((integrate(u, p, steps, grid, fraction) - p) / h).T
+            have[at] = True
+        Dc, seen_c = D[(slice(None),) + ix], have[ix]
+        flat = cell[:, 0]
+        for a in range(1, d):
+            flat = flat * cells[a] + cell[:, a]
+        t = si - cell                                                   # (P, d) position in the cell
+        bound = torch.zeros(left.shape, dtype=x.dtype, device=x.device)
+        for a in range(d):
+            # no bound where a node's three-node stencil was not all integrated (the ring's outer nodes)
+            k = seen_c.shape[a] - 2
+            seen = seen_c.narrow(a, 0, k) & seen_c.narrow(a, 1, k) & seen_c.narrow(a, 2, k)
+            edge = torch.ones_like(seen.narrow(a, 0, 1))
+            seen = torch.cat([edge, seen, edge], a)
+            worst = _pool(torch.where(seen, _interval_bound(Dc, cs[a], a), inf), 2, 0).reshape(-1)[flat]
+            # linear interpolation at t errs by t(1 − t)/2 · L²|f''|: 4t(1 − t) of the interval's worst
+            bound = bound + 4 * t[:, a] * (1 - t[:, a]) * worst
+        take = bound <= tol                                             # inf · 0 is NaN: not taken
+        if bool(take.any()):
+            rows = left[take]
+            y[rows] = x[rows] + interpolate(Dc, si[take], 1.0, [0.0] * d).T * h
+            left = left[~take]
+    if left.numel():
+        y[left] = integrate(u, x[left], steps, grid, fraction)
     return y
+
+
+def _nodes_around(cell: torch.Tensor, shape: list[int]) -> torch.Tensor:
+    """The lattice nodes ((shape + 1)^d bool) at the corners of the cells (P, d), and one ring more
+    (for the second differences)."""
+    flat = cell[:, 0]
+    for a in range(1, cell.shape[1]):
+        flat = flat * shape[a] + cell[:, a]
+    occupied = torch.zeros(shape, dtype=torch.float32, device=cell.device)
+    occupied.view(-1)[flat] = 1
+    return _pool(_pool(occupied, 2, 1), 3, 1) > 0
 
 
 def warp_velocity(field: BasisField, theta: torch.Tensor, grid: Grid, dtype: torch.dtype,

@@ -123,15 +123,23 @@ def interpolate(fields: torch.Tensor, x: torch.Tensor, dx: float, offset) -> tor
     padding clamps exactly like :func:`stencil`. No forward-mode derivative:
     the editing code that needs one uses :func:`stencil` / its own lookups.
     """
-    d = x.shape[1]
+    return _sample(fields, x.flip(-1), dx, offset)
+
+
+def _sample(fields: torch.Tensor, xr: torch.Tensor, dx: float, offset) -> torch.Tensor:
+    """:func:`interpolate` at points given with their axes reversed, xr (N, d) = x.flip(-1) (what
+    ``grid_sample`` takes: one flip serves every component of :func:`g2p`)."""
+    n, d = xr.shape
     shape = fields.shape[-d:]
     single = fields.dim() == d
-    f = (fields[None] if single else fields)[None].to(x.dtype)            # (1, C, *shape)
-    size = torch.tensor(shape, dtype=x.dtype, device=x.device)
-    q = x / dx - torch.as_tensor(offset, dtype=x.dtype, device=x.device)
-    g = (2 * q / (size - 1) - 1).flip(-1).view((1,) * (d - 1) + (1, x.shape[0], d))
+    f = (fields[None] if single else fields)[None].to(xr.dtype)           # (1, C, *shape)
+    # align_corners: lattice index i sits at 2i / (size − 1) − 1, one multiply-add from x in metres
+    scale = torch.tensor([2 / (dx * (k - 1)) for k in reversed(shape)], dtype=xr.dtype, device=xr.device)
+    shift = torch.tensor([-2 * float(o) / (k - 1) - 1 for k, o in zip(reversed(shape), reversed(list(offset)))],
+                         dtype=xr.dtype, device=xr.device)
+    g = torch.addcmul(shift, xr, scale).view((1,) * (d - 1) + (1, n, d))
     out = torch.nn.functional.grid_sample(f, g, mode="bilinear", padding_mode="border", align_corners=True)
-    out = out.reshape(f.shape[1], x.shape[0])
+    out = out.reshape(f.shape[1], n)
     return out[0] if single else out
 
 
@@ -154,7 +162,8 @@ def g2p(grid: Grid, u: list[torch.Tensor], x: torch.Tensor) -> torch.Tensor:
 
     (Measured: the fused grid_sample beats a gather through the P2G stencils.)
     """
-    return torch.stack([interpolate(ua, x, grid.dx, face_offset(grid.dim, a)) for a, ua in enumerate(u)], dim=-1)
+    xr = x.flip(-1)
+    return torch.stack([_sample(ua, xr, grid.dx, face_offset(grid.dim, a)) for a, ua in enumerate(u)], dim=-1)
 
 
 def sample_cells(grid: Grid, field: torch.Tensor, x: torch.Tensor) -> torch.Tensor:

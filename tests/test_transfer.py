@@ -1,7 +1,7 @@
 import torch
 
 from sim.grid import Grid
-from sim.transfer import g2p, p2g, quadratic_stencil, sample_cells, splat, stencil
+from sim.transfer import g2p, gather, interpolate, p2g, quadratic_stencil, sample_cells, splat, stencil
 
 
 def test_stencil_weights_sum_to_one_and_splat_conserves_mass():
@@ -36,3 +36,16 @@ def test_p2g_of_uniform_velocity_is_uniform_where_particles_are():
     u, w = p2g(g, x, v)
     for a, val in enumerate((0.3, -1.2)):
         assert torch.allclose(u[a][w[a] > 0], torch.tensor(val), atol=1e-6)
+
+
+def test_interpolate_equals_the_stencil_gather_inside_and_clamped_outside():
+    """The fused grid_sample path (one multiply-add from metres to its coordinates) against the
+    explicit multilinear stencil, for single fields and stacks, points outside the lattice included."""
+    torch.manual_seed(3)
+    for shape, offset in (((7, 5, 4), [0.0, 0.5, 0.5]), ((9, 6), [0.5, 0.0])):
+        d = len(shape)
+        f = torch.randn((2,) + shape, dtype=torch.float64)
+        x = (torch.rand(300, d, dtype=torch.float64) * 1.4 - 0.2) * torch.tensor(shape, dtype=torch.float64) * 0.1
+        st = stencil(x, 0.1, shape, offset)
+        assert torch.allclose(interpolate(f, x, 0.1, offset), gather(f, st), atol=1e-12)
+        assert torch.allclose(interpolate(f[0], x, 0.1, offset), gather(f[0], st), atol=1e-12)

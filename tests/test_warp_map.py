@@ -1,4 +1,5 @@
 """The node-map post-warp (liquidctl.deform.map_warp) against RK4 of every particle."""
+import pytest
 import torch
 
 import liquidctl.deform as deform
@@ -32,7 +33,7 @@ def _count_integrated(monkeypatch):
 
 
 def test_uniform_flow_is_all_map_and_exact(monkeypatch):
-    """A uniform V has an affine flow map: the map interpolates it exactly, only the wall cells need RK4."""
+    """A uniform V has an affine flow map: the map interpolates it exactly, wall cells included."""
     g = Grid(SHAPE, 1.0 / N)
     x = _frame(g)
     c = 0.3 * g.dx                                            # 0.3 cells per unit time along y
@@ -40,13 +41,47 @@ def test_uniform_flow_is_all_map_and_exact(monkeypatch):
     u[1].fill_(c)
     seen = _count_integrated(monkeypatch)
     y = map_warp(u, x, 10, g)
-    h = g.dx
-    walls = ((x[:, 0] < h) | (x[:, 0] > (SHAPE[0] - 1) * h) | (x[:, 1] < h)
-             | (x[:, 2] < h) | (x[:, 2] > (SHAPE[2] - 1) * h))
-    layers = int(x[:, 1].max() / h) + 1                       # occupied cell layers: their nodes and one ring above
-    assert seen[0] == (SHAPE[0] + 1) * (SHAPE[2] + 1) * (layers + 2)
-    assert seen[1:] == [int(walls.sum())]
+    layers = int(x[:, 1].max() / g.dx) + 1                   # occupied cell layers
+    # the lattice: the grid's nodes plus the half-cell planes by the walls (n + 3 per axis), along y
+    # those of the occupied layers (the floor's half plane among them) and one ring above; an
+    # affine map passes the bound at the coarsest stride: its nodes serve every particle
+    lattice = (SHAPE[0] + 3) * (SHAPE[2] + 3) * (layers + 3)
+    assert len(seen) == 1 and seen[0] < lattice / 8
     assert float((y - x - torch.tensor([0.0, c, 0.0], dtype=x.dtype)).abs().max()) < 1e-12
+
+
+def test_node_lattice_has_half_cell_planes_by_the_walls():
+    c = deform._lattice(5, 1, torch.float64, "cpu")
+    assert c.tolist() == [0.0, 0.5, 1.0, 2.0, 3.0, 4.0, 4.5, 5.0]
+    assert deform._lattice(9, 4, torch.float64, "cpu").tolist() == [0.0, 0.5, 1.0, 5.0, 8.0, 8.5, 9.0]
+    assert torch.equal(deform._fine_position(deform._lattice(9, 4, torch.float64, "cpu"), 9),
+                       torch.tensor([0.0, 1, 2, 6, 9, 10, 11], dtype=torch.float64))
+    q = torch.linspace(0, 5, 101, dtype=torch.float64)      # piecewise linear between the nodes
+    i = deform._fractional_index(q, c)
+    assert torch.equal(deform._fractional_index(c, c), torch.arange(8, dtype=torch.float64))
+    assert torch.allclose(deform._fine_position(q, 5), i)    # the stride-1 closed form
+    lo = i.floor().long().clamp(max=6)
+    assert torch.allclose(c[lo] + (i - lo) * (c[lo + 1] - c[lo]), q)
+
+
+def test_sheared_flow_at_a_wall_maps_the_wall_cells(monkeypatch):
+    """A swirl reaching the floor: the floor cells' particles take the map, within the tolerance of RK4."""
+    g = Grid(SHAPE, 1.0 / N)
+    x = _frame(g)
+    field = BasisField(Solids([], g.size), g.dx, 3, 0.1, 2.0)
+    theta = torch.tensor([[SHAPE[0] / 2, 1.5, SHAPE[2] / 2, 0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.3]], dtype=torch.float64)
+    u = warp_velocity(field, theta, g, torch.float64)
+    ref = integrate(u, x, 10, g)
+    seen = _count_integrated(monkeypatch)
+    y = map_warp(u, x, 10, g)
+    floor = x[:, 1] < g.dx
+    moved = (ref - x).norm(dim=1)[floor] / g.dx
+    assert float(moved.max()) > 0.15                          # the floor cells' liquid really moves
+    err = (y - ref).norm(dim=1) / g.dx
+    assert float(err.max()) < 2 * MAP_TOL
+    mapped = (err > 0)[floor]                                 # RK4 of a particle is RK4's, bit for bit
+    assert float(mapped.float().mean()) > 0.5
+    assert len(seen) == 1 or seen[1] < x.shape[0] / 2
 
 
 def _swirl(grid, amplitude):
@@ -57,17 +92,19 @@ def _swirl(grid, amplitude):
     return warp_velocity(field, theta, grid, torch.float64)
 
 
-def test_sheared_flow_matches_rk4_of_every_particle(monkeypatch):
+@pytest.mark.parametrize("strides", [(1,), deform.MAP_STRIDES])
+def test_sheared_flow_matches_rk4_of_every_particle(monkeypatch, strides):
+    """One lattice or the refined ones: each particle within the tolerance of RK4, or RK4's own."""
     g = Grid(SHAPE, 1.0 / N)
     x = _frame(g)
     u = _swirl(g, 5.0)
     ref = integrate(u, x, 10, g)
     seen = _count_integrated(monkeypatch)
-    y = map_warp(u, x, 10, g)
+    y = map_warp(u, x, 10, g, strides=strides)
     moved = (ref - x).norm(dim=1) / g.dx
     err = (y - ref).norm(dim=1) / g.dx
     assert float((moved > 0.5).float().mean()) > 0.01          # a real deformation, not a near-identity
-    assert len(seen) == 2 and 0 < seen[1] < x.shape[0]         # some cells mapped, some integrated
+    assert len(seen) == len(strides) + 1 and 0 < seen[-1] < x.shape[0]   # some cells mapped, some integrated
     assert float(err.max()) < 2 * MAP_TOL
     assert float(err.pow(2).mean().sqrt()) < MAP_TOL / 4
     assert int((err == 0).sum()) >= seen[1]                    # those left to RK4 are RK4's, bit for bit

@@ -194,7 +194,13 @@ def _dense_inverse(op: Operator) -> torch.Tensor:
         c = op.up[a].narrow(a, 0, m).reshape(-1).to(torch.float64)
         A[i, j] -= c
         A[j, i] -= c
-    return torch.linalg.pinv(A, hermitian=True).to(op.diag.dtype)
+    # the empty rows and columns are a zero block, whose pseudo-inverse is zero: invert the rest only
+    # (a dam break's coarsest level is mostly air; eigh is cubic in the size)
+    live = (A != 0).any(1).nonzero().squeeze(1)
+    inv = torch.zeros_like(A)
+    if live.numel():
+        inv[live[:, None], live[None, :]] = torch.linalg.pinv(A[live][:, live], hermitian=True)
+    return inv.to(op.diag.dtype)
 
 
 def _dot(a: torch.Tensor, b: torch.Tensor) -> float:

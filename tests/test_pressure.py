@@ -67,6 +67,22 @@ def test_multigrid_preconditioner_is_symmetric_positive():
     assert float((mg.vcycle(a) * a).sum()) > 0
 
 
+def test_coarse_inverse_of_a_partly_empty_level_is_the_pseudo_inverse():
+    """The coarsest level is inverted on its non-empty rows only; that is the whole matrix's pinv."""
+    from sim.pressure import _dense_inverse
+    g = Grid((8, 6, 5), 1.0)
+    phi = g.cell_centers()[..., 1] - 2.6                    # liquid in the lower rows, air above
+    fluid, w = face_weights(g, phi.double(), torch.zeros(g.shape, dtype=torch.bool))
+    op = build_operator(fluid, w)
+    n = op.diag.numel()
+    full = torch.zeros(n, n, dtype=torch.float64)
+    e = torch.eye(n, dtype=torch.float64)
+    for k in range(n):                                        # the matrix, column by column
+        full[:, k] = op.apply(e[k].view(op.diag.shape)).reshape(-1)
+    assert int((full.abs().sum(1) == 0).sum()) > n // 3       # many empty rows
+    assert torch.allclose(_dense_inverse(op), torch.linalg.pinv(full, hermitian=True), atol=1e-10)
+
+
 def test_multigrid_iterations_grow_slowly_with_resolution():
     its = []
     for n in (32, 64, 128):

@@ -11,6 +11,7 @@ import signal
 import sys
 from pathlib import Path
 
+from sim.flip import SimulationError
 from sim.scene import SceneError, builtin_description, builtin_grid, builtin_names, load_scene
 from sim.sequence import Sequence, SequenceError, frame_name
 
@@ -610,6 +611,9 @@ def main(argv=None) -> int:
     except (SceneError, SequenceError, SessionError, InputError, OutputError, PatchError) as e:
         print(f"liquidctl: error: {e}", file=sys.stderr)
         return 2
+    except SimulationError as e:                # not the input's fault: exit 1, in one line, frames kept
+        print(f"liquidctl: error: {e}", file=sys.stderr)
+        return 1
     except BrokenPipeError:                     # `liquidctl info SEQ | head -1`: the reader left; so do we
         try:
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())

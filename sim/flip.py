@@ -30,6 +30,7 @@ from .density import cap_shift, density_displacement, density_error, density_rat
 from .extrapolate import extrapolate_faces
 from .grid import Grid
 from .levelset import fill_enclosed_air, particle_levelset
+from .limits import MAX_SUBSTEPS
 from .pressure import PoissonSystem, Projection, project
 from .solids import Solids
 from .sources import Sink, Source, carry, drain, emit
@@ -311,12 +312,23 @@ def _faces_touching(fluid: torch.Tensor) -> list[torch.Tensor]:
     return out
 
 
-def cfl_dt(model: Model, state: State, remaining: float) -> float:
-    """Largest sub-step that keeps particles within ``cfl`` cells, not past ``remaining``."""
+class SimulationError(RuntimeError):
+    """A run that cannot go on: its liquid's velocity is no longer finite, or so fast that one frame
+    would need more than the allowed sub-steps (an instability; the frames written before are kept)."""
+
+
+def _speed(model: Model, state: State) -> float:
+    """The fastest thing a sub-step must follow (m/s): the particles, and moving solids and active sources."""
     vmax = float(state.v.abs().max()) if state.v.numel() else 0.0
     if model.time_dependent:      # a moving solid or a source's inflow must not cross a cell in a sub-step either
         posed = model.at(state.t)
         vmax = max(vmax, posed.boundary_speed, *(s.speed for s in posed.sources if s.active(state.t)))
+    return vmax
+
+
+def cfl_dt(model: Model, vmax: float, remaining: float) -> float:
+    """Largest sub-step that keeps what moves at ``vmax`` (m/s, :func:`_speed`) within ``cfl`` cells,
+    not past ``remaining`` (s)."""
     g = math.sqrt(sum(c * c for c in model.params.gravity))
     # gravity can accelerate a resting particle within the step: bound that too
     speed = vmax + math.sqrt(g * model.grid.dx)
@@ -328,16 +340,29 @@ def cfl_dt(model: Model, state: State, remaining: float) -> float:
     return remaining / n
 
 
-def advance_to(state: State, model: Model, t_end: float, forces: Sequence[Force] = ()):
+def advance_to(state: State, model: Model, t_end: float, forces: Sequence[Force] = (),
+               max_substeps: int = MAX_SUBSTEPS):
     """Sub-step until time ``t_end`` (s). Returns the state and the list of StepInfo.
 
     The returned state's time is exactly ``t_end``, so a run resumed from a
-    saved frame takes the same sub-steps as an uninterrupted one.
+    saved frame takes the same sub-steps as an uninterrupted one. Raises
+    :class:`SimulationError` before a sub-step when the velocity is not
+    finite or reaching ``t_end`` would take more than ``max_substeps`` (every
+    caller advances one frame at a time).
     """
     infos = []
     span = max(t_end - state.t, 1e-12)
     while state.t < t_end - 1e-9 * span:
-        dt = cfl_dt(model, state, t_end - state.t)
+        vmax = _speed(model, state)
+        if not math.isfinite(vmax):
+            raise SimulationError(f"at t = {state.t:.4g} s the liquid's velocity is no longer finite: "
+                                  "the simulation became unstable")
+        dt = cfl_dt(model, vmax, t_end - state.t)
+        need = len(infos) + round((t_end - state.t) / dt)
+        if need > max_substeps:
+            raise SimulationError(f"at t = {state.t:.4g} s the liquid moves at {vmax:.3g} m/s: reaching "
+                                  f"t = {t_end:.4g} s would take {need} sub-steps (at most {max_substeps}); "
+                                  "the simulation became unstable")
         state, info = step(state, model, dt, forces)
         infos.append(info)
     return replace(state, t=t_end), infos

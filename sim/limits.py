@@ -9,6 +9,8 @@ from __future__ import annotations
 import os
 
 GB = 1024 ** 3
+#: sub-steps one frame may need (scenes are refused above it; a run that gets there stops)
+MAX_SUBSTEPS = 1000
 
 
 def machine_memory() -> int:

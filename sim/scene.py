@@ -17,7 +17,7 @@ import torch
 
 from .flip import Model, Params, State
 from .grid import Grid
-from .limits import memory_problem
+from .limits import MAX_SUBSTEPS, memory_problem
 from .motion import KINDS as MOTION_KINDS, Motion
 from .solids import Shape, Solids
 from .sources import Sink, Source, cell_mask, drain, emit
@@ -37,7 +37,6 @@ MAX_FRAMES = 100_000
 FPS_RANGE = (1.0, 1000.0)
 CFL_RANGE = (0.01, 10.0)
 MAX_GRAVITY = 1000.0          # m/s² per component (about 100 g)
-MAX_SUBSTEPS = 1000           # sub-steps one frame may need (free fall across the domain)
 
 
 class SceneError(ValueError):

@@ -79,3 +79,38 @@ def test_seeding_is_deterministic_and_fills_liquid():
     assert torch.equal(s1.x, s2.x)
     area = 1.0 * 0.4
     assert abs(s1.x.shape[0] - area / scene.dx ** 2 * scene.particles_per_cell) < 2 * scene.particles_per_cell * 32
+
+
+def test_advance_stops_before_stepping_an_unstable_state():
+    """A non-finite velocity, or one no frame's sub-steps can follow, stops the run in one message
+    instead of a traceback (NaN into the sub-step count) or millions of sub-steps."""
+    from dataclasses import replace
+    from sim.flip import SimulationError
+    scene = load_scene("tank2d").with_resolution(12)
+    model, state = scene.model(), seed_particles(scene)
+    for value, words in ((float("nan"), "no longer finite"), (1e5, "sub-steps")):
+        v = state.v.clone()
+        v[0, 0] = value
+        with pytest.raises(SimulationError, match=words):
+            advance_to(replace(state, v=v), model, 1 / scene.fps)
+    ok, infos = advance_to(state, model, 1 / scene.fps, max_substeps=5)   # a calm tank needs few
+    assert 0 < len(infos) <= 5
+
+
+def test_cli_reports_an_unstable_run_in_one_line_and_keeps_its_frames(tmp_path, monkeypatch, capsys):
+    import liquidctl.simulate as simulate_module
+    from liquidctl.cli import main
+    from sim.flip import SimulationError
+    from sim.sequence import Sequence
+    real = simulate_module.advance_to
+
+    def unstable_at_frame_3(state, model, t_end, *a, **kw):
+        if t_end > 2.5 / 30:
+            raise SimulationError("at t = 0.0667 s the liquid's velocity is no longer finite: unstable")
+        return real(state, model, t_end, *a, **kw)
+
+    monkeypatch.setattr(simulate_module, "advance_to", unstable_at_frame_3)
+    rc = main(["simulate", "tank2d", "--resolution", "12", "--frames", "6", "--out", str(tmp_path / "s")])
+    err = capsys.readouterr().err
+    assert rc == 1 and err.count("\n") == 1 and "no longer finite" in err and "Traceback" not in err
+    assert Sequence.open(tmp_path / "s").frames_written == 3        # frames 0-2 kept, resumable

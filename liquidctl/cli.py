@@ -233,6 +233,15 @@ def cmd_render(args) -> int:
 
     from sim.limits import memory_problem
 
+    given = _camera_json(args)
+    # the image size: the flags, else the size a --camera object carries (the image its pixels were
+    # picked on), else 960 × 540
+    for key in ("width", "height"):
+        if getattr(args, key) is None:
+            v = given.get(key, 960 if key == "width" else 540)
+            if not isinstance(v, int) or isinstance(v, bool):
+                raise InputError(f"--camera: {key}: must be a whole number of pixels, got {v!r}")
+            setattr(args, key, v)
     for flag, v in (("--width", args.width), ("--height", args.height)):
         if not 1 <= v <= MAX_IMAGE:
             raise InputError(f"{flag}: must be in 1..{MAX_IMAGE} pixels, got {v}")
@@ -263,7 +272,7 @@ def cmd_render(args) -> int:
                          + (f"{args.frames!r} selects {len(frames)}" if args.frames else
                             f"the sequence has {len(frames)}; pick one with --frames K")
                          + " (or give a directory or FILE.mp4)")
-    camera = render_camera(args, dim)
+    camera = render_camera(args, dim, given)
     bar = _progress_bar(len(frames), 0, "render")
     try:
         if levelset:
@@ -275,31 +284,47 @@ def cmd_render(args) -> int:
     finally:
         bar.close()
     print(f"wrote {out} ({len(frames)} frame{'s' if len(frames) != 1 else ''})")
+    if out.suffix.lower() not in (".png", ".mp4"):
+        _note_earlier(out, r"\d{6}\.png", [f"{i:06d}.png" for i in frames])
     return 0
 
 
-def render_camera(args, dim: int):
-    """The camera of ``render``: --camera (a JSON object or file, as in sessions) and/or --eye/--target/
-    --up/--fov over it, or None for the default view (see README). Its size is --width × --height."""
+def _note_earlier(out, pattern: str, written) -> None:
+    from .outputs import earlier_files, earlier_note
+
+    note = earlier_note(out, earlier_files(out, pattern, written))
+    if note:
+        print(note)
+
+
+def _camera_json(args) -> dict:
+    """The object of ``render --camera`` (inline JSON or a file), {} without one."""
     import json
 
+    if not args.camera:
+        return {}
+    text = args.camera
+    if not text.lstrip().startswith(("{", "[")):      # inline JSON, else a file
+        try:
+            text = Path(text).read_text()
+        except (OSError, UnicodeDecodeError) as e:
+            raise InputError(f"--camera: {args.camera}: cannot read: {e}") from None
+    try:
+        given = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise InputError(f"--camera: not JSON ({e})") from None
+    if not isinstance(given, dict):
+        raise InputError("--camera: must be a JSON object with eye, target, up, fov_deg")
+    return given
+
+
+def render_camera(args, dim: int, given: dict):
+    """The camera of ``render``: the --camera object ``given`` (as in sessions) and/or --eye/--target/
+    --up/--fov over it, or None for the default view (see README). Its size is --width × --height."""
     from .camera import Camera
     from .session import SessionError, _camera
 
-    given = {}
-    if args.camera:
-        text = args.camera
-        if not text.lstrip().startswith(("{", "[")):      # inline JSON, else a file
-            try:
-                text = Path(text).read_text()
-            except (OSError, UnicodeDecodeError) as e:
-                raise InputError(f"--camera: {args.camera}: cannot read: {e}") from None
-        try:
-            given = json.loads(text)
-        except json.JSONDecodeError as e:
-            raise InputError(f"--camera: not JSON ({e})") from None
-        if not isinstance(given, dict):
-            raise InputError("--camera: must be a JSON object with eye, target, up, fov_deg")
+    given = dict(given)
     for key, flag in (("eye", args.eye), ("target", args.target), ("up", args.up)):
         if flag is not None:
             given[key] = flag
@@ -336,10 +361,12 @@ def cmd_export(args) -> int:
             what = "one USD stage"
         else:
             names = export_files(src, fmt, out, frames, args.surface, progress=lambda i: bar.update(1))
-            what = f"{len(names)} files"
+            what = f"{len(names)} file{'s' if len(names) != 1 else ''}"
     finally:
         bar.close()
     print(f"wrote {out} ({what}, {len(frames)} frame{'s' if len(frames) != 1 else ''})")
+    if fmt != "usd":
+        _note_earlier(out, rf"(points|surface|solids)(_\d{{6}})?\.{fmt}", names)
     return 0
 
 
@@ -405,7 +432,8 @@ def cmd_edit(args) -> int:
     report = edit_sequence(seq, session, Path(args.out), mode, progress, require_success=True)
     bar.close()
     failed = [r["edit"] for r in report["edits"] if str(r.get("status", "")).startswith("failed")]
-    print(f"wrote {args.out} ({len(report['edits'])} edits, {len(failed)} failed"
+    n = len(report["edits"])
+    print(f"wrote {args.out} ({n} edit{'s' if n != 1 else ''}, {len(failed)} failed"
           f"{': ' + ', '.join(f'edits[{i}]' for i in failed) if failed else ''})")
     return 0
 
@@ -513,8 +541,10 @@ def build_parser() -> argparse.ArgumentParser:
                                     "FILE.png needs exactly one)")
     s.add_argument("--mode", choices=("surface", "particles"), default="surface",
                    help="surface (default): the liquid's level set; particles: points coloured by speed")
-    s.add_argument("--width", type=int, default=960, help="image width, pixels (default: 960)")
-    s.add_argument("--height", type=int, default=540, help="image height, pixels (default: 540)")
+    s.add_argument("--width", type=int, default=None,
+                   help="image width, pixels (default: the --camera object's width, else 960)")
+    s.add_argument("--height", type=int, default=None,
+                   help="image height, pixels (default: the --camera object's height, else 540)")
     s.add_argument("--camera", help="3D: the view as a JSON object or file with eye, target, up, fov_deg "
                                     "(metres, degrees; the session's camera format; width/height come from "
                                     "--width/--height). Default: a three-quarter view of the whole domain")

@@ -396,8 +396,5 @@ def check_format(fmt: str, out: Path, src, with_surface: bool) -> None:
             raise InputError(f"--out: {out}: a USD stage needs a file name ending in {', '.join(USD_SUFFIXES)}")
     elif out.suffix.lower() in USD_SUFFIXES + (".ply", ".obj"):
         raise InputError(f"--out: {out}: {fmt} writes one file per frame; give a directory")
-    if fmt == "obj" and not src.levelset and not with_surface:
-        raise InputError("--format: obj holds meshes, not particle attributes; add --surface, or use ply or usd "
-                         "for the particles")
     if src.frames == 0:
         raise SequenceError(src.path, "frames", "the sequence has no frames")

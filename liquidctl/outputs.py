@@ -112,3 +112,24 @@ def unmark(tmp) -> None:
         (Path(tmp) / MARKER).unlink()
     except FileNotFoundError:
         pass
+
+
+def earlier_files(out, pattern: str, written) -> list[str]:
+    """Names in the directory ``out`` matching ``pattern`` (a regular expression) that this run did not
+    write (``written``): what an earlier render or export into the same folder left there. They are
+    kept (a folder may be filled in chunks of frames, and nothing is deleted that this run did not
+    make); the command says they are there."""
+    out, written = Path(out), set(written)
+    if not out.is_dir():
+        return []
+    rx = re.compile(pattern)
+    return sorted(p.name for p in out.iterdir() if rx.fullmatch(p.name) and p.name not in written)
+
+
+def earlier_note(out, names: list[str]) -> str | None:
+    """The line that tells of :func:`earlier_files`, or None when there are none."""
+    if not names:
+        return None
+    shown = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
+    return (f"note: {out} also holds {len(names)} file{'s' if len(names) != 1 else ''} from an earlier run "
+            f"({shown}), left as they were")

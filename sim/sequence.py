@@ -162,14 +162,16 @@ class Sequence:
     def open(cls, path, require_complete: bool = False) -> "Sequence":
         path = Path(path)
         mpath = path / "manifest.json"
+        if not path.exists():
+            raise SequenceError(path, "path", "does not exist")
         if not path.is_dir():
             raise SequenceError(path, "path", "is not a sequence directory")
         if not mpath.is_file():
-            raise SequenceError(mpath, "manifest.json", "missing (not a liquidctl sequence)")
+            raise SequenceError(path, "manifest.json", "missing (not a liquidctl sequence)")
         try:
             m = json.loads(mpath.read_text())
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise SequenceError(mpath, "manifest.json", f"unreadable: {e}") from None
+            raise SequenceError(path, "manifest.json", f"unreadable: {e}") from None
         if not isinstance(m, dict) or m.get("format") != FORMAT:
             raise SequenceError(mpath, "format", f"expected {FORMAT!r}")
         if m.get("version") != VERSION:

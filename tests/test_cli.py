@@ -171,6 +171,24 @@ def test_render_camera_flags_and_json_give_the_same_view(seq3d, tmp_path):
     assert rc == 2 and "needs target" in err
 
 
+def test_render_takes_the_image_size_of_a_camera_object(seq3d, tmp_path):
+    """A session's camera carries the size of the image its pixels were picked on: render draws that
+    image unless --width/--height say otherwise."""
+    import imageio.v3 as iio
+    cam = {"eye": [1.0, 0.8, 3.0], "target": [1.0, 0.2, 0.5], "up": [0, 1, 0], "fov_deg": 40,
+           "width": 160, "height": 100}
+    rc, _, err = cli("render", seq3d, "--out", tmp_path / "own.png", "--frames", "2", "--camera", json.dumps(cam))
+    assert rc == 0, err
+    assert iio.imread(tmp_path / "own.png").shape[:2] == (100, 160)
+    rc, _, err = cli("render", seq3d, "--out", tmp_path / "flag.png", "--frames", "2", "--camera", json.dumps(cam),
+                     "--width", "96", "--height", "64")
+    assert rc == 0, err
+    assert iio.imread(tmp_path / "flag.png").shape[:2] == (64, 96)
+    rc, _, err = cli("render", seq3d, "--out", tmp_path / "bad.png", "--frames", "2",
+                     "--camera", json.dumps(dict(cam, width="wide")))
+    assert rc == 2 and "--camera: width" in err and not (tmp_path / "bad.png").exists()
+
+
 @pytest.mark.parametrize("flags, where", [
     (["--eye", "1", "1", "1", "--target", "1", "1", "1"], "eye"),
     (["--eye", "1", "1", "3", "--target", "1", "0", "0", "--fov", "0"], "fov_deg"),
@@ -213,3 +231,11 @@ def test_render_shows_a_progress_bar_on_a_terminal(seq3d, tmp_path):
     err = b"".join(chunks).decode(errors="replace")
     assert p.returncode == 0, err
     assert "render:" in err and "0/3" in err and "frame" in err
+
+
+def test_python_m_liquidctl_is_the_command_line(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "liquidctl", "scenes"], capture_output=True, text=True)
+    assert p.returncode == 0 and "dam3d" in p.stdout
+    p = subprocess.run([sys.executable, "-m", "liquidctl", "info", str(tmp_path / "nowhere")],
+                       capture_output=True, text=True)
+    assert p.returncode == 2 and p.stderr.strip().endswith("does not exist") and len(p.stderr.splitlines()) == 1

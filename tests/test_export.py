@@ -89,7 +89,8 @@ def test_ply_points_and_obj_surfaces_read_back_equal(seqs, tmp_path):
         assert np.array_equal(ply["id"], f["id"])
     # OBJ surfaces: the same mesh liquidctl.surface makes, read back by a minimal OBJ parser
     obj = tmp_path / "obj"
-    assert main(["export", str(seqs / "d3"), "--format", "obj", "--out", str(obj), "--surface", "--frames", "2"]) == 0
+    assert main(["export", str(seqs / "d3"), "--format", "obj", "--out", str(obj), "--frames", "2"]) == 0
+    assert sorted(p.name for p in obj.iterdir()) == ["surface_000002.obj"]   # obj: surfaces without --surface
     lines = (obj / "surface_000002.obj").read_text().splitlines()
     verts = np.array([[float(a) for a in ln.split()[1:]] for ln in lines if ln.startswith("v ")], np.float32)
     faces = np.array([[int(a) - 1 for a in ln.split()[1:]] for ln in lines if ln.startswith("f ")])
@@ -186,7 +187,6 @@ def test_render_levelset_dir_shows_the_liquid_where_it_is(tmp_path):
     (["--format", "usd", "--out", "{t}/a.txt"], "--out:"),
     (["--format", "usd", "--out", "{t}/file/a.usd"], "--out:"),
     (["--format", "ply", "--out", "{t}/file"], "--out:"),
-    (["--format", "obj", "--out", "{t}/a"], "--format: obj holds meshes"),
 ])
 def test_bad_export_input_exit_2_one_line(seqs, tmp_path, capsys, args, words):
     (tmp_path / "file").write_text("x")
@@ -261,3 +261,22 @@ def test_moving_solids_are_exported_at_each_frames_pose(tmp_path):
     assert not (out / "solids.ply").exists()
     assert [read_ply(out / f"solids_{k:06d}.ply")["vertex"].count for k in range(4)] == \
            [len(outward_solids(src, k)[0]) for k in range(4)]
+
+
+def test_a_folder_filled_again_keeps_and_names_the_earlier_files(seqs, tmp_path, capsys):
+    """Exporting or rendering fewer frames into a folder that holds an earlier run's files replaces
+    the frames it writes, keeps the others (a folder may be filled in chunks) and says so."""
+    out = tmp_path / "ply"
+    assert main(["export", str(seqs / "d2"), "--format", "ply", "--out", str(out), "--frames", "0:3"]) == 0
+    assert "earlier run" not in capsys.readouterr().out
+    assert main(["export", str(seqs / "d2"), "--format", "ply", "--out", str(out), "--frames", "0"]) == 0
+    said = capsys.readouterr().out
+    assert "wrote" in said and "(1 file, 1 frame)" in said
+    assert "also holds 2 files from an earlier run (points_000001.ply, points_000002.ply)" in said
+    assert len(list(out.iterdir())) == 3
+    frames = tmp_path / "png"
+    for sel in ("0:3", "1"):
+        assert main(["render", str(seqs / "d2"), "--out", str(frames), "--frames", sel,
+                     "--width", "64", "--height", "48"]) == 0
+    said = capsys.readouterr().out
+    assert said.count("earlier run") == 1 and "2 files from an earlier run (000000.png, 000002.png)" in said

@@ -59,8 +59,17 @@ def controls_for(edit: Edit, model, frame, index: int, source: str) -> list[ctl.
         raise SessionError(source, f"{w}.mesh", e.message) from None
     if edit.kind == "stroke":
         return [ctl.stroke(torch.tensor(edit.points, dtype=torch.float64) / h, edit.target)]
-    return [ctl.drag(torch.tensor(edit.source, dtype=torch.float64) / h,
-                     torch.tensor(edit.dest, dtype=torch.float64) / h)]
+    start = torch.tensor(edit.source, dtype=torch.float64)
+    near = float((frame.x.double() - start).norm(dim=1).min()) / h if frame.x.shape[0] else float("inf")
+    if near > DRAG_REACH:
+        # a drag moves the liquid at its start; from air it would drag whatever liquid the bases reach
+        raise SessionError(source, f"{w}.from", f"no liquid at {list(edit.source)} in frame {edit.frame} "
+                           f"(the nearest particle is {near:.3g} cells away, at most {DRAG_REACH:g})")
+    return [ctl.drag(start / h, torch.tensor(edit.dest, dtype=torch.float64) / h)]
+
+
+#: cells from the nearest particle a world-point drag may start (its ``from`` is on the liquid)
+DRAG_REACH = 2.0
 
 
 def apply_edit(model, x: torch.Tensor, edit: Edit, index: int = 0, source: str = "<session>"):

@@ -39,6 +39,7 @@ def cam(**kw):
 
 
 CASES_2D = {
+    "drag from air": ({"frame": 1, "kind": "drag", "from": [0.2, 0.9], "to": [0.22, 0.95]}, "edits[0].from"),
     "ramp_slope high": (p(ramp_slope=5), "edits[0].params.ramp_slope"),
     "ramp_slope negative": (p(ramp_slope=-1), "edits[0].params.ramp_slope"),
     "n_a 1e9": (p(n_a=1e9), "edits[0].params.n_a"),

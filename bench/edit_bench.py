@@ -115,6 +115,8 @@ def main(argv=None):
         refs.append(rep_ref)
     med = statistics.median(r.solve_ms for r in solves)
     med_ref = statistics.median(r.solve_ms for r in refs)
+    reach = [r.ms_to_reach(ref.objective_after) for r, ref in zip(solves, refs)]
+    to_ref = statistics.median(reach) if None not in reach else None
     rep, rep_ref = solves[0], refs[0]
     fun32 = make_residual(BasisField(model.solids, model.grid.dx, 3, params.f0, params.epsilon),
                           {k: v.float() for k, v in frame.distance.items()},
@@ -201,6 +203,9 @@ def main(argv=None):
                             "objective_after": rep_ref.objective_after, "gradient_norm": rep_ref.gradient_norm,
                             "status": rep_ref.status, "rms_control_residual_cells": rms_cells(theta_ref)},
         "solve_speedup_over_reference": med_ref / med,
+        # ours' time until its objective first fell to the reference's final one (median over the repeats)
+        "ms_to_reference_objective": to_ref,
+        "speedup_to_reference_objective": med_ref / to_ref if to_ref else None,
         "ours": {"solve_ms_median": med, "solve_ms_all": [r.solve_ms for r in solves],
                  "iterations": rep.iterations, "rejected_steps": rep.rejected, "ms_per_iteration": ours_per_iter,
                  "objective_before": rep.objective_before, "objective_after": rep.objective_after,
@@ -224,6 +229,8 @@ def main(argv=None):
           f"{rep_ref.objective_after:.2f}, RMS {result['reference_solve']['rms_control_residual_cells']:.2f} cells "
           f"({rep_ref.status}); speed-up {med_ref / med:.1f}x "
           f"({torch.get_num_threads()} threads, load {os.getloadavg()[0]:.1f})")
+    print("  ours reached the reference's final objective in " +
+          (f"{to_ref:.0f} ms: {med_ref / to_ref:.1f}x" if to_ref else "- (never)"))
     print(f"  scipy least_squares (FD Jacobian): {scipy_iters} iterations in {scipy_s:.1f} s "
           f"({scipy_per_iter:.0f} ms/iteration, objective -> {scipy_obj:.2f}); "
           f"{rep.iterations} iterations would take {scipy_per_iter * rep.iterations / 1e3:.0f} s")

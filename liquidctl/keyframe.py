@@ -38,7 +38,7 @@ class EditParams:
     epsilon: float = 2.0        # solid ramp thickness, cells
     max_iter: int = 100
     gtol: float = 1e-3          # stop at ‖∇E‖ < gtol …
-    plateau: float = 2e-3       # … or when 5 iterations lower E by less than this, relative (0: off)
+    plateau: float = 1e-2       # … or when 5 iterations lower E by less than this, relative (0: off)
     restore: int = 0            # frames after K pulled back to the parent (issue 13; 0: none, today's behaviour)
     restore_tol: float = 0.5    # cells: how close the restored surface must come to the parent's to splice back
     radius: float = 3.0         # velocity edits: cells around the brushed region the target reaches (issue 13 §3)
@@ -51,8 +51,11 @@ class EditParams:
         return asdict(self)
 
 
-#: LM's damping scale for keyframe solves (:func:`liquidctl.lm.levenberg_marquardt`'s ``scaling``)
-SCALING = "diag"
+#: LM's damping scale for keyframe solves (:func:`liquidctl.lm.levenberg_marquardt`'s ``scaling``;
+#: "diag" until session 9, which stopped on the damping's slow tail: see the README's LM paragraph)
+SCALING = "max"
+#: the plateau rule of the reference path (``solve_controls(reference=True)``), the default before session 9
+REFERENCE_PLATEAU = 2e-3
 
 
 def initial_theta(centres: torch.Tensor, dim: int) -> torch.Tensor:
@@ -75,8 +78,9 @@ def solve_controls(model: Model, frame: Frame, controls: list[Control], params: 
     """Optimise the bases for ``controls`` on a preprocessed frame: (θ, LMReport).
 
     ``on_step(iteration, θ, E)`` sees every accepted LM step (:func:`liquidctl.lm.levenberg_marquardt`).
-    ``reference`` solves as before issue 12 (the reference Jacobian path and LM's per-iteration
-    diagonal scaling), what ``bench/edit_bench.py`` times the solver against."""
+    ``reference`` solves as before issue 12 (the reference Jacobian path, LM's per-iteration
+    diagonal scaling and the 0.2 % plateau rule, whatever ``params.plateau``), what
+    ``bench/edit_bench.py`` times the solver against."""
     dt = torch.float32     # the residual and Jacobian; LM solves its normal equations in float64
     field = BasisField(model.solids, model.grid.dx, model.grid.dim, params.f0, params.epsilon)
     controls = [Control(c.kind, c.points.to(dt), c.target, None if c.source is None else c.source.to(dt),
@@ -85,7 +89,8 @@ def solve_controls(model: Model, frame: Frame, controls: list[Control], params: 
     distance = {k: v.to(dt) for k, v in frame.distance.items()}
     theta0 = initial_theta(basis_centres(controls, params.n_bases), model.grid.dim)
     fun = make_residual(field, distance, controls, params.n_a, params.w_r, params.w_l, params.w_a, reference)
-    return levenberg_marquardt(fun, theta0, params.max_iter, params.gtol, ptol=params.plateau, on_step=on_step,
+    return levenberg_marquardt(fun, theta0, params.max_iter, params.gtol,
+                               ptol=REFERENCE_PLATEAU if reference else params.plateau, on_step=on_step,
                                scaling="diag" if reference else SCALING)
 
 

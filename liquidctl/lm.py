@@ -28,6 +28,14 @@ class LMReport:
     rejected: int = 0
     status: str = ""
     history: list = field(default_factory=list)
+    elapsed_ms: list = field(default_factory=list)     # per history entry: ms since the solve began
+
+    def ms_to_reach(self, objective: float) -> float | None:
+        """Milliseconds until E first fell to ``objective`` or below (None: it did not)."""
+        for (e, _), ms in zip(self.history, self.elapsed_ms):
+            if e <= objective:
+                return ms
+        return self.solve_ms if self.objective_after <= objective else None
 
     def objectives(self) -> list[float]:
         """E at the initial θ and after each accepted step (what ``liquidctl report`` plots)."""
@@ -79,6 +87,7 @@ def levenberg_marquardt(fun, theta0: torch.Tensor, max_iter: int = 100, gtol: fl
         g = J.T @ r
         gnorm = 2 * float(g.norm())
         rep.history.append((E, gnorm))
+        rep.elapsed_ms.append((time.perf_counter() - t0) * 1e3)
         if gnorm < gtol:
             status = "gradient"
             break

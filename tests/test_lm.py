@@ -81,3 +81,14 @@ def test_the_running_maximum_scaling_damps_a_shrinking_column_by_its_largest_sca
         steps[scaling] = seen
     assert torch.allclose(steps["diag"][0], steps["max"][0])              # the first step is the same
     assert abs(float(steps["max"][1][0] - steps["max"][0][0])) < abs(float(steps["diag"][1][0] - steps["diag"][0][0]))
+
+
+def test_the_report_times_each_iteration_and_finds_when_an_objective_was_reached():
+    _, rep = levenberg_marquardt(rosenbrock, START, 200, 1e-8, ptol=0.0)
+    es = [e for e, _ in rep.history]
+    assert len(rep.elapsed_ms) == len(es) and rep.elapsed_ms == sorted(rep.elapsed_ms)
+    assert rep.elapsed_ms[-1] <= rep.solve_ms
+    k = next(i for i, e in enumerate(es) if e <= 1.0)             # the first iterate at E ≤ 1
+    assert rep.ms_to_reach(1.0) == rep.elapsed_ms[k]
+    assert rep.ms_to_reach(es[0]) == rep.elapsed_ms[0]            # the start already has it
+    assert rep.ms_to_reach(-1.0) is None                          # E ≥ 0: never

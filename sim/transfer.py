@@ -134,9 +134,11 @@ def _sample(fields: torch.Tensor, xr: torch.Tensor, dx: float, offset) -> torch.
     single = fields.dim() == d
     f = (fields[None] if single else fields)[None].to(xr.dtype)           # (1, C, *shape)
     # align_corners: lattice index i sits at 2i / (size − 1) − 1, one multiply-add from x in metres
-    scale = torch.tensor([2 / (dx * (k - 1)) for k in reversed(shape)], dtype=xr.dtype, device=xr.device)
-    shift = torch.tensor([-2 * float(o) / (k - 1) - 1 for k, o in zip(reversed(shape), reversed(list(offset)))],
+    # (an axis of one sample reads that sample wherever x is)
+    scale = torch.tensor([2 / (dx * (k - 1)) if k > 1 else 0.0 for k in reversed(shape)],
                          dtype=xr.dtype, device=xr.device)
+    shift = torch.tensor([-2 * float(o) / (k - 1) - 1 if k > 1 else 0.0
+                          for k, o in zip(reversed(shape), reversed(list(offset)))], dtype=xr.dtype, device=xr.device)
     g = torch.addcmul(shift, xr, scale).view((1,) * (d - 1) + (1, n, d))
     out = torch.nn.functional.grid_sample(f, g, mode="bilinear", padding_mode="border", align_corners=True)
     out = out.reshape(f.shape[1], n)

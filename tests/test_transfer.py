@@ -49,3 +49,6 @@ def test_interpolate_equals_the_stencil_gather_inside_and_clamped_outside():
         st = stencil(x, 0.1, shape, offset)
         assert torch.allclose(interpolate(f, x, 0.1, offset), gather(f, st), atol=1e-12)
         assert torch.allclose(interpolate(f[0], x, 0.1, offset), gather(f[0], st), atol=1e-12)
+    flat = torch.randn(4, 1, dtype=torch.float64)                 # an axis of one sample: read wherever x is
+    x = torch.rand(50, 2, dtype=torch.float64) * 0.4
+    assert torch.allclose(interpolate(flat, x, 0.1, [0.5, 0.5]), interpolate(flat.repeat(1, 2), x, 0.1, [0.5, 0.5]))

@@ -237,14 +237,16 @@ def cmd_render(args) -> int:
     # the image size: the flags, else the size a --camera object carries (the image its pixels were
     # picked on), else 960 × 540
     for key in ("width", "height"):
+        flag = f"--{key}"
         if getattr(args, key) is None:
             v = given.get(key, 960 if key == "width" else 540)
+            if key in given:
+                flag = f"--camera: {key}"
             if not isinstance(v, int) or isinstance(v, bool):
-                raise InputError(f"--camera: {key}: must be a whole number of pixels, got {v!r}")
+                raise InputError(f"{flag}: must be a whole number of pixels, got {v!r}")
             setattr(args, key, v)
-    for flag, v in (("--width", args.width), ("--height", args.height)):
-        if not 1 <= v <= MAX_IMAGE:
-            raise InputError(f"{flag}: must be in 1..{MAX_IMAGE} pixels, got {v}")
+        if not 1 <= getattr(args, key) <= MAX_IMAGE:
+            raise InputError(f"{flag}: must be in 1..{MAX_IMAGE} pixels, got {getattr(args, key)}")
     problem = memory_problem(64.0 * args.width * args.height, f"a {args.width}x{args.height} image")
     if problem:
         raise InputError(f"--width: {problem}")

@@ -238,8 +238,11 @@ def map_warp(u: list[torch.Tensor], x: torch.Tensor, steps: int, grid: Grid, fra
     The lattice (:func:`_lattice`) is refined where needed: each of
     ``strides``, coarsest first, integrates only the nodes around the
     particles the coarser ones left (reusing those it shares with them) and
-    maps the particles of its cells within ``tol``; those of cells above
-    ``tol`` at stride 1 are integrated directly. Frames with fewer particles
+    maps the particles of its cells within ``tol`` (at a coarse stride only
+    where V itself is interpolated by its nodes to within ``tol`` around the
+    cell, :func:`_coarse_flow_ok`: a feature narrower than the stride can hide
+    between them); those of cells above ``tol`` at stride 1 are integrated
+    directly. Frames with fewer particles
     than three times the stride-1 node count are all integrated directly (the
     map would cost more than it saves).
     """
@@ -262,6 +265,11 @@ def map_warp(u: list[torch.Tensor], x: torch.Tensor, steps: int, grid: Grid, fra
     if 3 * int(_nodes_around(fine_cell, fine_cells).sum()) > x.shape[0]:
         return integrate(u, x, steps, grid, fraction)
     shape = [c + 1 for c in fine_cells]
+    fine_coords = [_lattice(k, 1, x.dtype, x.device) for k in n]
+    # V at every stride-1 node (cells per unit time): a coarse stride's nodes may all lie outside a
+    # flow feature narrower than the stride, so its D would look smooth there; V is known everywhere
+    nodes = torch.stack(torch.meshgrid(*fine_coords, indexing="ij"), -1).reshape(-1, d)
+    V = (g2p(grid, u, nodes * h) / h).T.reshape([d] + shape)
     D = torch.zeros([d] + shape, dtype=x.dtype, device=x.device)       # stride-1 lattice, cells
     have = torch.zeros(shape, dtype=torch.bool, device=x.device)
     inf = torch.tensor(float("inf"), dtype=x.dtype, device=x.device)
@@ -296,6 +304,8 @@ def map_warp(u: list[torch.Tensor], x: torch.Tensor, steps: int, grid: Grid, fra
             # linear interpolation at t errs by t(1 − t)/2 · L²|f''|: 4t(1 − t) of the interval's worst
             bound = bound + 4 * t[:, a] * (1 - t[:, a]) * worst
         take = bound <= tol                                             # inf · 0 is NaN: not taken
+        if stride > 1:
+            take &= _coarse_flow_ok(V, Dc, fine_coords, cs, ix, cells, stride, tol / max(fraction, 1e-12)).reshape(-1)[flat]
         if bool(take.any()):
             rows = left[take]
             y[rows] = x[rows] + interpolate(Dc, si[take], 1.0, [0.0] * d).T * h
@@ -303,6 +313,28 @@ def map_warp(u: list[torch.Tensor], x: torch.Tensor, steps: int, grid: Grid, fra
     if left.numel():
         y[left] = integrate(u, x[left], steps, grid, fraction)
     return y
+
+
+def _coarse_flow_ok(V: torch.Tensor, Dc: torch.Tensor, fine_coords: list, cs: list, ix: tuple, cells: list,
+                    stride: int, vtol: float) -> torch.Tensor:
+    """Per cell of a coarse lattice (``cells`` bool): whether its flow is seen by its nodes, so the
+    coarse map's own bound holds there. V (d, *fine nodes, cells per unit time) must differ from its
+    multilinear interpolant through the coarse nodes by at most ``vtol`` at every stride-1 node of
+    the cell and of its neighbours (where its particles can go while they move at most ``stride``
+    cells, the other condition: the corners' displacement Dc)."""
+    d = V.shape[0]
+    Vc = V[(slice(None),) + ix]
+    at = torch.stack(torch.meshgrid(*[_fractional_index(fine_coords[a], cs[a]) for a in range(d)],
+                                    indexing="ij"), -1)            # the fine nodes in coarse indices
+    miss = (V - interpolate(Vc, at.reshape(-1, d), 1.0, [0.0] * d).reshape(V.shape)).abs().amax(0)
+    cell = torch.minimum(at.floor().long(), torch.tensor(cells, device=V.device) - 1).reshape(-1, d)
+    flat = cell[:, 0]
+    for a in range(1, d):
+        flat = flat * cells[a] + cell[:, a]
+    worst = torch.zeros(cells, dtype=V.dtype, device=V.device).reshape(-1)
+    worst = worst.scatter_reduce(0, flat, miss.reshape(-1), "amax").reshape(cells)
+    far = _pool(Dc.norm(dim=0), 2, 0) > stride                      # corners moved past the neighbours
+    return (_pool(worst, 3, 1) <= vtol) & ~far
 
 
 def _nodes_around(cell: torch.Tensor, shape: list[int]) -> torch.Tensor:

@@ -60,7 +60,7 @@ def controls_for(edit: Edit, model, frame, index: int, source: str) -> list[ctl.
     if edit.kind == "stroke":
         return [ctl.stroke(torch.tensor(edit.points, dtype=torch.float64) / h, edit.target)]
     start = torch.tensor(edit.source, dtype=torch.float64)
-    near = float((frame.x.double() - start).norm(dim=1).min()) / h if frame.x.shape[0] else float("inf")
+    near = float((frame.x.double() - start.to(frame.x.device)).norm(dim=1).min()) / h if frame.x.shape[0] else float("inf")
     if near > DRAG_REACH:
         # a drag moves the liquid at its start; from air it would drag whatever liquid the bases reach
         raise SessionError(source, f"{w}.from", f"no liquid at {list(edit.source)} in frame {edit.frame} "

@@ -18,8 +18,6 @@ from pathlib import Path
 
 import numpy as np
 
-from .limits import MAX_SUBSTEPS
-
 FORMAT = "liquidctl-sequence"
 VERSION = 1
 
@@ -228,14 +226,6 @@ class Sequence:
         x = data["x"]
         if data["v"].shape != x.shape:
             raise SequenceError(fpath, "v", "shape differs from x")
-        if x.shape[0]:
-            # a simulation resumed from (or re-simulating after) this frame would take its sub-steps
-            # at this speed: refuse a speed no frame may need (what the scene checks refuse up front)
-            vmax = float(np.abs(data["v"]).max())
-            limit = MAX_SUBSTEPS * float(m["dx"]) * float(m["fps"])
-            if vmax > limit:
-                raise SequenceError(fpath, "v", f"particles move at up to {vmax:.3g} m/s; a frame would need more "
-                                    f"than {MAX_SUBSTEPS} sub-steps (at most {limit:.3g} m/s on this grid)")
         n = x.shape[0]
         if n:
             dx = float(m["dx"])

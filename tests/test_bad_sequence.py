@@ -64,14 +64,6 @@ def far_f32(seq):
     return "000003.npz", "outside the domain"
 
 
-def too_fast(seq):
-    """Finite but faster than any frame can follow (a resumed run would take millions of sub-steps)."""
-    f = frame(seq / "frames" / "000004.npz")
-    f["v"][0] = [3e5, 0.0]
-    save(seq / "frames" / "000004.npz", **f)
-    return "000004.npz", "v"
-
-
 def wrong_dim(seq):
     f = frame(seq / "frames" / "000001.npz")
     save(seq / "frames" / "000001.npz", x=np.zeros((len(f["x"]), 3), np.float32), v=f["v"])
@@ -120,7 +112,7 @@ def not_json(seq):
 
 CASES = {
     "nan x": nan_x, "inf v": nan_v, "fewer particles": fewer, "float64 far away": far_f64, "far away": far_f32,
-    "too fast": too_fast, "3 columns": wrong_dim, "no v": no_v, "duplicate ids": dup_ids, "torn": torn, "missing frame": missing_frame,
+    "3 columns": wrong_dim, "no v": no_v, "duplicate ids": dup_ids, "torn": torn, "missing frame": missing_frame,
     "no grid_shape": manifest(grid_shape=KeyError), "no fps": manifest(fps=KeyError),
     "grid_shape negative": manifest(grid_shape=[-3, 0]), "grid_shape 3 of 2D": manifest(grid_shape=[12, 12, 12]),
     "grid_shape huge": manifest(grid_shape=[10 ** 9, 12]), "grid_shape string": manifest(grid_shape="12x12"),
@@ -154,7 +146,7 @@ def test_info_refuses(bad, tmp_path):
 
 
 @pytest.mark.parametrize("bad", ["nan x", "inf v", "fewer particles", "float64 far away", "far away",
-                                 "too fast", "duplicate ids", "missing frame", "grid_shape mismatch"], indirect=True)
+                                 "duplicate ids", "missing frame", "grid_shape mismatch"], indirect=True)
 def test_edit_refuses_a_bad_frame_before_any_work(bad, tmp_path):
     seq, (name, where) = bad
     sess = write_json(tmp_path / "s.json", {"version": 1, "edits": [DRAG]})
@@ -165,20 +157,35 @@ def test_edit_refuses_a_bad_frame_before_any_work(bad, tmp_path):
     assert not list(tmp_path.glob(".ed.partial-*"))
 
 
-@pytest.mark.parametrize("corrupt", ["nan x", "too fast"])
-def test_resume_refuses_a_bad_last_frame(good, tmp_path, corrupt):
+def test_resume_refuses_a_bad_last_frame(good, tmp_path):
     seq = tmp_path / "part"
     shutil.copytree(good, seq)
     m = json.loads((seq / "manifest.json").read_text())
     m.update(frames=8, complete=False)
     m["scene"]["frames"] = 8
     write_json(seq / "manifest.json", m)
-    name, where = CASES[corrupt](seq) if corrupt != "nan x" else ("000004.npz", "x")
-    if corrupt == "nan x":
-        last = frame(seq / "frames" / "000004.npz")
-        last["x"][:] = np.nan
-        save(seq / "frames" / "000004.npz", **last)
+    nan_x_last = frame(seq / "frames" / "000004.npz")
+    nan_x_last["x"][:] = np.nan
+    save(seq / "frames" / "000004.npz", **nan_x_last)
     before = digest(seq)
     rc, _, err = run("simulate", "tank2d", "--resolution", "12", "--frames", "8", "--out", seq, "--resume")
-    refused(rc, err, name, where)
+    refused(rc, err, "000004.npz", "x")
+    assert digest(seq) == before
+
+
+def test_resume_from_a_frame_too_fast_to_follow_stops_in_one_line(good, tmp_path):
+    """Finite velocities no frame's 1000 sub-steps can follow (3e5 m/s): the run stops before its
+    first sub-step (exit 1, one line) instead of taking millions of them; the frames stay as they were."""
+    seq = tmp_path / "part"
+    shutil.copytree(good, seq)
+    m = json.loads((seq / "manifest.json").read_text())
+    m.update(frames=8, complete=False)
+    m["scene"]["frames"] = 8
+    write_json(seq / "manifest.json", m)
+    f = frame(seq / "frames" / "000004.npz")
+    f["v"][0] = [3e5, 0.0]
+    save(seq / "frames" / "000004.npz", **f)
+    before = digest(seq)
+    rc, _, err = run("simulate", "tank2d", "--resolution", "12", "--frames", "8", "--out", seq, "--resume")
+    assert rc == 1 and len(err.strip().splitlines()) == 1 and "sub-steps" in err and "Traceback" not in err, err
     assert digest(seq) == before

@@ -187,6 +187,9 @@ def test_render_takes_the_image_size_of_a_camera_object(seq3d, tmp_path):
     rc, _, err = cli("render", seq3d, "--out", tmp_path / "bad.png", "--frames", "2",
                      "--camera", json.dumps(dict(cam, width="wide")))
     assert rc == 2 and "--camera: width" in err and not (tmp_path / "bad.png").exists()
+    rc, _, err = cli("render", seq3d, "--out", tmp_path / "bad.png", "--frames", "2",
+                     "--camera", json.dumps(dict(cam, height=0)))
+    assert rc == 2 and "--camera: height: must be in 1.." in err and not (tmp_path / "bad.png").exists()
 
 
 @pytest.mark.parametrize("flags, where", [

@@ -134,3 +134,23 @@ def test_2d_frames_are_integrated_directly():
     theta = torch.tensor([[N / 2, 0.6 * N, 5.0, 0.0, 0.0, 0.3]], dtype=torch.float64)
     u = warp_velocity(field, theta, g, torch.float64)
     assert torch.equal(map_warp(u, x, 10, g), integrate(u, x, 10, g))
+
+
+def test_a_swirl_narrower_than_the_coarse_stride_is_not_missed():
+    """A stream-function bump 1.5 cells wide sits between the 4-cell nodes, which all see it at rest:
+    the coarse strides must not serve its particles (a review found them mapped 1.1 cells off)."""
+    from sim.grid import curl_to_faces
+    n = 17
+    g = Grid((n, n), 1.0 / n)
+    ax = torch.arange(n + 1, dtype=torch.float64)
+    X, Y = torch.meshgrid(ax, ax, indexing="ij")
+    r2 = ((X - 3) ** 2 + (Y - 3) ** 2) / 1.5 ** 2                    # a bump of radius 1.5 cells at node (3, 3)
+    psi = 0.5 * g.dx * torch.where(r2 < 1, (1 - r2) ** 2, torch.zeros_like(r2))   # nodes, m² per unit time
+    u = curl_to_faces(psi, g.dx)
+    side = torch.arange(4 * n, dtype=torch.float64)
+    x = ((torch.stack(torch.meshgrid(side, side, indexing="ij"), -1).reshape(-1, 2) + 0.5) / 4) * g.dx   # 16 per cell
+    ref = integrate(u, x, 10, g)
+    assert float(((ref - x).norm(dim=1) / g.dx).max()) > 0.5             # the swirl moves its liquid
+    for strides in ((1,), deform.MAP_STRIDES):
+        err = (map_warp(u, x, 10, g, strides=strides) - ref).norm(dim=1) / g.dx
+        assert float(err.max()) < 2 * MAP_TOL, strides

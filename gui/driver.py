@@ -69,6 +69,7 @@ class Window:
         self.seen = 0
         self.last = None                      # the last event wait() returned
         self._evs, self._offset, self._drawn, self._stamp_rect, self._detail = [], 0, None, None, None
+        self.strip = None                     # the last "strip" event: the timeline strip's frame (gui.timeline)
         self.wid = None
         t0 = time.time()
         while time.time() - t0 < 600 and self.wid is None:      # a hang guard, as wait()'s timeout
@@ -103,6 +104,8 @@ class Window:
                         self._stamp_rect = e["stamp"]
                     elif e["event"] == "detail":
                         self._detail = e
+                    elif e["event"] == "strip":
+                        self.strip = e
         return self._evs
 
     def _poll(self, find, what: str, timeout: float):

@@ -61,6 +61,7 @@ class Loop:
         self.widgets = Panel(w, self, em)
         self.panel, self.bar = self.widgets.panel, self.widgets.bar
         self._stamp = None
+        self._strip_at = None
         # while this file exists the window keeps drawing (the driver waits for a screenshot: lavapipe
         # presents a frame only once later frames follow it, so the last frames before a pause stay unseen)
         self._draw_on = self.trace.path + ".draw-on" if self.trace.on else None
@@ -96,6 +97,17 @@ class Loop:
             self._stamp.frame = gui.Rect(r.x + stamp.WIDTH - stamp.SIZE, r.y + vh - stamp.SIZE, stamp.SIZE, stamp.SIZE)
             self._stamp.background_color = gui.Color(*stamp.color(self.revision))
 
+    def _draw_strip(self) -> bool:
+        """The timeline's strip follows the slider's layout (gui.widgets.Panel.draw_strip); True when it moved."""
+        self.widgets.draw_strip()
+        at = self.widgets.strip_frame()
+        if at == self._strip_at:
+            return False
+        self._strip_at = at
+        self.touch()                    # a revision of its own: a screenshot of it waits for the strip's move
+        self.trace("strip", frame=list(at))
+        return True
+
     def touch(self, keep_drawing: bool = True) -> None:
         """What the view shows may change from here on: a new content revision. Called at the start of
         every main-thread entry (events, posted functions, menu items) and after every apply_state, so a
@@ -127,6 +139,7 @@ class Loop:
             elif self.loader.running is None:
                 self.stalls["max_idle_ms"] = max(self.stalls["max_idle_ms"], gap)
         self._last_tick = now
+        strip_moved = self._draw_strip()
         self._draws_ended(now)
         held = self.draws_held(now)
         if not held:
@@ -164,7 +177,7 @@ class Loop:
             if not held:
                 self._samples_due = None
                 redraw = True
-        redraw &= not held
+        redraw = (redraw or strip_moved) and not held
         self._tick_ms = (time.perf_counter() - now) * 1e3
         if redraw and os.environ.get("LIQUIDCTL_GUI_DEBUG"):
             self.trace("tick_redraw", frame=st.frame, status=st.status[:40])

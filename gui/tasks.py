@@ -152,11 +152,20 @@ class Jobs:
         def progress(done, total, stage):
             self.post(lambda: self._progress(done / total, f"Accepting ({stage}): {done}/{total}"))
 
+        # for the window tests, like the simulation's ".sim-hold": while TRACE.accept-hold exists the accept
+        # waits before its work (cancellable), so a test sees the accept in progress whatever the machine's speed
+        hold = self.trace.path + ".accept-hold" if self.trace.on else None
+
         def run():
             # the simulation ends its frame first; the accept then takes every frame on disk
             while not self.simulator.wait_idle(0.5):
                 if self.closing or self.cancel_event.is_set():
                     raise act.Cancelled()
+            if hold is not None and Path(hold).exists():
+                self.trace("accept_held", edit=e.id)
+                while Path(hold).exists():
+                    if self.closing or self.cancel_event.wait(0.05):
+                        raise act.Cancelled()
             return act.accept(seq, obj, None, out, mode, progress, self.cancel_event.is_set, history, until)
 
         self._long_job("accept", "Accept", "the edit is still in progress", run,

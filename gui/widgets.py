@@ -9,9 +9,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import open3d as o3d
 import open3d.visualization.gui as gui
 
 from . import state as S
+from . import timeline
 
 ACCEPT_MODES = ("full", "preview", "keyframe")
 
@@ -148,10 +150,37 @@ class Panel:
         self.stale_label.text_color = gui.Color(1.0, 0.6, 0.1)
         tl.add_child(self.stale_label)
         bar.add_child(tl)
+        # the strip under the slider (gui.timeline): a row of its own, as wide as the bar (a Vert's children
+        # take its width); its image is transparent but for the columns under the slider
+        self.strip_h = max(int(timeline.HEIGHT_EM * em), 4)
+        self._strip_what, self._strip_key = timeline.marks(S.EditorState()), None
+        self.strip = gui.ImageWidget(o3d.geometry.Image(np.zeros((self.strip_h, 1, 4), np.uint8)))
+        self.strip.ui_image.scaling = gui.UIImage.Scaling.ANY
+        bar.add_child(self.strip)
         self.status = gui.Label("")
         bar.add_child(self.status)
         self.bar = bar
         window.add_child(bar)
+
+    def strip_frame(self) -> tuple:
+        """The strip's coloured part in window pixels (x, y, width, height): under the slider."""
+        f, s = self.strip.frame, self.slider.frame
+        return s.x, f.y, s.width, f.height
+
+    def draw_strip(self) -> None:
+        """Redraw the strip's image when what it shows (gui.timeline.marks) or where the slider lies changed
+        (Open3D lays out the bar after the window's layout callback: the strip follows a draw later)."""
+        f = self.strip.frame
+        x, _, w, h = frame = self.strip_frame()
+        key = (self._strip_what, f.x, f.width, frame)
+        if key == self._strip_key or f.width <= 0 or w <= 0:
+            return
+        self._strip_key = key
+        img = np.zeros((h, f.width, 4), np.uint8)
+        a = min(max(x - f.x, 0), f.width)
+        part = timeline.strip(self._strip_what, w, h)[:, :f.width - a]
+        img[:, a:a + part.shape[1], :3], img[:, a:a + part.shape[1], 3] = part, 255
+        self.strip.update_image(o3d.geometry.Image(img))
 
     def update(self, st: S.EditorState) -> None:
         """Show the state in the widgets (values are only written when they differ)."""
@@ -203,6 +232,8 @@ class Panel:
              else " (simulating)" if st.simulating else " (incomplete)")
         stale = st.stale_from is not None and st.stale_from < st.n_frames
         self.stale_label.text = f"frames {st.stale_from}-{st.n_frames - 1} stale: re-simulating" if stale else ""
+        self._strip_what = timeline.marks(st)
+        self.draw_strip()
         self.timeline["play"].text = "Pause" if st.playing else "Play"
         for b in self.timeline.values():
             b.enabled = st.loaded

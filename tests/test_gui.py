@@ -303,6 +303,32 @@ def test_3d_strokes_are_lifted_onto_the_liquid(tmp_path):
     assert edit.kind == "stroke" and ("pixels" in fin.obj or len(fin.obj["points"][0]) == 3)
 
 
+def test_timeline_strip_colours_each_frame():
+    """The strip under the slider: frame i on columns [i·W/n, (i+1)·W/n); stale frames, accepted and pending
+    keyframes in their colours; a keyframe narrower than MIN_MARK_PX columns is widened inside the strip."""
+    from gui import timeline as T
+
+    st = S.EditorState()
+    assert (T.strip(T.marks(st), 50, 3) == T.EMPTY).all()               # nothing loaded
+    st.root, st.n_frames = "/seq", 10
+    img = T.strip(T.marks(st), 100, 4)
+    assert img.shape == (4, 100, 3) and img.dtype == np.uint8 and (img == T.WRITTEN).all()
+    st.stale_from = 6
+    st.accepted = [S.AcceptedEdit({"frame": 3, "kind": "drag"}, "/e1")]
+    st.edit = S.PendingEdit("drag", None, 8, None)
+    row = T.strip(T.marks(st), 100, 1)[0]
+    colour = lambda c: np.flatnonzero((row == c).all(-1)).tolist()
+    assert colour(T.ACCEPTED) == list(range(30, 40)) and colour(T.PENDING) == list(range(80, 90))
+    assert colour(T.STALE) == list(range(60, 80)) + list(range(90, 100))
+    assert colour(T.WRITTEN) == list(range(0, 30)) + list(range(40, 60))
+    st.stale_from, st.edit, st.n_frames = None, None, 1000                 # many frames per column
+    st.accepted = [S.AcceptedEdit({"frame": k, "kind": "drag"}, f"/e{k}") for k in (0, 500, 999)]
+    row = T.strip(T.marks(st), 100, 1)[0]
+    assert colour(T.ACCEPTED) == [0, 1, 2, 48, 49, 50, 97, 98, 99]
+    st.accepted.append(S.AcceptedEdit({"frame": 1200, "kind": "drag"}, "/e"))   # past the frames shown
+    assert T.marks(st)[2] == (0, 500, 999)
+
+
 def test_lod_surface_is_coarse_and_close():
     """The level-of-detail surface the window draws while it moves: far fewer triangles, every vertex
     within one clustering cube of the full surface (a sphere of radius 0.3 m); only large 3D surfaces
@@ -711,6 +737,23 @@ def test_window_velocity_arrow_accept_and_undo(tank, tmp_path, xvfb, windows):
     assert "Traceback" not in err and "Fatal" not in err
 
 
+def assert_strip(win, path, after, what) -> None:
+    """The timeline strip on the screen once the state of trace event ``after`` is drawn is gui.timeline's
+    image of ``what`` (frames, stale_from, accepted keyframes, pending keyframe), pixel for pixel along its
+    middle row. The strip follows the slider a draw after a layout, in a revision of its own."""
+    from gui import timeline as T
+
+    img = win.shot(path, after=after)
+    moved = win.strip
+    if moved["rev"] > after["rev"]:
+        img = win.shot(path, after=moved)
+    x, y, w, h = moved["frame"]
+    shown = img[y + h // 2, x:x + w].astype(int)
+    want = T.strip(what, w, 1)[0].astype(int)
+    bad = np.flatnonzero(np.abs(shown - want).max(-1) > 3)
+    assert len(bad) == 0, f"strip columns {bad[:5]}… show {shown[bad[:3]].tolist()}, not {want[bad[:3]].tolist()}"
+
+
 @needs_x
 def test_window_edits_while_it_simulates(tmp_path, xvfb, windows):
     """``liquidctl gui SCENE``: while the scene simulates, a drag on frame K of the frames written is solved
@@ -737,10 +780,15 @@ def test_window_edits_while_it_simulates(tmp_path, xvfb, windows):
     done = win.wait("stroke_done")
     assert done["ok"] and done["kind"] == "drag", done
     assert win.wait("solved")["ok"]
+    accept_hold = tmp_path / "simulating.trace.jsonl.accept-hold"   # the accept waits while it exists
+    accept_hold.touch()
     win.key("a")
     started = win.wait("accept_started")
     assert started["simulating"] and started["frame"] == K and started["stale_from"] == K + 1
     assert started["until"] == K + 1                               # the frames after K: the simulation's
+    # the timeline's strip while the accept runs: frames after K stale, K the edit in progress
+    assert_strip(win, tmp_path / "accepting.png", win.wait("accept_held"), (W, K + 1, (), K))
+    accept_hold.unlink()
     (tmp_path / "simulating.trace.jsonl.sim-hold").unlink()        # the resumed simulation runs to the end
     stopped = win.wait("simulate_stopped", lambda e: e["out"] == str(root), new=False)
     acc = win.wait("accepted")
@@ -749,6 +797,7 @@ def test_window_edits_while_it_simulates(tmp_path, xvfb, windows):
     resumed = win.wait("simulate_started", lambda e: e["resume"] and e["out"] == str(out))
     assert resumed["start"] == K + 1
     end = win.wait("simulated", lambda e: e["out"] == str(out))
+    assert_strip(win, tmp_path / "simulated.png", end, (F, None, (K,), None))         # K accepted
     win.key("ctrl+q")
     assert win.close() == 0
     err = win.err_path.read_text()

@@ -248,9 +248,10 @@ def edit_object(e: PendingEdit, size) -> dict:
         obj.update(mesh=e.patch.mesh, transform=e.patch.transform().round(9).tolist(), target=e.target)
         return _with_params(obj, e)
     pts = clip_to_domain([p for p in e.points if p is not None], size).round(6)
-    if e.kind == "velocity":             # world form (2D): the press point, the arrow times the gain
+    if e.kind == "velocity":             # world form (2D): the brushed region or the press point, the arrow × gain
         vel = (np.asarray(pts[-1], np.float64) - pts[0]) * ARROW_GAIN
-        obj.update(region=[pts[0].tolist()], velocity=vel.round(6).tolist())
+        region = clip_to_domain(e.region_points, size).round(6) if e.region_points else pts[:1]
+        obj.update(region=region.tolist(), velocity=vel.round(6).tolist())
         return _with_params(obj, e)
     if e.kind == "stroke":
         obj.update(target=e.target, points=pts.tolist())
@@ -345,41 +346,52 @@ class Finalized:
 
 
 def velocity_arrow(e: PendingEdit, model, frame) -> tuple[np.ndarray, np.ndarray]:
-    """A velocity arrow as drawn → (region point (1, d) m, arrow (2, d) m); its velocity is
+    """A velocity arrow as drawn → (region points (R, d) m, arrow (2, d) m); its velocity is
     ``(arrow[1] − arrow[0]) · ARROW_GAIN`` m/s.
 
-    2D: the world points of the press and the release. 3D: the press pixel's ray lifted to its first
-    hit on the liquid surface (the surface ``liquidctl edit`` lifts the region's pixels to:
-    :func:`liquidctl.lift.ray_scene` of the preprocessed ``frame``), the release pixel's ray met in the
-    plane through that point facing the camera — so the arrow lies in the view plane, at the depth of
-    the liquid it starts on. Raises GuiInputError when the press point's ray meets a solid or nothing.
+    2D: the world points of the press and the release; the region is the brushed points, else the
+    press point. 3D: pixels are lifted to their ray's first hit on the liquid surface (the surface
+    ``liquidctl edit`` lifts the region's pixels to: :func:`liquidctl.lift.ray_scene` of the
+    preprocessed ``frame``): the brushed region's pixels (those whose ray meets a solid or nothing
+    first are left out, as the session's lift does), else the press pixel; the arrow lies in the
+    plane facing the camera through the press point's hit (with a brushed region: through the
+    region's centroid), so it is measured at the depth of the liquid it moves. Raises GuiInputError
+    when no region pixel's ray meets the liquid first.
     """
     px = [p for p in e.pixels if p is not None]
     if model.grid.dim == 2:
         pts = clip_to_domain([p for p in e.points if p is not None], model.grid.size)
-        return pts[:1], np.stack([pts[0], pts[-1]])
+        region = clip_to_domain(e.region_points, model.grid.size) if e.region_points else pts[:1]
+        return region, np.stack([pts[0], pts[-1]])
     from liquidctl.lift import LIQUID, first_hit, frame_rays
 
     cam = Camera(**e.camera)
-    o, d = pixel_rays(cam, [px[0]])
+    brushed = bool(e.region_pixels)
+    o, d = pixel_rays(Camera(**e.region_camera) if brushed else cam, e.region_pixels if brushed else [px[0]])
     t, name = first_hit(frame_rays(model, frame), o, d)
-    if name[0] != LIQUID:
-        raise GuiInputError("region: the press point's ray does not meet the liquid first: press on the liquid")
-    hit = o[0] + t[0] * d[0]
-    end = pixels_to_plane(cam, [px[-1]], hit, cam.basis()[2])[0]
-    return hit[None], np.stack([hit, end])
+    on = np.asarray([n == LIQUID for n in name])
+    if not on.any():
+        raise GuiInputError("region: no brushed pixel's ray meets the liquid first: brush on the liquid" if brushed
+                            else "region: the press point's ray does not meet the liquid first: press on the liquid")
+    hits = o[on] + t[on, None] * d[on]
+    if not brushed:
+        end = pixels_to_plane(cam, [px[-1]], hits[0], cam.basis()[2])[0]
+        return hits, np.stack([hits[0], end])
+    arrow = pixels_to_plane(cam, [px[0], px[-1]], hits.mean(0), cam.basis()[2])
+    return hits, np.stack(arrow)
 
 
 def finalize_velocity(e: PendingEdit, model, frame, n_frames: int, fps: float | None = None) -> Finalized:
-    """A velocity arrow → its session JSON (2D: world ``region``; 3D: the press pixel as ``region`` +
-    ``camera``, lifted again by ``liquidctl edit``) with ``velocity`` = arrow · ARROW_GAIN, checked by
+    """A velocity arrow → its session JSON (2D: world ``region``; 3D: the brushed pixels, else the press
+    pixel, as ``region`` + their ``camera``, lifted again by ``liquidctl edit``) with ``velocity`` = arrow · ARROW_GAIN, checked by
     the session parser (``fps``: the speed bound). Raises GuiInputError."""
     region, arrow = velocity_arrow(e, model, frame)
     vel = ((arrow[1] - arrow[0]) * ARROW_GAIN).round(6)
     if model.grid.dim == 3:
-        cam = dict(e.camera)
-        px0 = np.clip(np.asarray(e.pixels[0], np.float64), 0, [cam["width"] - 1, cam["height"] - 1]).round(3)
-        obj = _with_params({"frame": int(e.frame), "kind": "velocity", "camera": cam, "region": [px0.tolist()],
+        cam = dict(e.region_camera if e.region_pixels else e.camera)
+        px = np.clip(np.asarray(e.region_pixels or e.pixels[:1], np.float64), 0,
+                     [cam["width"] - 1, cam["height"] - 1]).round(3)
+        obj = _with_params({"frame": int(e.frame), "kind": "velocity", "camera": cam, "region": px.tolist(),
                             "velocity": vel.tolist()}, e)
     else:
         obj = dict(edit_object(e, model.grid.size), velocity=vel.tolist())

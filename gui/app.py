@@ -7,7 +7,8 @@ the status line (bottom). Keys:
 ====================  =========================================================
 C S B M D             camera (default) / free-surface, boundary, medial stroke / drag
 V                     velocity arrow: press on the liquid, drag to the target velocity (2D: 5 m/s per metre of
-                      arrow; 3D: per metre in the view plane at the liquid under the press point); checked on release
+                      arrow; 3D: per metre in the view plane at the liquid under the press point); checked on release;
+                      Shift+drag first brushes a longer region for the arrow drawn next
 P                     mesh patch: load one (path dialog), then drag moves it, Shift+drag turns it,
                       Ctrl+drag scales it (also the panel's fields); it re-solves on release
 Enter                 solve (strokes and drags also solve when the mouse is released)

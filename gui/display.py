@@ -13,6 +13,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import numpy as np
+
 from . import actions as act
 from . import scene_view as sv
 from . import state as S
@@ -138,7 +140,7 @@ class Display:
         if se is not None:
             pts = [p for p in se.points if p is not None]
             # an arrow (drag, velocity) keeps two points while drawn: its key is where it ends
-            key = ("stroke", se.id, len(pts), se.drawing, se.solved_revision, id(se.lifted),
+            key = ("stroke", se.id, len(pts), len(se.region_points), se.drawing, se.solved_revision, id(se.lifted),
                    se.revision if se.kind == "patch" else None,
                    tuple(pts[-1]) if se.kind in S.ARROW_TOOLS and pts else None)
             changed |= self._set_layer("stroke", key, lambda: self._stroke_geometry(se, pts))
@@ -182,7 +184,9 @@ class Display:
 
     def _velocity_geometry(self, e: S.PendingEdit, pts: list) -> list:
         """A velocity arrow: while drawn, from the press to the mouse; once checked, from the region's
-        point (3D: lifted to the liquid) to where it points, with a circle of ``radius`` cells about it."""
+        point (3D: lifted to the liquid) to where it points, with a circle of ``radius`` cells about it.
+        A brushed region (Shift+drag) is drawn as its polyline (once checked, through the lifted points)
+        inside the band of ``radius`` about it, closed by the circle at both ends."""
         st = self.state
         color, view_dir = sv.STROKE_RGB["velocity"], self.camera().basis()[2]
         solved = e.solved_revision == e.revision and e.report and "arrow" in e.report
@@ -191,7 +195,13 @@ class Display:
         if arrow is not None:
             a, b = arrow[0][:st.dim], arrow[1][:st.dim]
             out.append((sv.arrow(a, b, st.dim, st.size, color, view_dir), "stroke"))
-            dx = act.project(st.root).model.grid.dx
-            out.append((sv.circle(a, float(e.params.get("radius", 3.0)) * dx, st.dim, st.size, color, view_dir),
-                        "stroke"))
+        region = (e.lifted if solved and e.lifted is not None else e.region_points) if e.region_points else \
+            [arrow[0]] if arrow is not None else []
+        region = [np.asarray(p, np.float64)[:st.dim] for p in region]
+        r = float(e.params.get("radius", 3.0)) * act.project(st.root).model.grid.dx
+        if len(region) >= 2:
+            out.append((sv.polyline(region, st.dim, st.size, color), "stroke"))
+            out.append((sv.band(region, r, st.dim, st.size, color, view_dir), "stroke"))
+        for c in region[:1] if len(region) <= 1 else [region[0], region[-1]]:
+            out.append((sv.circle(c, r, st.dim, st.size, color, view_dir), "stroke"))
         return out

@@ -1,7 +1,8 @@
 """Keyboard and mouse: the key bindings (listed in :mod:`gui.app`) and the scene widget's mouse events.
 
 With a drawing tool a left drag draws a stroke (free surface, boundary,
-medial), a drag arrow or a velocity arrow in world coordinates under the camera it began with;
+medial), a drag arrow or a velocity arrow in world coordinates under the camera it began with
+(Shift+drag with the velocity tool brushes the region of the arrow drawn next);
 with the patch tool it moves, turns or scales the mesh patch; the camera tool
 and the wheel go to the camera (:mod:`gui.camera`). Ctrl and Shift count
 when the mouse event has them or their own key events left them down
@@ -132,11 +133,12 @@ class Input:
                 return R.CONSUMED
             cam = self.camera()
             world = act.pixels_to_world(cam, [px], st.dim, st.size)[0]
-            self._drawing = S.begin_edit(st, px, world, act.camera_dict(cam))
+            brush = st.tool == "velocity" and (ev.is_modifier_down(gui.KeyModifier.SHIFT) or self._shift)
+            self._drawing = (S.begin_region if brush else S.begin_edit)(st, px, world, act.camera_dict(cam))
             self._after(self._drawing)
             if self._drawing:
                 self._cam_at_draw = cam
-                self.trace("stroke_begin", pixel=px, tool=st.tool, camera=act.camera_dict(cam))
+                self.trace("stroke_begin", pixel=px, tool=st.tool, camera=act.camera_dict(cam), region=brush)
         elif ev.type == T.DRAG and getattr(self, "_drawing", False):
             world = act.pixels_to_world(self._cam_at_draw, [px], st.dim, st.size)[0]
             if S.extend_edit(st, px, world):
@@ -150,8 +152,9 @@ class Input:
             e = st.edit
             self.trace("stroke_done", ok=ok, pixel=px, kind=e.kind if e else None,
                        pixels=e.pixels if ok else None, points=e.points if ok else None,
-                       camera=e.camera if ok else None)
-            if ok and st.auto_solve:
+                       camera=e.camera if ok else None,
+                       region_pixels=e.region_pixels if ok and e.kind == "velocity" else None)
+            if ok and st.auto_solve and e.has_arrow:
                 self._log_status(ok)
                 self.request_solve()        # refreshes the window itself, after the first step (gui.loop.HOLD_FIRST_STEP_S)
             else:

@@ -171,6 +171,24 @@ def circle(centre, radius: float, dim: int, size, color, view_dir=(0.0, 0.0, -1.
     return ls
 
 
+def band(points, radius: float, dim: int, size, color, view_dir=(0.0, 0.0, -1.0)) -> o3d.geometry.LineSet:
+    """The sides of a band ``radius`` m either side of a polyline (points (P, d) m), in the plane facing
+    ``view_dir``: with circles at its ends, the outline of a brushed velocity region."""
+    p = _z(points, dim, "stroke", size)
+    f = np.asarray(view_dir, np.float64) if dim == 3 else np.array([0.0, 0.0, 1.0])
+    seg = np.diff(p, axis=0)
+    side = np.cross(seg, f)
+    side /= np.maximum(np.linalg.norm(side, axis=1, keepdims=True), 1e-12)
+    ends = np.concatenate([p[:-1] + radius * side, p[1:] + radius * side, p[:-1] - radius * side,
+                           p[1:] - radius * side])
+    m = len(seg)
+    lines = np.concatenate([np.stack([np.arange(m), np.arange(m, 2 * m)], 1),
+                            np.stack([np.arange(2 * m, 3 * m), np.arange(3 * m, 4 * m)], 1)]).astype(np.int32)
+    ls = o3d.geometry.LineSet(o3d.utility.Vector3dVector(ends), o3d.utility.Vector2iVector(lines))
+    ls.colors = o3d.utility.Vector3dVector(np.tile(np.asarray(color, np.float64), (len(lines), 1)))
+    return ls
+
+
 def box(dim: int, size) -> o3d.geometry.LineSet:
     s = np.asarray(size, dtype=np.float64)
     if dim == 3:

@@ -196,6 +196,9 @@ class PendingEdit:
 
     A velocity edit (tool V) is drawn like a drag, as an arrow: its region is
     the press point, its target velocity the arrow times :data:`ARROW_GAIN`.
+    Shift+drag with V brushes a region first (``region_pixels`` and
+    ``region_points``, under ``region_camera``; ``brushing`` while drawn): the
+    arrow drawn next on that frame takes it as its region instead.
     It has no keyframe solve: "solving" it checks the region and computes the
     divergence-free velocity change (``solution`` then holds that change's
     report, and ``session_edit`` has no ``solution`` — the session stores
@@ -220,6 +223,15 @@ class PendingEdit:
     lifted: object = None               # control points the solve used, (P, d) world metres (for drawing)
     session_edit: dict | None = None    # the edit as the session stores it, solution included
     patch: Placement | None = None      # a patch edit's mesh and where it sits
+    region_pixels: list = field(default_factory=list)   # a velocity edit's brushed region (empty: the press point)
+    region_points: list = field(default_factory=list)
+    region_camera: dict | None = None
+    brushing: bool = False              # the region is being brushed (Shift+drag with V)
+
+    @property
+    def has_arrow(self) -> bool:
+        """Whether the edit has what it needs to be solved (a brushed region alone has no arrow yet)."""
+        return self.kind != "velocity" or len([p for p in self.pixels if p is not None]) >= 2
 
     @property
     def solved(self) -> bool:
@@ -446,12 +458,39 @@ def begin_edit(state: EditorState, pixel, point, camera: dict | None) -> bool:
                     params=dict(state.params))
     e.pixels.append([float(pixel[0]), float(pixel[1])])
     e.points.append([float(c) for c in point])
+    old = state.edit
+    if kind == "velocity" and old is not None and old.kind == "velocity" and old.frame == e.frame \
+            and old.region_points and not old.drawing:
+        # the arrow of a brushed region (a new arrow on it keeps it too)
+        e.region_pixels, e.region_points, e.region_camera = old.region_pixels, old.region_points, old.region_camera
+    _replace_edit(state, e)
+    return True
+
+
+def begin_region(state: EditorState, pixel, point, camera: dict | None) -> bool:
+    """Shift+press with the velocity tool: start brushing a velocity edit's region on the current frame
+    (a new edit, without an arrow until one is drawn)."""
+    if state.tool != "velocity":
+        return False
+    if not state.loaded:
+        return refuse(state, "Velocity region: no frame loaded")
+    if state.busy:
+        return refuse(state, f"Busy ({state.busy}): wait or cancel before editing")
+    state.playing = False
+    e = PendingEdit("velocity", None, state.frame, None, params=dict(state.params), brushing=True,
+                    region_camera=camera)
+    e.region_pixels.append([float(pixel[0]), float(pixel[1])])
+    e.region_points.append([float(c) for c in point])
+    _replace_edit(state, e)
+    return True
+
+
+def _replace_edit(state: EditorState, e: PendingEdit) -> None:
     if state.edit is not None:           # the edit it replaces can come back with redo
         state.redo = [("pending", state.edit)]
     else:
         state.redo = []
     state.edit, state.preview = e, None
-    return True
 
 
 def begin_patch(state: EditorState, placement: Placement, camera: dict | None) -> bool:
@@ -527,6 +566,13 @@ def extend_edit(state: EditorState, pixel, point, min_px: float = 2.0) -> bool:
     e = state.edit
     if e is None or not e.drawing:
         return False
+    if e.brushing:
+        last = e.region_pixels[-1]
+        if np.hypot(pixel[0] - last[0], pixel[1] - last[1]) < min_px:
+            return False
+        e.region_pixels.append([float(pixel[0]), float(pixel[1])])
+        e.region_points.append([float(c) for c in point])
+        return True
     if e.kind in ARROW_TOOLS:            # a drag or arrow is its start and where the mouse is now
         if len(e.pixels) == 1:
             e.pixels.append(None)
@@ -550,6 +596,12 @@ def finish_edit(state: EditorState, pixel=None, point=None) -> bool:
     if pixel is not None:
         extend_edit(state, pixel, point, min_px=0.5)
     e.drawing = False
+    if e.brushing:                       # a region: solvable once its arrow is drawn
+        e.brushing = False
+        n = len(e.region_points)
+        say(state, f"velocity region on frame {e.frame}: {n} point{'s' if n != 1 else ''} brushed - "
+                   "drag the arrow (V) to set its velocity")
+        return True
     px = np.asarray([p for p in e.pixels if p is not None], dtype=np.float64)
     length = float(np.linalg.norm(np.diff(px, axis=0), axis=1).sum()) if len(px) > 1 else 0.0
     if length < 2.0:
@@ -651,6 +703,8 @@ def can_solve(state: EditorState) -> bool:
                              "or load a patch (P) first")
     if e.drawing:
         return refuse(state, "Finish the stroke first")
+    if not e.has_arrow:
+        return refuse(state, "Velocity region brushed: drag the arrow (V) to set its velocity")
     if state.busy:
         return refuse(state, f"Busy ({state.busy}): wait or cancel")
     return True

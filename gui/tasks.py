@@ -38,7 +38,8 @@ class Jobs:
             return self._after(S.refuse(st, "Solving…"))
         self._solve_due = None
         snap = copy.deepcopy(S.PendingEdit(e.kind, e.target, e.frame, e.camera, e.pixels, e.points, e.params,
-                                           False, e.id, e.revision, patch=e.patch))
+                                           False, e.id, e.revision, patch=e.patch, region_pixels=e.region_pixels,
+                                           region_points=e.region_points, region_camera=e.region_camera))
         seq, n = st.sequence, st.n_frames
         self._latest = (e.id, e.revision)
         self.compute.latest(self._latest)

@@ -686,8 +686,9 @@ def test_window_draws_moving_solids_at_each_frames_pose(tmp_path, xvfb, windows)
 
 @needs_x
 def test_window_velocity_arrow_accept_and_undo(tank, tmp_path, xvfb, windows):
-    """V: an arrow dragged over the liquid of frame 1 becomes a velocity edit (checked on release, drawn
-    as the arrow and its region); A re-simulates the frames after it and autosaves the session."""
+    """V: a region brushed with Shift+drag and an arrow dragged over the liquid of frame 1 become a velocity
+    edit (checked on release, drawn as the arrow and its region); A re-simulates the frames after it and
+    autosaves the session."""
     session = tmp_path / "session.json"
     win = Window(xvfb, [tank, "--session", session], tmp_path, "velocity")
     windows.append(win)
@@ -698,13 +699,18 @@ def test_window_velocity_arrow_accept_and_undo(tank, tmp_path, xvfb, windows):
     before = win.shot(after=loaded)
     win.key("v")
     assert win.wait("tool", lambda e: e["tool"] == "velocity")["ok"]
+    # Shift+drag brushes the region first (along the liquid under its surface), then the arrow is drawn
+    win.drag(world_to_window(win, cam, polyline_through([[0.35, 0.3], [0.65, 0.3]], 6)), modifier="shift")
+    brushed = win.wait("stroke_done")
+    assert brushed["ok"] and brushed["kind"] == "velocity" and len(brushed["region_pixels"]) >= 4
     a, b = [0.5, 0.3], [0.6, 0.48]                    # from inside the liquid (its top at y ≈ 0.40) up and right
     win.drag(world_to_window(win, cam, polyline_through([a, b], 4)))
     done = win.wait("stroke_done")
-    assert done["ok"] and done["kind"] == "velocity"
+    assert done["ok"] and done["kind"] == "velocity" and done["region_pixels"] == brushed["region_pixels"]
     solved = win.wait("solved")                       # checked on release: the divergence-free change
     rep = solved["report"]
     assert solved["ok"] and rep["achieved_fraction"] > 0.9 and rep["region_particles"] > 0
+    assert rep["region_points"] == len(brushed["region_pixels"])
     px_m = 1.0 / cam.focal_px * np.linalg.norm(np.subtract(cam.eye, cam.target))
     assert np.allclose(rep["target"], np.subtract(b, a) * S.ARROW_GAIN, atol=S.ARROW_GAIN * 2 * px_m)
     drawn = win.shot(tmp_path / "velocity.png")
@@ -723,7 +729,7 @@ def test_window_velocity_arrow_accept_and_undo(tank, tmp_path, xvfb, windows):
     assert edit["kind"] == "velocity" and edit["frame"] == 1 and "solution" not in edit
     assert set(edit) <= {"frame", "kind", "region", "velocity", "params"}
     assert set(edit.get("params", {})) <= set(S.VELOCITY_PARAMS)
-    assert edit["velocity"] == pytest.approx(rep["target"])
+    assert edit["velocity"] == pytest.approx(rep["target"]) and len(edit["region"]) == rep["region_points"]
     out, parent = Sequence.open(acc["sequence"]), Sequence.open(tank)
     assert np.array_equal(out.read_frame(1)["x"], parent.read_frame(1)["x"])       # positions at K kept
     moved = np.abs(out.read_frame(2)["x"] - parent.read_frame(2)["x"]).max() / act.project(tank).model.grid.dx

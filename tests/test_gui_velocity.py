@@ -210,3 +210,75 @@ def test_3d_velocity_arrow_is_lifted_to_the_liquid(tmp_path):
     e.pixels[0] = sky.tolist()
     with pytest.raises(act.GuiInputError, match="press on the liquid"):
         act.finalize_edit(e, p.model, prep.frame, 1)
+
+
+def test_a_brushed_region_is_the_region_of_the_arrow_drawn_next(tank):
+    """Shift+drag with V brushes a region (no solve: it has no arrow yet); the arrow drawn next on that
+    frame takes it as its region (the session's polyline), a new arrow keeps it, another frame does not."""
+    st = loaded(tank)
+    st.frame = 1
+    p = act.project(tank)
+    cam = default_camera(2, st.size, 400, 300)
+    S.set_tool(st, "velocity")
+    line = np.linspace([0.3, 0.3], [0.7, 0.3], 9)                      # along the tank, under its surface
+    px = project(cam, np.c_[line, np.zeros(len(line))])
+    pts = act.pixels_to_world(cam, px, st.dim, st.size)
+    assert S.begin_region(st, px[0], pts[0], act.camera_dict(cam))
+    for a, b in zip(px[1:], pts[1:]):
+        S.extend_edit(st, a, b)
+    assert S.finish_edit(st) and st.edit.kind == "velocity" and not st.edit.has_arrow
+    assert "drag the arrow" in st.status and len(st.edit.region_points) == 9
+    assert not S.can_solve(st) and "drag the arrow" in st.status
+    region = st.edit
+    assert arrow(st, cam, [0.5, 0.2], [0.5, 0.3])                       # straight up: 0.5 m/s
+    e = st.edit
+    assert e is not region and e.has_arrow and e.region_points == region.region_points
+    assert S.can_solve(st)
+    x, v = p.frame_xv(1)
+    prep = act.prepare(p.model, x, v=v)
+    fin = act.finalize_edit(e, p.model, prep.frame, st.n_frames, fps=30.0)
+    assert np.allclose(fin.obj["region"], line, atol=1e-3) and len(fin.lifted) == 9
+    assert np.allclose(fin.obj["velocity"], [0.0, 0.5], atol=0.05)
+    out = act.solve(p.model, prep, fin)
+    dot = act.solve(p.model, prep, act.finalize_edit(S.PendingEdit(
+        "velocity", None, 1, e.camera, pixels=e.pixels, points=e.points, params=e.params), p.model, prep.frame,
+        st.n_frames, fps=30.0))
+    print(f"\nbrushed region: {out.report['region_particles']} particles (the press point alone: "
+          f"{dot.report['region_particles']})")
+    assert out.report["region_points"] == 9 and out.report["region_particles"] > 2 * dot.report["region_particles"]
+    assert out.report["achieved_fraction"] > 0.9
+    # a second arrow on the same frame keeps the region
+    assert arrow(st, cam, [0.4, 0.2], [0.45, 0.3]) and st.edit.region_points == region.region_points
+    # on another frame an arrow has the press point as its region again
+    st.frame = 2
+    assert arrow(st, cam, [0.4, 0.2], [0.45, 0.3]) and st.edit.region_points == []
+
+
+def test_3d_brushed_region_is_lifted_as_liquidctl_edit_lifts_it(tmp_path):
+    seq = tmp_path / "t3"
+    simulate(load_scene("tank3d").with_resolution(12).with_frames(1), seq)
+    p = act.project(seq)
+    cam = default_camera(3, p.size, 320, 240)
+    x, v = p.frame_xv(0)
+    prep = act.prepare(p.model, x, v=v)
+    brush = project(cam, np.array([[0.3, 0.3, 0.9], [0.5, 0.3, 0.9], [0.7, 0.3, 0.9], [0.5, 0.95, 0.5]]))
+    start, end = project(cam, np.array([[0.5, 0.1, 0.9], [0.5, 0.2, 0.9]]))
+    e = S.PendingEdit("velocity", None, 0, act.camera_dict(cam), pixels=[start.tolist(), end.tolist()],
+                      points=act.pixels_to_world(cam, [start, end], 3, p.size).tolist(),
+                      region_pixels=brush.tolist(), region_points=act.pixels_to_world(cam, brush, 3, p.size).tolist(),
+                      region_camera=act.camera_dict(cam))
+    fin = act.finalize_edit(e, p.model, prep.frame, 1, fps=30.0)
+    assert fin.obj["camera"] == e.region_camera and len(fin.obj["region"]) == 4
+    assert len(fin.lifted) == 3                              # the pixel in the sky above the tank is left out
+    from liquidctl.edit import velocity_region
+
+    edit = act.check_edit(fin.obj, p.model, 1)
+    assert np.allclose(velocity_region(edit, p.model, prep.x, 0, "t").numpy(), fin.lifted, atol=1e-5)
+    # the arrow lies in the view plane through the region's centroid, measured there
+    a, b = fin.arrow
+    fwd = cam.basis()[2]
+    assert abs(np.dot(b - a, fwd)) < 1e-9 and abs(np.dot(a - fin.lifted.mean(0), fwd)) < 1e-9
+    assert np.allclose(project(cam, fin.arrow), [start, end], atol=1e-4)
+    e.region_pixels = [brush[3].tolist()]                    # only the sky: refused with a message
+    with pytest.raises(act.GuiInputError, match="brush on the liquid"):
+        act.finalize_edit(e, p.model, prep.frame, 1)

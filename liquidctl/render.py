@@ -18,11 +18,14 @@ Conventions
 Open3D pitfalls handled here
 ----------------------------
 * Destroying an ``OffscreenRenderer`` that still holds geometry aborts the
-  process (Filament ``PreconditionPanic``), and creating many renderers leaks
-  memory.  Renderers are therefore pooled per image size for the whole
-  process and never destroyed; a :class:`FrameRenderer` borrows one and
-  rebuilds the scene when another :class:`FrameRenderer` used it last.  The
-  pool is not thread safe: render from one thread.
+  process (Filament ``PreconditionPanic``), and so does destroying one, even
+  emptied, while a second one exists (also at the interpreter's exit: a
+  process that had rendered two image sizes died with SIGABRT after its
+  work).  Creating many renderers leaks memory.  So one renderer lives at a
+  time, kept for the whole process: a :class:`FrameRenderer` borrows it and
+  rebuilds the scene when another :class:`FrameRenderer` used it last, and a
+  new image size replaces it (emptied first).  Not thread safe: render from
+  one thread.
 * ``OffscreenRenderer.setup_camera(fov, center, eye, up)`` derives the far
   plane from the scene bounding box *and the previous camera position*, which
   can clip everything on the first frame.  The projection is set explicitly
@@ -115,29 +118,33 @@ def _as3(x: np.ndarray, z: float = 0.0) -> np.ndarray:
 # Open3D plumbing
 # --------------------------------------------------------------------------
 
-_POOL: dict[tuple[int, int], dict] = {}
+_SLOT: dict = {"size": None, "renderer": None, "owner": None}
 
 
 def _offscreen(width: int, height: int) -> dict:
-    """The process-wide pooled renderer for one image size.
+    """The process's one renderer, made ``width`` × ``height`` pixels.
 
-    Returns a dict ``{"renderer": OffscreenRenderer, "owner": object|None}``.
-    Renderers are never destroyed (see the module docstring).
+    Returns the slot ``{"size": (w, h), "renderer": OffscreenRenderer, "owner": object|None}``;
+    a different size than the last call's empties and replaces the renderer (its owner, if any,
+    rebuilds its scene when it draws next). See the module docstring.
     """
     key = (int(width), int(height))
-    slot = _POOL.get(key)
-    if slot is None:
+    if _SLOT["size"] != key:
+        import gc
+
         import open3d as o3d
         from open3d.visualization import rendering
 
+        if _SLOT["renderer"] is not None:
+            _SLOT["renderer"].scene.clear_geometry()
+            _SLOT.update(renderer=None, size=None, owner=None)
+            gc.collect()                 # the old one is gone before the new one exists
         # Open3D's start-up notes (a GLFW warning with no X server) and Filament's engine banner go
         # to stdout, which is the program's own: keep Open3D's errors, drop the banner
         o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
         with _quiet_stdout():
-            r = rendering.OffscreenRenderer(key[0], key[1])
-        slot = {"renderer": r, "owner": None}
-        _POOL[key] = slot
-    return slot
+            _SLOT.update(renderer=rendering.OffscreenRenderer(key[0], key[1]), size=key, owner=None)
+    return _SLOT
 
 
 @contextlib.contextmanager
@@ -188,10 +195,9 @@ def _apply_camera(renderer, camera: Camera, near: float, far: float) -> None:
 
 
 def _renderer_size(renderer) -> tuple[int, int]:
-    for (w, h), slot in _POOL.items():
-        if slot["renderer"] is renderer:
-            return (w, h)
-    raise ValueError("not a pooled renderer")
+    if _SLOT["renderer"] is not renderer:
+        raise ValueError("not the pooled renderer")
+    return _SLOT["size"]
 
 
 def _near_far(camera: Camera, pts: np.ndarray) -> tuple[float, float]:
@@ -301,11 +307,15 @@ class FrameRenderer:
         self.show_box = show_box
         self.speed_max = speed_max
         self._solid = self._checked_solid(solid_mesh)
-        self._slot = _offscreen(self.width, self.height)
         pts = [box_corners(np.append(self.size, 0.0) if dim == 2 else self.size)]
         if self._solid is not None and len(self._solid[0]):
             pts.append(self._solid[0])
         self._near, self._far = _near_far(self.camera, np.concatenate(pts, 0))
+
+    @property
+    def _slot(self) -> dict:
+        """The shared renderer's slot (this renderer's scene while ``owner`` is self)."""
+        return _SLOT
 
     def _checked_solid(self, mesh):
         if mesh is None:
@@ -437,7 +447,7 @@ class FrameRenderer:
             v = np.asarray(v, dtype=np.float64)
             if v.shape != x.shape:
                 raise ValueError(f"v must have shape {x.shape}, got {v.shape}")
-        if self._slot["owner"] is not self:
+        if _offscreen(self.width, self.height)["owner"] is not self:
             self._setup_static()
         r = self._slot["renderer"]
         sc = r.scene

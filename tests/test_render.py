@@ -237,6 +237,32 @@ def test_shared_renderer_rebuilds_scene(blob3d):
     assert np.ptp(px) < 30 and not is_blue(px[None, None])[0, 0]
 
 
+def test_two_image_sizes_in_one_process_exit_cleanly():
+    """A process that renders at two sizes, and goes back to the first, exits 0 (it died with SIGABRT
+    at exit when two Open3D renderers existed) and draws the first size's frame as before."""
+    import subprocess
+
+    code = (
+        "import numpy as np, sys\n"
+        "from liquidctl import render as R\n"
+        "x = np.random.default_rng(0).random((200, 3)) * 0.5 + 0.25\n"
+        "a = R.FrameRenderer(3, [1.0, 1.0, 1.0], mode='particles', width=96, height=64)\n"
+        "first = a.render(x)\n"
+        "with R.FrameRenderer(2, [1.0, 1.0], mode='particles', width=64, height=48) as b:\n"
+        "    small = b.render(x[:, :2])\n"
+        "again = a.render(x)\n"
+        "a.close()\n"
+        "changed = (np.abs(first.astype(int) - again.astype(int)).max(-1) > 30).mean()\n"
+        "assert small.shape == (48, 64, 3) and first.shape == (64, 96, 3) and changed < 0.01, changed\n"
+        "assert (first.max(-1) > 100).sum() > 20\n"
+        "print('drawn')\n"
+    )
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    run = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0 and "drawn" in run.stdout, run.stderr[-2000:]
+    assert "Precondition" not in run.stderr
+
+
 def test_render_2d_frame():
     size = np.array([2.0, 1.0])
     n = (64, 32)

@@ -40,7 +40,10 @@ def simulate(scene: Scene, out: Path, device: str = "cpu", resume: bool = False,
 
     With ``resume`` an existing, incomplete sequence of the same scene
     continues from its last written frame; the frames are identical to those
-    of an uninterrupted run. ``progress(i, stats)`` is called per frame.
+    of an uninterrupted run. A scene that differs only in ``frames`` sets the
+    sequence's length: more frames extend a finished run (the frames on disk
+    stay, the new ones are those an uninterrupted longer run makes), fewer
+    than are written are refused. ``progress(i, stats)`` is called per frame.
     """
     out = Path(out)
     model = scene.model(device)
@@ -48,10 +51,17 @@ def simulate(scene: Scene, out: Path, device: str = "cpu", resume: bool = False,
         _remove_torn_temporaries(out)
         seq = Sequence.open(out)
         m = seq.manifest
-        if m["scene"] != scene.raw or m["grid_shape"] != list(scene.shape):
+        if _without_frames(m["scene"]) != _without_frames(scene.raw) or m["grid_shape"] != list(scene.shape):
             raise SequenceError(out, "scene", "the sequence was made from a different scene; cannot resume it "
                                               f"({scene_difference(m['scene'], scene.raw)})")
         start = seq.frames_written
+        if scene.frames != m["frames"]:
+            if scene.frames < start:
+                raise SequenceError(out, "frames", f"the sequence has {start} frames written; {scene.frames} "
+                                                   f"frames would drop the last {start - scene.frames} (nothing changed; "
+                                                   "simulate a shorter run into a new --out)")
+            m.update(frames=scene.frames, scene=scene.raw, complete=start >= scene.frames)
+            seq.save_manifest()
         if start == 0:
             state = seed_particles(scene, device)
         else:
@@ -76,6 +86,10 @@ def simulate(scene: Scene, out: Path, device: str = "cpu", resume: bool = False,
         if progress is not None:
             progress(i, stats)
     return seq
+
+
+def _without_frames(raw: dict) -> dict:
+    return {k: v for k, v in raw.items() if k != "frames"}
 
 
 def _remove_torn_temporaries(out: Path) -> None:

@@ -115,6 +115,27 @@ def test_resume_after_interruption_gives_identical_frames(tmp_path):
         assert np.array_equal(full.read_frame(i)["v"], part.read_frame(i)["v"]), f"frame {i}"
 
 
+def test_resume_with_more_frames_extends_a_finished_run(tmp_path):
+    """--resume with a larger --frames goes on from a finished run's last frame: the frames are those
+    of one longer run; fewer frames than are written are refused and change nothing."""
+    simulate(load_scene("dam2d").with_resolution(16).with_frames(6), tmp_path / "long")
+    short = tmp_path / "short"
+    args = ("simulate", "dam2d", "--resolution", "16", "--out", short)
+    assert cli(*args, "--frames", "3")[0] == 0
+    rc, out, err = cli(*args, "--frames", "6", "--resume")
+    assert rc == 0, err
+    assert "resumed at frame 3; 3 simulated" in out
+    long, ext = Sequence.open(tmp_path / "long"), Sequence.open(short, require_complete=True)
+    assert ext.manifest["frames"] == 6 and ext.manifest["scene"] == long.manifest["scene"]
+    for i in range(6):
+        assert np.array_equal(long.read_frame(i)["x"], ext.read_frame(i)["x"]), f"frame {i}"
+        assert np.array_equal(long.read_frame(i)["v"], ext.read_frame(i)["v"]), f"frame {i}"
+    before = (short / "manifest.json").read_bytes()
+    rc, out, err = cli(*args, "--frames", "4", "--resume")
+    assert rc == 2 and err.count("\n") == 1 and "frames" in err and "6 frames written" in err, err
+    assert (short / "manifest.json").read_bytes() == before
+
+
 def test_sequence_files_honour_the_umask(tmp_path):
     """Atomic writes go through mkstemp (0600); the published files get the umask's permissions."""
     old = os.umask(0o022)

@@ -30,7 +30,7 @@ class EditParams:
     w_l: float = 0.1            # eq. 9 weight
     w_a: float = 1e-3           # axis regularisation (not in the paper; keeps far liquid still)
     n_a: int = 10               # Euler steps of D⁻¹
-    n_bases: int = 10           # cap on force bases
+    n_bases: int = 20           # cap on force bases (§7: one per grid spacing of sketch; 10 starved long strokes)
     window: int = 50            # w of §5.1
     open_cells: float = 3.0     # radius of the opening of §4 (cells; 0: none): thinner liquid is no main body
     ramp_slope: float = 1.0     # F'(1) of §5.1

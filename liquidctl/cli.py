@@ -11,13 +11,14 @@ import signal
 import sys
 from pathlib import Path
 
-from sim.flip import SimulationError
-from sim.scene import SceneError, builtin_description, builtin_grid, builtin_names, load_scene
+# no torch at import: `liquidctl -h`, `scenes` and a bad flag answer without loading it (each
+# command imports what it needs)
+from sim.builtins import builtin_description, builtin_grid, builtin_names
+from sim.errors import SceneError, SimulationError
 from sim.sequence import Sequence, SequenceError, frame_name
 
-from .errors import InputError, Terminated
+from .errors import InputError, PatchError, SessionError, Terminated
 from .outputs import OutputError, check_out
-from .session import SessionError
 
 MAX_IMAGE = 8192            # --width / --height, pixels (the offscreen renderer's buffers)
 
@@ -58,6 +59,8 @@ def cmd_simulate(args) -> int:
     import time
 
     import torch
+
+    from sim.scene import load_scene
 
     from .simulate import simulate
 
@@ -324,7 +327,7 @@ def render_camera(args, dim: int, given: dict):
     """The camera of ``render``: the --camera object ``given`` (as in sessions) and/or --eye/--target/
     --up/--fov over it, or None for the default view (see README). Its size is --width × --height."""
     from .camera import Camera
-    from .session import SessionError, _camera
+    from .session import _camera
 
     given = dict(given)
     for key, flag in (("eye", args.eye), ("target", args.target), ("up", args.up)):
@@ -441,6 +444,8 @@ def cmd_edit(args) -> int:
 
 
 def cmd_import(args) -> int:
+    from sim.scene import load_scene
+
     from .cache_import import import_cache, list_frames
 
     scene = load_scene(args.scene)
@@ -628,8 +633,6 @@ def _on_signal(signum, frame):
 
 
 def main(argv=None) -> int:
-    from .patches import PatchError
-
     parser = build_parser()
     args = parser.parse_args(argv)
     in_main = __name__ == "__main__" or argv is None

@@ -22,18 +22,11 @@ import numpy as np
 import torch
 
 from .controls import Control
+from .errors import PatchError
 
 __all__ = ["FORMATS", "PatchError", "cotan_laplacian", "load_patch", "patch_control", "read_mesh"]
 
 FORMATS = (".obj", ".ply", ".stl")
-
-
-class PatchError(ValueError):
-    """A mesh patch that cannot be used; one line naming the file."""
-
-    def __init__(self, path, message: str):
-        self.path, self.message = str(path), message
-        super().__init__(f"{path}: {message}")
 
 
 def _transform(path, transform) -> np.ndarray:

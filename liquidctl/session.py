@@ -15,6 +15,7 @@ import torch
 
 from sim.flip import Model
 
+from .errors import SessionError
 from .keyframe import EditParams
 
 TARGETS = ("free_surface", "boundary", "medial")
@@ -38,12 +39,6 @@ COMMON_KEYS = {"frame", "kind", "params"}
 SOLVED_KEYS = {"solution"}     # a velocity edit has no solve, so no solution
 MAX_IMAGE = 16384              # camera width/height, pixels
 STROKE_BYTES = 32              # per pair of control samples: the dense neighbour search of eq. 9
-
-
-class SessionError(ValueError):
-    def __init__(self, source, where: str, message: str):
-        self.source, self.where, self.message = str(source), where, message
-        super().__init__(f"{source}: {where}: {message}")
 
 
 @dataclass

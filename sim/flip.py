@@ -27,6 +27,7 @@ from typing import Callable, Sequence
 import torch
 
 from .density import cap_shift, density_displacement, density_error, density_ratio
+from .errors import SimulationError
 from .extrapolate import extrapolate_faces
 from .grid import Grid
 from .levelset import fill_enclosed_air, particle_levelset
@@ -310,11 +311,6 @@ def _faces_touching(fluid: torch.Tensor) -> list[torch.Tensor]:
         m.narrow(a, 1, n).logical_or_(fluid)
         out.append(m)
     return out
-
-
-class SimulationError(RuntimeError):
-    """A run that cannot go on: its liquid's velocity is no longer finite, or so fast that one frame
-    would need more than the allowed sub-steps (an instability; the frames written before are kept)."""
 
 
 def _speed(model: Model, state: State) -> float:

@@ -10,11 +10,12 @@ import itertools
 import math
 import tomllib
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 
 import torch
 
+from .builtins import builtin_names, builtin_text
+from .errors import SceneError
 from .flip import Model, Params, State
 from .grid import Grid
 from .limits import MAX_SUBSTEPS, memory_problem
@@ -37,14 +38,6 @@ MAX_FRAMES = 100_000
 FPS_RANGE = (1.0, 1000.0)
 CFL_RANGE = (0.01, 10.0)
 MAX_GRAVITY = 1000.0          # m/s² per component (about 100 g)
-
-
-class SceneError(ValueError):
-    """Bad scene input: ``source`` (file or scene name), ``fieldname`` and what is wrong."""
-
-    def __init__(self, source: str, fieldname: str, message: str):
-        self.source, self.fieldname, self.message = source, fieldname, message
-        super().__init__(f"{source}: {fieldname}: {message}")
 
 
 @dataclass
@@ -98,25 +91,6 @@ class Scene:
         return parse_scene(raw, self.name)
 
 
-def builtin_names() -> list[str]:
-    return sorted(p.name[:-5] for p in resources.files("sim.scenes").iterdir() if p.name.endswith(".toml"))
-
-
-def builtin_description(name: str) -> str:
-    text = resources.files("sim.scenes").joinpath(f"{name}.toml").read_text()
-    first = text.splitlines()[0] if text else ""
-    return first.lstrip("# ").strip()
-
-
-def builtin_grid(name: str) -> tuple[int, ...]:
-    """The grid (cells per axis) a built-in scene's file gives, without validating the whole scene
-    (which at the paper's grids may need more memory than this machine has)."""
-    raw = tomllib.loads(resources.files("sim.scenes").joinpath(f"{name}.toml").read_text())
-    size = raw["size"]
-    dx = raw["dx"] if "dx" in raw else max(size) / raw["resolution"]
-    return tuple(round(s / dx) for s in size)
-
-
 def load_scene(spec: str, resolution: int | None = None, frames: int | None = None) -> Scene:
     """A built-in scene by name, or a TOML file by path; ``resolution`` (cells along the longest axis)
     and ``frames`` override the file's before it is validated, so a scene whose own grid would not fit
@@ -126,7 +100,7 @@ def load_scene(spec: str, resolution: int | None = None, frames: int | None = No
     like one (``liquidctl simulate tank2d --out tank2d``) does not hide it."""
     path = Path(spec)
     if spec in builtin_names() and not path.is_file():
-        text = resources.files("sim.scenes").joinpath(f"{spec}.toml").read_text()
+        text = builtin_text(spec)
         source = spec
     elif path.suffix == ".toml" or path.exists():
         if not path.is_file():

@@ -7,7 +7,8 @@ import pytest
 
 from liquidctl import reproduce as rp
 from liquidctl.cli import main
-from sim.scene import builtin_grid, load_scene
+from sim.builtins import builtin_grid
+from sim.scene import load_scene
 from sim.sequence import Sequence
 
 # the paper's Table 1 grids, vertical axis last, and ours (y up)

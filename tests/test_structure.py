@@ -108,3 +108,16 @@ def test_layers_import_downward_only(pkg):
     up = sorted((m, t) for m, targets in graph.items() if m.split(".")[0] == pkg for t in targets
                 if LAYER[t.split(".")[0]] > LAYER[pkg] and (m, t) not in ENTRY_POINTS)
     assert not up, f"{pkg} imports from a layer above it: {up}"
+
+
+def test_the_command_line_starts_without_torch():
+    """``liquidctl -h``, ``scenes`` and a bad flag answer without loading torch (about 1.5 s of a
+    2-core machine's start-up): the CLI module imports only torch-free modules at its top."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom liquidctl.cli import main\nrc = main(['scenes'])\n"
+            "assert rc == 0 and 'torch' not in sys.modules, sorted(m for m in sys.modules if 'torch' in m)[:3]\n")
+    run = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr[-1500:]
+    assert "washer" in run.stdout and "dam3d" in run.stdout

@@ -61,7 +61,7 @@ def test_installed_wheel_lists_and_loads_builtin_scenes(wheel, tmp_path):
     # venv's site-packages, the project only from the installed wheel; run from outside the source tree
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(target), sysconfig.get_paths()["purelib"]]))
     code = ("import sys, liquidctl, sim\n"
-            "from sim.scene import builtin_names, load_scene\n"
+            "from sim.builtins import builtin_names\nfrom sim.scene import load_scene\n"
             f"assert liquidctl.__file__.startswith({str(target)!r}), liquidctl.__file__\n"
             "names = builtin_names()\n"
             # at 32 cells: the paper's scenes at their own grids need more memory than a test machine has

@@ -462,7 +462,8 @@ def begin_edit(state: EditorState, pixel, point, camera: dict | None) -> bool:
     if kind == "velocity" and old is not None and old.kind == "velocity" and old.frame == e.frame \
             and old.region_points and not old.drawing:
         # the arrow of a brushed region (a new arrow on it keeps it too)
-        e.region_pixels, e.region_points, e.region_camera = old.region_pixels, old.region_points, old.region_camera
+        e.region_pixels, e.region_points = list(old.region_pixels), list(old.region_points)
+        e.region_camera = old.region_camera
     _replace_edit(state, e)
     return True
 

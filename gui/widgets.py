@@ -173,7 +173,7 @@ class Panel:
         f = self.strip.frame
         x, _, w, h = frame = self.strip_frame()
         key = (self._strip_what, f.x, f.width, frame)
-        if key == self._strip_key or f.width <= 0 or w <= 0:
+        if key == self._strip_key or f.width <= 0 or w <= 0 or h <= 0:
             return
         self._strip_key = key
         img = np.zeros((h, f.width, 4), np.uint8)

@@ -68,8 +68,12 @@ def cmd_simulate(args) -> int:
         raise InputError(f"--resolution: must be >= 2, got {args.resolution}")
     if args.frames is not None and args.frames < 1:
         raise InputError(f"--frames: must be >= 1, got {args.frames}")
+    resuming = args.resume and (Path(args.out) / "manifest.json").exists()
+    frames = args.frames
+    if resuming and frames is None:          # the run's own length: only an explicit --frames changes it
+        frames = Sequence.open(args.out).manifest["frames"]
     # the overrides apply before the scene is validated: a built-in at the paper's grid may not fit here
-    scene = load_scene(args.scene, args.resolution, args.frames)
+    scene = load_scene(args.scene, args.resolution, frames)
     check_device(args.device)
     check_out(args.out)
     from sim.scene import seed_particles
@@ -77,9 +81,7 @@ def cmd_simulate(args) -> int:
     print(f"{scene.name}: {scene.dim}D grid {'x'.join(map(str, scene.shape))} "
           f"({int(torch.tensor(scene.shape).prod())} cells, dx {scene.dx:g} m), "
           f"{n} particles, {scene.frames} frames at {scene.fps:g} fps")
-    start = 0
-    if args.resume and (Path(args.out) / "manifest.json").exists():
-        start = Sequence.open(args.out).frames_written
+    start = Sequence.open(args.out).frames_written if resuming else 0
     bar = _progress_bar(scene.frames, start, scene.name)
     t0 = time.perf_counter()
     iters, secs = [], []
@@ -91,8 +93,10 @@ def cmd_simulate(args) -> int:
             secs.append(st["seconds"])
         bar.set_postfix(s_per_frame=f"{st['seconds']:.2f}", cg=max(st["pressure_iterations"], default=0))
 
-    simulate(scene, Path(args.out), args.device, args.resume, progress)
-    bar.close()
+    try:
+        simulate(scene, Path(args.out), args.device, args.resume, progress)
+    finally:                                 # a refusal's one line comes after a closed bar
+        bar.close()
     mean_it = sum(iters) / len(iters) if iters else 0
     spf = sum(secs) / len(secs) if secs else 0
     done = scene.frames - start

@@ -55,13 +55,10 @@ def simulate(scene: Scene, out: Path, device: str = "cpu", resume: bool = False,
             raise SequenceError(out, "scene", "the sequence was made from a different scene; cannot resume it "
                                               f"({scene_difference(m['scene'], scene.raw)})")
         start = seq.frames_written
-        if scene.frames != m["frames"]:
-            if scene.frames < start:
-                raise SequenceError(out, "frames", f"the sequence has {start} frames written; {scene.frames} "
-                                                   f"frames would drop the last {start - scene.frames} (nothing changed; "
-                                                   "simulate a shorter run into a new --out)")
-            m.update(frames=scene.frames, scene=scene.raw, complete=start >= scene.frames)
-            seq.save_manifest()
+        if scene.frames < start:
+            raise SequenceError(out, "frames", f"the sequence has {start} frames written; {scene.frames} "
+                                               f"frames would drop the last {start - scene.frames} (nothing changed; "
+                                               "simulate a shorter run into a new --out)")
         if start == 0:
             state = seed_particles(scene, device)
         else:
@@ -69,6 +66,9 @@ def simulate(scene: Scene, out: Path, device: str = "cpu", resume: bool = False,
             if scene.has_ids and state.id is None:
                 raise SequenceError(out, "id", "the scene has sources or sinks but the sequence's frames carry "
                                                "no particle ids; cannot resume it")
+        if scene.frames != m["frames"]:          # only once the resume is known to go ahead
+            m.update(frames=scene.frames, scene=scene.raw, complete=start >= scene.frames)
+            seq.save_manifest()
     else:
         seq = Sequence.create(out, scene_manifest(scene, device))
         start = 0

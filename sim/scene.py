@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from .builtins import builtin_names, builtin_text
+from .builtins import builtin_description, builtin_grid, builtin_names, builtin_text  # noqa: F401 (also from here)
 from .errors import SceneError
 from .flip import Model, Params, State
 from .grid import Grid

@@ -134,6 +134,16 @@ def test_resume_with_more_frames_extends_a_finished_run(tmp_path):
     rc, out, err = cli(*args, "--frames", "4", "--resume")
     assert rc == 2 and err.count("\n") == 1 and "frames" in err and "6 frames written" in err, err
     assert (short / "manifest.json").read_bytes() == before
+    # without --frames a resume keeps the run's own length (not the scene file's 60 frames)
+    rc, out, err = cli(*args, "--resume")
+    assert rc == 0 and "6 frames" in out, err
+    assert (short / "manifest.json").read_bytes() == before
+    # a resume that is refused after the length check leaves the manifest as it was
+    last = short / "frames" / "000005.npz"
+    last.write_bytes(b"not an npz")
+    rc, out, err = cli(*args, "--frames", "8", "--resume")
+    assert rc == 2 and err.count("\n") == 1 and "000005" in err, err
+    assert (short / "manifest.json").read_bytes() == before
 
 
 def test_sequence_files_honour_the_umask(tmp_path):

@@ -262,7 +262,14 @@ def map_warp(u: list[torch.Tensor], x: torch.Tensor, steps: int, grid: Grid, fra
         return cs, si, cells, torch.minimum(si.floor().long(), torch.tensor(cells, device=x.device) - 1)
 
     fine_cell = torch.minimum(fine_si.floor().long(), torch.tensor(fine_cells, device=x.device) - 1)
-    if 3 * int(_nodes_around(fine_cell, fine_cells).sum()) > x.shape[0]:
+    # the nodes around the occupied cells are at least as many as those cells (each cell's lowest
+    # corner is its own), so counting the cells first settles a small set (a preview) without the
+    # node set's max-pools over the whole lattice; the decision is the same
+    flat = fine_cell[:, 0]
+    for a in range(1, d):
+        flat = flat * fine_cells[a] + fine_cell[:, a]
+    if 3 * int(torch.unique(flat).numel()) > x.shape[0] or \
+            3 * int(_nodes_around(fine_cell, fine_cells).sum()) > x.shape[0]:
         return integrate(u, x, steps, grid, fraction)
     shape = [c + 1 for c in fine_cells]
     fine_coords = [_lattice(k, 1, x.dtype, x.device) for k in n]

@@ -127,6 +127,17 @@ def test_few_particles_take_rk4_bit_for_bit():
     assert torch.equal(map_warp(u, x, 10, g), integrate(u, x, 10, g))
 
 
+def test_occupied_cells_bound_the_map_nodes_from_below():
+    """map_warp settles small sets by their occupied cells before building the node set: that holds
+    only if the nodes around any set of cells are at least as many as the cells."""
+    g = torch.Generator().manual_seed(3)
+    shape = [9, 7, 8]
+    for n in (1, 5, 60, 400, 504):
+        cells = torch.stack([torch.randint(0, k, (n,), generator=g) for k in shape], 1)
+        distinct = torch.unique(cells, dim=0).shape[0]
+        assert int(deform._nodes_around(cells, shape).sum()) >= distinct
+
+
 def test_2d_frames_are_integrated_directly():
     g = Grid((N, N), 1.0 / N)
     x = _frame(g)

@@ -568,12 +568,7 @@ def extend_edit(state: EditorState, pixel, point, min_px: float = 2.0) -> bool:
     if e is None or not e.drawing:
         return False
     if e.brushing:
-        last = e.region_pixels[-1]
-        if np.hypot(pixel[0] - last[0], pixel[1] - last[1]) < min_px:
-            return False
-        e.region_pixels.append([float(pixel[0]), float(pixel[1])])
-        e.region_points.append([float(c) for c in point])
-        return True
+        return _append_if_moved(e.region_pixels, e.region_points, pixel, point, min_px)
     if e.kind in ARROW_TOOLS:            # a drag or arrow is its start and where the mouse is now
         if len(e.pixels) == 1:
             e.pixels.append(None)
@@ -581,11 +576,16 @@ def extend_edit(state: EditorState, pixel, point, min_px: float = 2.0) -> bool:
         e.pixels[1] = [float(pixel[0]), float(pixel[1])]
         e.points[1] = [float(c) for c in point]
         return True
-    last = e.pixels[-1]
+    return _append_if_moved(e.pixels, e.points, pixel, point, min_px)
+
+
+def _append_if_moved(pixels: list, points: list, pixel, point, min_px: float) -> bool:
+    """Add a sample to a polyline (pixels and their world points) once the mouse moved ``min_px``."""
+    last = pixels[-1]
     if np.hypot(pixel[0] - last[0], pixel[1] - last[1]) < min_px:
         return False
-    e.pixels.append([float(pixel[0]), float(pixel[1])])
-    e.points.append([float(c) for c in point])
+    pixels.append([float(pixel[0]), float(pixel[1])])
+    points.append([float(c) for c in point])
     return True
 
 

@@ -173,13 +173,18 @@ def test_restore_param_reaches_stroke_edits_without_resolving(tank):
     assert S.set_param(st, "f0", 0.8) and e.revision == rev + 1           # a solve param: solve again
 
 
-def test_3d_velocity_arrow_is_lifted_to_the_liquid(tmp_path):
-    seq = tmp_path / "t3"
+@pytest.fixture(scope="module")
+def tank3d(tmp_path_factory, one_thread):
+    """A 12-cell 3D tank's frame 0, preprocessed, and a camera on it: (project, camera, prepared)."""
+    seq = tmp_path_factory.mktemp("gvel3") / "t3"
     simulate(load_scene("tank3d").with_resolution(12).with_frames(1), seq)
     p = act.project(seq)
-    cam = default_camera(3, p.size, 320, 240)
     x, v = p.frame_xv(0)
-    prep = act.prepare(p.model, x, v=v)
+    return p, default_camera(3, p.size, 320, 240), act.prepare(p.model, x, v=v)
+
+
+def test_3d_velocity_arrow_is_lifted_to_the_liquid(tank3d):
+    p, cam, prep = tank3d
     start, end = project(cam, np.array([[0.5, 0.3, 0.9], [0.6, 0.45, 0.9]]))   # front face, below its top
     e = S.PendingEdit("velocity", None, 0, act.camera_dict(cam), pixels=[start.tolist(), end.tolist()],
                       points=act.pixels_to_world(cam, [start, end], 3, p.size).tolist())
@@ -254,13 +259,8 @@ def test_a_brushed_region_is_the_region_of_the_arrow_drawn_next(tank):
     assert arrow(st, cam, [0.4, 0.2], [0.45, 0.3]) and st.edit.region_points == []
 
 
-def test_3d_brushed_region_is_lifted_as_liquidctl_edit_lifts_it(tmp_path):
-    seq = tmp_path / "t3"
-    simulate(load_scene("tank3d").with_resolution(12).with_frames(1), seq)
-    p = act.project(seq)
-    cam = default_camera(3, p.size, 320, 240)
-    x, v = p.frame_xv(0)
-    prep = act.prepare(p.model, x, v=v)
+def test_3d_brushed_region_is_lifted_as_liquidctl_edit_lifts_it(tank3d):
+    p, cam, prep = tank3d
     brush = project(cam, np.array([[0.3, 0.3, 0.9], [0.5, 0.3, 0.9], [0.7, 0.3, 0.9], [0.5, 0.95, 0.5]]))
     start, end = project(cam, np.array([[0.5, 0.1, 0.9], [0.5, 0.2, 0.9]]))
     e = S.PendingEdit("velocity", None, 0, act.camera_dict(cam), pixels=[start.tolist(), end.tolist()],

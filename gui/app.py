@@ -241,7 +241,7 @@ def main(target: str | None = None, session_path: str | None = None) -> int:
 
         from .xdisplay import reachable
 
-        if reachable(os.environ["DISPLAY"]) is False:         # Open3D would run on headless, with no window
+        if reachable(os.environ["DISPLAY"], patience_s=5.0) is False:   # Open3D would run headless, with no window
             raise InputError(f"gui: cannot open the display DISPLAY={os.environ['DISPLAY']}: is its X server "
                              "running? (headless: xvfb-run -a -s '-screen 0 1280x800x24' liquidctl gui ...)")
     _warm_up()

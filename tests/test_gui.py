@@ -13,6 +13,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -421,7 +422,7 @@ def xvfb(_xserver):
     from gui.xdisplay import reachable
 
     proc = _xserver["proc"]
-    if proc is None or proc.poll() is not None or reachable(_xserver["display"]) is False:
+    if proc is None or proc.poll() is not None or reachable(_xserver["display"], patience_s=5.0) is False:
         if proc is not None and proc.poll() is None:
             proc.kill()
             proc.wait(10)
@@ -978,3 +979,15 @@ def test_window_patch_tool_and_open_dialog(tmp_path, xvfb, windows):
     win.key("ctrl+q")
     assert win.close() == 0
     assert "Traceback" not in win.err_path.read_text()
+
+
+def test_display_check_keeps_asking_for_its_patience():
+    """The editor asks for its display for a while before saying it is not there (a starved Xvfb can
+    refuse a connection for a moment): an unserved display is False only after the patience."""
+    from gui.xdisplay import reachable
+
+    t0 = time.monotonic()
+    got = reachable(":4093", patience_s=0.4)
+    if got is None:
+        pytest.skip("no libX11 to ask")
+    assert got is False and time.monotonic() - t0 >= 0.4

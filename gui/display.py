@@ -195,8 +195,10 @@ class Display:
         if arrow is not None:
             a, b = arrow[0][:st.dim], arrow[1][:st.dim]
             out.append((sv.arrow(a, b, st.dim, st.size, color, view_dir), "stroke"))
-        region = (e.lifted if solved and e.lifted is not None else e.region_points) if e.region_points else \
-            [arrow[0]] if arrow is not None else []
+        if e.region_points:                  # brushed: its points, lifted to the liquid once checked
+            region = e.lifted if solved and e.lifted is not None else e.region_points
+        else:                                # the press point
+            region = [] if arrow is None else [arrow[0]]
         region = [np.asarray(p, np.float64)[:st.dim] for p in region]
         r = float(e.params.get("radius", 3.0)) * act.project(st.root).model.grid.dx
         if len(region) >= 2:

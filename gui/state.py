@@ -448,11 +448,8 @@ def begin_edit(state: EditorState, pixel, point, camera: dict | None) -> bool:
     """Mouse down with a drawing tool: start a new edit at the current frame."""
     if state.tool not in STROKE_TOOLS and state.tool not in ARROW_TOOLS:
         return False
-    if not state.loaded:
-        return refuse(state, f"{TOOL_LABELS[state.tool]}: no frame loaded")
-    if state.busy:
-        return refuse(state, f"Busy ({state.busy}): wait or cancel before editing")
-    state.playing = False
+    if not _may_begin(state, TOOL_LABELS[state.tool]):
+        return False
     kind = state.tool if state.tool in ARROW_TOOLS else "stroke"
     e = PendingEdit(kind, None if kind != "stroke" else state.tool, state.frame, camera,
                     params=dict(state.params))
@@ -471,18 +468,23 @@ def begin_edit(state: EditorState, pixel, point, camera: dict | None) -> bool:
 def begin_region(state: EditorState, pixel, point, camera: dict | None) -> bool:
     """Shift+press with the velocity tool: start brushing a velocity edit's region on the current frame
     (a new edit, without an arrow until one is drawn)."""
-    if state.tool != "velocity":
+    if state.tool != "velocity" or not _may_begin(state, "Velocity region"):
         return False
-    if not state.loaded:
-        return refuse(state, "Velocity region: no frame loaded")
-    if state.busy:
-        return refuse(state, f"Busy ({state.busy}): wait or cancel before editing")
-    state.playing = False
     e = PendingEdit("velocity", None, state.frame, None, params=dict(state.params), brushing=True,
                     region_camera=camera)
     e.region_pixels.append([float(pixel[0]), float(pixel[1])])
     e.region_points.append([float(c) for c in point])
     _replace_edit(state, e)
+    return True
+
+
+def _may_begin(state: EditorState, label: str) -> bool:
+    """Whether a new edit may start now (a frame loaded, no job in the way); pauses playback if so."""
+    if not state.loaded:
+        return refuse(state, f"{label}: no frame loaded")
+    if state.busy:
+        return refuse(state, f"Busy ({state.busy}): wait or cancel before editing")
+    state.playing = False
     return True
 
 

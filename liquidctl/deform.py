@@ -265,10 +265,7 @@ def map_warp(u: list[torch.Tensor], x: torch.Tensor, steps: int, grid: Grid, fra
     # the nodes around the occupied cells are at least as many as those cells (each cell's lowest
     # corner is its own), so counting the cells first settles a small set (a preview) without the
     # node set's max-pools over the whole lattice; the decision is the same
-    flat = fine_cell[:, 0]
-    for a in range(1, d):
-        flat = flat * fine_cells[a] + fine_cell[:, a]
-    if 3 * int(torch.unique(flat).numel()) > x.shape[0] or \
+    if 3 * int(torch.unique(_flat_index(fine_cell, fine_cells)).numel()) > x.shape[0] or \
             3 * int(_nodes_around(fine_cell, fine_cells).sum()) > x.shape[0]:
         return integrate(u, x, steps, grid, fraction)
     shape = [c + 1 for c in fine_cells]
@@ -296,9 +293,7 @@ def map_warp(u: list[torch.Tensor], x: torch.Tensor, steps: int, grid: Grid, fra
             D[(slice(None),) + at] = ((integrate(u, p, steps, grid, fraction) - p) / h).T
             have[at] = True
         Dc, seen_c = D[(slice(None),) + ix], have[ix]
-        flat = cell[:, 0]
-        for a in range(1, d):
-            flat = flat * cells[a] + cell[:, a]
+        flat = _flat_index(cell, cells)
         t = si - cell                                                   # (P, d) position in the cell
         bound = torch.zeros(left.shape, dtype=x.dtype, device=x.device)
         for a in range(d):
@@ -335,21 +330,25 @@ def _coarse_flow_ok(V: torch.Tensor, Dc: torch.Tensor, fine_coords: list, cs: li
                                     indexing="ij"), -1)            # the fine nodes in coarse indices
     miss = (V - interpolate(Vc, at.reshape(-1, d), 1.0, [0.0] * d).reshape(V.shape)).abs().amax(0)
     cell = torch.minimum(at.floor().long(), torch.tensor(cells, device=V.device) - 1).reshape(-1, d)
-    flat = cell[:, 0]
-    for a in range(1, d):
-        flat = flat * cells[a] + cell[:, a]
+    flat = _flat_index(cell, cells)
     worst = torch.zeros(cells, dtype=V.dtype, device=V.device).reshape(-1)
     worst = worst.scatter_reduce(0, flat, miss.reshape(-1), "amax").reshape(cells)
     far = _pool(Dc.norm(dim=0), 2, 0) > stride                      # corners moved past the neighbours
     return (_pool(worst, 3, 1) <= vtol) & ~far
 
 
-def _nodes_around(cell: torch.Tensor, shape: list[int]) -> torch.Tensor:
-    """The lattice nodes ((shape + 1)^d bool) at the corners of the cells (P, d), and one ring more
-    (for the second differences)."""
+def _flat_index(cell: torch.Tensor, shape) -> torch.Tensor:
+    """Integer cells (P, d) → their row-major flat indices in a grid of ``shape`` cells."""
     flat = cell[:, 0]
     for a in range(1, cell.shape[1]):
         flat = flat * shape[a] + cell[:, a]
+    return flat
+
+
+def _nodes_around(cell: torch.Tensor, shape: list[int]) -> torch.Tensor:
+    """The lattice nodes ((shape + 1)^d bool) at the corners of the cells (P, d), and one ring more
+    (for the second differences)."""
+    flat = _flat_index(cell, shape)
     occupied = torch.zeros(shape, dtype=torch.float32, device=cell.device)
     occupied.view(-1)[flat] = 1
     return _pool(_pool(occupied, 2, 1), 3, 1) > 0

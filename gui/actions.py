@@ -672,24 +672,29 @@ def apply_edits(seq_path, edits, out: Path, mode: str = "full", progress=None, c
 
 
 def accept_plan(root: str, shown: str, history: list, obj: dict, mode: str = "full",
-                reuse: bool = True) -> tuple[str, list]:
+                reuse: bool = True, sequences=None) -> tuple[str, list]:
     """Where accepting ``obj`` applies it: (sequence, the accepted edits it re-applies with it).
 
     ``history``: the accepted edits' session JSON in the order they were made; ``shown``: the sequence
-    they produced. An edit on or after every accepted edit's frame goes on ``shown`` alone (the frame
-    order the paper asks for). One before an accepted edit's frame gives the frames of
-    ``liquidctl edit ROOT session.json`` for the session the editor saves (history order, ``obj``
-    last; edits are applied in frame order, an accepted edit whose keyframe the new one re-simulates
-    is solved again there, one that a restore splices back before is replayed on the frames it was
-    made on). When ``reuse`` and :func:`reuses_shown` hold, that is ``obj`` and the accepted edits
-    after its frame applied on ``shown``, whose frames up to ``obj``'s are already those of the edits
-    before it; otherwise the whole session again on ``root``. (``reuse`` False: ``shown`` may still
-    be growing, a background simulation writes it.)
+    they produced; ``sequences`` (optional): the sequence each accept produced, ``sequences[j]`` that
+    of ``history[:j + 1]`` (the last is ``shown``). An edit on or after every accepted edit's frame
+    goes on ``shown`` alone (the frame order the paper asks for). One before an accepted edit's frame
+    gives the frames of ``liquidctl edit ROOT session.json`` for the session the editor saves
+    (history order, ``obj`` last; edits are applied in frame order, an accepted edit whose keyframe
+    the new one re-simulates is solved again there, one that a restore splices back before is
+    replayed on the frames it was made on). Where that can be had with less work, ``obj`` and the
+    accepted edits after its frame go on ``shown`` (:func:`reuses_shown`) or on the sequence of the
+    accepted edits before it (:func:`reusable_base`); otherwise the whole session goes again on
+    ``root``. (``reuse`` False: ``shown`` may still be growing, a background simulation writes it.)
     """
     if all(h["frame"] <= obj["frame"] for h in history):
         return shown, []
+    later = [h for h in history if h["frame"] > obj["frame"]]
     if reuse and reuses_shown(root, shown, history, obj, mode):
-        return shown, [h for h in history if h["frame"] > obj["frame"]]
+        return shown, later
+    base = reusable_base(root, history, sequences, obj, mode) if reuse and sequences else None
+    if base is not None:
+        return base, later
     return root, list(history)
 
 
@@ -732,6 +737,32 @@ def reuses_shown(root: str, shown: str, history: list, obj: dict, mode: str = "f
     if any(first_changed_frame(h) <= K for h in history if h["frame"] > K):
         return False
     return frames_written(shown) == frames_written(root) and _accepted_in_full_mode(root, shown)
+
+
+def reusable_base(root: str, history: list, sequences: list, obj: dict, mode: str = "full") -> str | None:
+    """The sequence an edit before an accepted edit's frame K may go on with only the accepted edits
+    after K, writing the frames the whole session on ``root`` gives, bit for bit; None if there is none.
+
+    It is ``sequences[j - 1]``, the sequence of the first j accepted edits, when those are exactly the
+    ones at or before K (the run on the root applies them first, and nothing else before ``obj``: its
+    frames are that sequence's). Then ``obj`` may restore and a later edit's blend window may reach
+    back before K: the run on the root reads, from ``obj`` on, only frames ``obj`` and the later edits
+    write, or those of the first j. It holds in the full mode when none of the first j restores (a
+    restore of theirs reaching a later keyframe makes the root's run solve that edit again, which a
+    run without them cannot know), every accept from ``root`` to that sequence was made in the full
+    mode and it has as many frames as ``root``."""
+    K = int(obj["frame"])
+    j = sum(1 for h in history if h["frame"] <= K)
+    if mode != "full" or j == 0 or len(sequences) != len(history):
+        return None
+    if any(h["frame"] > K for h in history[:j]):
+        return None
+    if any(_effective_params(h).restore > 0 for h in history[:j]):
+        return None
+    base = str(sequences[j - 1])
+    if frames_written(base) != frames_written(root) or not _accepted_in_full_mode(root, base):
+        return None
+    return base
 
 
 def _accepted_in_full_mode(root: str, shown: str) -> bool:
@@ -801,16 +832,17 @@ def replay_session(root, edits: list, work_dir, progress=None, cancelled=None):
     """Accept a session's edits (parsed, in the file's order) one after another as the window does, one new
     sequence each in ``work_dir`` (so each can be undone): yields (edit JSON, its sequence, its report).
     The first failure raises (``progress(i, done, total, stage)``; ``cancelled()`` → Cancelled)."""
-    cur, made = str(root), []
+    cur, made, made_seqs = str(root), [], []
     for i, e in enumerate(edits):
         obj = e.to_json()
-        seq, history = accept_plan(str(root), cur, made, obj, "full")
+        seq, history = accept_plan(str(root), cur, made, obj, "full", sequences=made_seqs)
         out = new_out(work_dir, "edit")
         cb = None if progress is None else (lambda done, total, stage, i=i: progress(i, done, total, stage))
         new_obj, rep = accept(seq, obj, None, out, "full", cb, cancelled, history)
         yield new_obj, out, rep
         cur = str(out)
         made.append(new_obj)
+        made_seqs.append(cur)
 
 
 def frames_written(seq_path) -> int:

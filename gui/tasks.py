@@ -133,7 +133,7 @@ class Jobs:
         # root (act.accept_plan)
         simulating = st.simulating is not None
         seq, history = act.accept_plan(st.root, st.sequence, [a.edit for a in st.accepted], obj, mode,
-                                       reuse=not simulating)
+                                       reuse=not simulating, sequences=[a.sequence for a in st.accepted])
         n = st.n_frames if not history else act.frames_written(seq)
         # while a scene's simulation is wanted, the frames after K are the background simulation's to write
         until = act.accept_until(obj, history, mode, st.simulate_wanted)

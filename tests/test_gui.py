@@ -271,6 +271,45 @@ def test_an_out_of_order_accept_reuses_the_frames_shown(tmp_path):
     assert act.accept_plan(str(root), str(tmp_path / "pv2"), [first, second], new) == (str(root), [first, second])
 
 
+@pytest.mark.parametrize("tol, resolved", [(0.5, False), (0.1, True)])
+def test_an_out_of_order_accept_goes_on_the_earlier_edits_frames(tmp_path, tol, resolved):
+    """An edit before an accepted edit's frame K that restores, while the later edit's blend window reaches
+    back before K: it goes on the sequence of the accepted edits at or before K (the later one re-applied),
+    not on the root, and gives `liquidctl edit ROOT session.json`'s frames bit for bit, whether its restore
+    splices back before the later keyframe (``tol`` 0.5: that edit is replayed) or not (0.1: it is solved
+    again on the re-simulated frame). Not when one of those earlier edits restores, or the history
+    interleaves frames before and after K."""
+    from liquidctl.cli import main as cli
+
+    root = tmp_path / "tank6"
+    simulate(load_scene("tank2d").with_resolution(24).with_frames(6), root)
+    edits = [{"frame": 1, "kind": "stroke", "target": "free_surface", "points": [[0.3, 0.5], [0.5, 0.56], [0.7, 0.5]],
+              "params": {"window": 1}},
+             {"frame": 4, "kind": "drag", "from": [0.5, 0.3], "to": [0.6, 0.4], "params": {"window": 3}},
+             {"frame": 2, "kind": "drag", "from": [0.3, 0.45], "to": [0.3, 0.7],
+              "params": {"window": 2, "restore": 2, "restore_tol": tol}}]
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(act.session_object(edits)))
+    done = list(act.replay_session(root, act.read_session(path, root), tmp_path / "work"))
+    assert Sequence.open(done[2][1]).manifest["parent"] == str(Path(done[0][1]).resolve())   # the first edit's frames
+    assert (done[2][2]["restore"]["splice"] is None) == resolved
+    assert done[2][2]["reapplied"] == [{"frame": 4, "resolved_on_new_frames": resolved}]
+    assert cli(["edit", str(root), str(path), "--out", str(tmp_path / "cli")]) == 0
+    ours, theirs = Sequence.open(done[2][1]), Sequence.open(tmp_path / "cli")
+    assert ours.frames_written == theirs.frames_written == 6
+    for k in range(6):
+        a, b = theirs.read_frame(k), ours.read_frame(k)
+        assert np.array_equal(a["x"], b["x"]) and np.array_equal(a["v"], b["v"])
+    history, seqs, new = [o for o, _, _ in done[:2]], [str(o) for _, o, _ in done[:2]], done[2][0]
+    assert act.accept_plan(str(root), seqs[1], history, new, sequences=seqs) == (seqs[0], [history[1]])
+    first = dict(history[0], solution=dict(history[0]["solution"],
+                                           params=dict(history[0]["solution"]["params"], restore=1)))
+    assert act.accept_plan(str(root), seqs[1], [first, history[1]], new, sequences=seqs) == \
+        (str(root), [first, history[1]])
+    swapped = [history[1], history[0]]                     # frame 4 accepted first: no sequence of frame 1 alone
+    assert act.accept_plan(str(root), seqs[1], swapped, new, sequences=seqs) == (str(root), swapped)
+
+
 def test_work_dirs_never_reuse_user_paths(tmp_path):
     s = tmp_path / "my.json"
     a = act.make_work_dir(str(s))

@@ -76,6 +76,8 @@ def cmd_simulate(args) -> int:
     scene = load_scene(args.scene, args.resolution, frames)
     check_device(args.device)
     check_out(args.out)
+    if not resuming:                         # refused before the scene's summary, not after it
+        Sequence.check_new(args.out)
     from sim.scene import seed_particles
     n = seed_particles(scene).x.shape[0]
     print(f"{scene.name}: {scene.dim}D grid {'x'.join(map(str, scene.shape))} "

@@ -123,11 +123,17 @@ class Sequence:
         self._count: int | None = None        # particle count of the frames (no ids, no stats)
 
     # -------------------------------------------------------------- creating
+    @staticmethod
+    def check_new(path) -> None:
+        """Refuse a path that a new sequence would overwrite (an existing, non-empty directory)."""
+        path = Path(path)
+        if path.is_dir() and any(path.iterdir()):
+            raise SequenceError(path, "out", "exists and is not empty (use --resume or another --out)")
+
     @classmethod
     def create(cls, path, manifest: dict) -> "Sequence":
         path = Path(path)
-        if path.exists() and any(path.iterdir()):
-            raise SequenceError(path, "out", "exists and is not empty (use --resume or another --out)")
+        cls.check_new(path)
         m = {"format": FORMAT, "version": VERSION, "frames_written": 0, "complete": False,
              "parent": None, "session": None, "stats": []}
         m.update(manifest)

@@ -82,8 +82,9 @@ def test_existing_output_is_never_overwritten(tmp_path):
     out = tmp_path / "seq"
     simulate(load_scene("tank2d").with_resolution(12).with_frames(2), out)
     before = (out / "frames" / "000001.npz").read_bytes()
-    rc, _, err = cli("simulate", "tank2d", "--resolution", "12", "--frames", "2", "--out", out)
+    rc, stdout, err = cli("simulate", "tank2d", "--resolution", "12", "--frames", "2", "--out", out)
     assert rc == 2 and "--resume" in err
+    assert stdout == ""                    # refused before the scene's summary: nothing reads as a start
     assert (out / "frames" / "000001.npz").read_bytes() == before
 
 

@@ -125,6 +125,9 @@ def cmd_info(args) -> int:
           f"{'' if m['complete'] else ' (incomplete)'}")
     if m.get("parent"):
         print(f"parent: {m['parent']}")
+        edits = _edit_count(seq)
+        if edits is not None:
+            print(f"edits: {edits} ({m.get('edit_mode', '?')} mode; `liquidctl report {args.seq}` for their numbers)")
     if seq.frames_written:
         f = seq.read_frame(seq.frames_written - 1)
         print(f"particles (last frame): {f['x'].shape[0]}")
@@ -138,6 +141,18 @@ def cmd_info(args) -> int:
                for i in s["pressure_iterations"] if number(i)]
         print(f"simulation: {spf:.2f} s/frame, pressure iterations mean {sum(its) / max(len(its), 1):.1f}")
     return 0
+
+
+def _edit_count(seq: Sequence) -> int | None:
+    """How many edits made an edited sequence (its report.json), None where that file is absent or unreadable
+    (``info`` describes the frames; ``report`` is the command that checks the report)."""
+    import json
+
+    try:
+        edits = json.loads((seq.path / "report.json").read_text()).get("edits")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return len(edits) if isinstance(edits, list) else None
 
 
 def _is_levelset_dir(path) -> bool:

@@ -75,7 +75,8 @@ def report_table(rep: dict) -> str:
     """The report as an aligned text table, one row per edit in the order they were applied: LM iterations,
     the objective E before and after the solve, the stages' times (ms), the deformation's and the level
     set's volume change, the realised fraction and, for a velocity edit, the achieved fraction of the
-    velocity change it asked for and its target (m/s), all per cent; ``-`` where the edit has no such number."""
+    velocity change it asked for and its target (m/s), all per cent; ``-`` where the edit has no such number
+    (a column that no edit has, such as the velocity ones in a session without velocity edits, is left out)."""
     head = ["edit", "frame", "kind", "status", "iterations", "E_before", "E_after"] + [t for _, t in STAGES] + \
            ["total", "volume%", "levelset%", "realised%", "achieved%", "target"]
     rows = []
@@ -89,8 +90,10 @@ def report_table(rep: dict) -> str:
                     + [_fmt(e.get(k), ".0f") for k, _ in STAGES]
                     + [_fmt(e.get("total_ms"), ".0f"), _fmt(pct[0], "+.2f"), _fmt(pct[1], "+.2f"), _fmt(pct[2], ".0f"),
                        _fmt(pct[3], ".0f"), target])
+    keep = [j for j in range(len(head)) if j < 4 or any(r[j] != "-" for r in rows)]
+    head, rows = [head[j] for j in keep], [[r[j] for j in keep] for r in rows]
     widths = [max(len(r[c]) for r in [head] + rows) for c in range(len(head))]
-    left = {2, 3, len(head) - 1}                    # text columns
+    left = {j for j, t in enumerate(head) if t in ("kind", "status", "target")}     # text columns
     lines = ["  ".join(c.ljust(w) if j in left else c.rjust(w) for j, (c, w) in enumerate(zip(r, widths)))
              for r in [head] + rows]
     lines.insert(1, "  ".join("-" * w for w in widths))

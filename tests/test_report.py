@@ -49,9 +49,10 @@ def test_table_lists_every_edit_with_its_numbers(seqs):
     lines = out.splitlines()
     assert "2 edits (keyframe mode)" in lines[0]
     header = lines[1].split()
-    for col in ("edit", "frame", "kind", "status", "iterations", "E_before", "E_after", "solve", "warp", "guided",
-                "volume%", "realised%"):
+    for col in ("edit", "frame", "kind", "status", "iterations", "E_before", "E_after", "solve", "warp", "volume%"):
         assert col in header
+    for col in ("blend", "guided", "resimulate", "realised%", "achieved%", "target"):
+        assert col not in header                                 # no edit of a keyframe-only run has them
     rows = lines[3:]
     assert len(rows) == 2
     # applied in frame order: the stroke (frame 1) before the drag (frame 2)
@@ -60,7 +61,6 @@ def test_table_lists_every_edit_with_its_numbers(seqs):
         assert cells[:3] == [str(e["edit"]), str(e["frame"]), e["kind"]]
         assert str(e["iterations"]) in cells and f"{e['objective_after']:.4g}" in cells
         assert f"{e['solve_ms']:.0f}" in cells and f"{100 * e['volume_change']:+.2f}" in cells
-        assert cells.count("-") >= 4                             # no blend/guided/resimulate/realised here
 
 
 def test_full_edit_table_and_plot(seqs, tmp_path):
@@ -72,12 +72,36 @@ def test_full_edit_table_and_plot(seqs, tmp_path):
     for key in ("blend_ms", "guided_ms", "resimulate_ms", "total_ms"):
         assert f"{e[key]:.0f}" in row
     assert f"{100 * e['realised_fraction']:.0f}" == row[head.index("realised%")]
-    assert row[head.index("achieved%")] == row[head.index("target")] == "-"      # a velocity edit's columns
+    assert "achieved%" not in head and "target" not in head      # a velocity edit's columns: none here
     img = iio.imread(tmp_path / "r.png")
     assert img.shape[:2] == (400, 1300)
     # drawn, not blank: the coloured lines and bars leave many distinct colours
     assert len(np.unique(img[..., :3].reshape(-1, 3), axis=0)) > 50
     assert digest(seqs["full"]) == before and sorted(p.name for p in tmp_path.iterdir()) == ["r.png"]
+
+
+def test_info_of_an_edited_sequence_names_its_edits(seqs):
+    for name, line in (("keyframe", "edits: 2 (keyframe mode;"), ("full", "edits: 1 (full mode;")):
+        rc, out, err = run("info", seqs[name])
+        assert rc == 0, err
+        assert any(ln.startswith(line) for ln in out.splitlines()), out
+    rc, out, _ = run("info", seqs["parent"])
+    assert rc == 0 and "edits:" not in out
+
+
+def test_table_keeps_a_column_that_one_edit_has():
+    from liquidctl.report import report_table
+
+    rep = {"edits": [{"edit": 0, "frame": 3, "kind": "stroke", "status": "plateau", "iterations": 12,
+                      "objective_before": 40.0, "objective_after": 2.0, "solve_ms": 900.0, "volume_change": 0.001},
+                     {"edit": 1, "frame": 5, "kind": "velocity", "status": "done", "velocity_ms": 30.0,
+                      "achieved_fraction": 0.97, "target": [1.0, 0.0]}]}
+    lines = report_table(rep).splitlines()
+    head = lines[0].split()
+    stroke, velocity = lines[2].split(), lines[3].split()
+    assert head[-2:] == ["achieved%", "target"] and velocity[-2:] == ["97", "(1,0)"] and stroke[-2:] == ["-", "-"]
+    assert velocity[head.index("velocity")] == "30" and stroke[head.index("solve")] == "900"
+    assert "guided" not in head and "realised%" not in head
 
 
 def test_bad_report_inputs_exit_2_in_one_line(seqs, tmp_path):

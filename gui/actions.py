@@ -683,19 +683,17 @@ def accept_plan(root: str, shown: str, history: list, obj: dict, mode: str = "fu
     (history order, ``obj`` last; edits are applied in frame order, an accepted edit whose keyframe
     the new one re-simulates is solved again there, one that a restore splices back before is
     replayed on the frames it was made on). Where that can be had with less work, ``obj`` and the
-    accepted edits after its frame go on ``shown`` (:func:`reuses_shown`) or on the sequence of the
-    accepted edits before it (:func:`reusable_base`); otherwise the whole session goes again on
-    ``root``. (``reuse`` False: ``shown`` may still be growing, a background simulation writes it.)
+    accepted edits after its frame go on ``shown`` (:func:`reuses_shown`), or ``obj`` and the accepted
+    edits made after the first few go on those first few's sequence (:func:`reusable_base`);
+    otherwise the whole session goes again on ``root``. (``reuse`` False: ``shown`` may still be growing, a background simulation writes it.)
     """
     if all(h["frame"] <= obj["frame"] for h in history):
         return shown, []
     later = [h for h in history if h["frame"] > obj["frame"]]
     if reuse and reuses_shown(root, shown, history, obj, mode):
         return shown, later
-    base = reusable_base(root, history, sequences, obj, mode) if reuse and sequences else None
-    if base is not None:
-        return base, later
-    return root, list(history)
+    plan = reusable_base(root, history, sequences, obj, mode) if reuse and sequences else None
+    return plan if plan is not None else (root, list(history))
 
 
 def _effective_params(obj: dict):
@@ -739,30 +737,34 @@ def reuses_shown(root: str, shown: str, history: list, obj: dict, mode: str = "f
     return frames_written(shown) == frames_written(root) and _accepted_in_full_mode(root, shown)
 
 
-def reusable_base(root: str, history: list, sequences: list, obj: dict, mode: str = "full") -> str | None:
-    """The sequence an edit before an accepted edit's frame K may go on with only the accepted edits
-    after K, writing the frames the whole session on ``root`` gives, bit for bit; None if there is none.
+def reusable_base(root: str, history: list, sequences: list, obj: dict, mode: str = "full"):
+    """Where an edit before an accepted edit's frame K may go with fewer edits re-applied than on the root,
+    writing the frames the whole session on ``root`` gives, bit for bit: (sequence, the accepted edits
+    re-applied, in history order), or None.
 
-    It is ``sequences[j - 1]``, the sequence of the first j accepted edits, when those are exactly the
-    ones at or before K (the run on the root applies them first, and nothing else before ``obj``: its
-    frames are that sequence's). Then ``obj`` may restore and a later edit's blend window may reach
-    back before K: the run on the root reads, from ``obj`` on, only frames ``obj`` and the later edits
-    write, or those of the first j. It holds in the full mode when none of the first j restores (a
-    restore of theirs reaching a later keyframe makes the root's run solve that edit again, which a
-    run without them cannot know), every accept from ``root`` to that sequence was made in the full
-    mode and it has as many frames as ``root``."""
+    The sequence is ``sequences[m - 1]``, that of the first m accepted edits, for the largest m for
+    which the run on the root applies exactly those first: they are all at or before K, and none of
+    the later accepted edits at or before K lies before the last of their frames. That run's frames
+    are then that sequence's when it goes on to the rest (the later accepted edits and ``obj``, in
+    frame order), which reads only frames it writes or those of the first m: so ``obj`` may restore
+    and a later edit's blend window may reach back before K. It holds in the full mode when none of
+    the first m restores (a restore of theirs reaching a later keyframe makes the root's run solve
+    that edit again, which a run without them cannot know), every accept from ``root`` to that
+    sequence was made in the full mode and it has as many frames as ``root``."""
     K = int(obj["frame"])
-    j = sum(1 for h in history if h["frame"] <= K)
-    if mode != "full" or j == 0 or len(sequences) != len(history):
+    if mode != "full" or len(sequences) != len(history):
         return None
-    if any(h["frame"] > K for h in history[:j]):
-        return None
-    if any(_effective_params(h).restore > 0 for h in history[:j]):
-        return None
-    base = str(sequences[j - 1])
-    if frames_written(base) != frames_written(root) or not _accepted_in_full_mode(root, base):
-        return None
-    return base
+    for m in range(len(history), 0, -1):
+        first, rest = history[:m], history[m:]
+        if any(h["frame"] > K for h in first) or any(_effective_params(h).restore > 0 for h in first):
+            continue
+        last = max(h["frame"] for h in first)
+        if any(h["frame"] < last for h in rest):      # the root's run would apply it among the first m
+            continue
+        base = str(sequences[m - 1])
+        if frames_written(base) == frames_written(root) and _accepted_in_full_mode(root, base):
+            return base, list(rest)
+    return None
 
 
 def _accepted_in_full_mode(root: str, shown: str) -> bool:

@@ -310,6 +310,39 @@ def test_an_out_of_order_accept_goes_on_the_earlier_edits_frames(tmp_path, tol, 
     assert act.accept_plan(str(root), seqs[1], swapped, new, sequences=seqs) == (str(root), swapped)
 
 
+def test_an_out_of_order_accept_after_an_interleaved_history(tmp_path):
+    """Accepted at frames 1, 4, 2, then an edit at 3 that restores: the run on the root applies frame 1's edit
+    first and nothing else before it, so the new edit goes on that edit's sequence with the edits at 4 and 2
+    re-applied, and the frames are `liquidctl edit ROOT session.json`'s bit for bit."""
+    from liquidctl.cli import main as cli
+
+    root = tmp_path / "tank6"
+    simulate(load_scene("tank2d").with_resolution(24).with_frames(6), root)
+    edits = [{"frame": 1, "kind": "stroke", "target": "free_surface", "points": [[0.3, 0.5], [0.5, 0.56], [0.7, 0.5]],
+              "params": {"window": 1}},
+             {"frame": 4, "kind": "drag", "from": [0.5, 0.3], "to": [0.6, 0.4], "params": {"window": 3}},
+             {"frame": 2, "kind": "drag", "from": [0.7, 0.45], "to": [0.7, 0.6], "params": {"window": 1}},
+             {"frame": 3, "kind": "drag", "from": [0.3, 0.45], "to": [0.3, 0.7], "params": {"window": 2, "restore": 2}}]
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(act.session_object(edits)))
+    done = list(act.replay_session(root, act.read_session(path, root), tmp_path / "work"))
+    first = str(Path(done[0][1]).resolve())
+    assert Sequence.open(done[2][1]).manifest["parent"] == first and \
+        [r["frame"] for r in done[2][2]["reapplied"]] == [4]
+    assert Sequence.open(done[3][1]).manifest["parent"] == first and \
+        [r["frame"] for r in done[3][2]["reapplied"]] == [2, 4]          # in the order they ran
+    assert cli(["edit", str(root), str(path), "--out", str(tmp_path / "cli")]) == 0
+    ours, theirs = Sequence.open(done[3][1]), Sequence.open(tmp_path / "cli")
+    for k in range(6):
+        a, b = theirs.read_frame(k), ours.read_frame(k)
+        assert np.array_equal(a["x"], b["x"]) and np.array_equal(a["v"], b["v"])
+    # had frame 2's edit been accepted first, the root's run would apply frame 1's edit before it: no first
+    # few accepted edits are what that run applies first, so the session goes on the root (the decision only)
+    history, seqs = [o for o, _, _ in done[:3]], [str(o) for _, o, _ in done[:3]]
+    reordered = [history[2], history[1], history[0]]
+    assert act.accept_plan(str(root), seqs[2], reordered, done[3][0], sequences=seqs) == (str(root), reordered)
+
+
 def test_work_dirs_never_reuse_user_paths(tmp_path):
     s = tmp_path / "my.json"
     a = act.make_work_dir(str(s))

@@ -685,7 +685,8 @@ def accept_plan(root: str, shown: str, history: list, obj: dict, mode: str = "fu
     replayed on the frames it was made on). Where that can be had with less work, ``obj`` and the
     accepted edits after its frame go on ``shown`` (:func:`reuses_shown`), or ``obj`` and the accepted
     edits made after the first few go on those first few's sequence (:func:`reusable_base`);
-    otherwise the whole session goes again on ``root``. (``reuse`` False: ``shown`` may still be growing, a background simulation writes it.)
+    otherwise the whole session goes again on ``root``. (``reuse`` False: ``shown`` may still be
+    growing, a background simulation writes it.)
     """
     if all(h["frame"] <= obj["frame"] for h in history):
         return shown, []

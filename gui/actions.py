@@ -738,7 +738,7 @@ def reuses_shown(root: str, shown: str, history: list, obj: dict, mode: str = "f
     return frames_written(shown) == frames_written(root) and _accepted_in_full_mode(root, shown)
 
 
-def reusable_base(root: str, history: list, sequences: list, obj: dict, mode: str = "full"):
+def reusable_base(root: str, history: list, sequences: list, obj: dict, mode: str = "full") -> tuple[str, list] | None:
     """Where an edit before an accepted edit's frame K may go with fewer edits re-applied than on the root,
     writing the frames the whole session on ``root`` gives, bit for bit: (sequence, the accepted edits
     re-applied, in history order), or None.
@@ -755,11 +755,13 @@ def reusable_base(root: str, history: list, sequences: list, obj: dict, mode: st
     K = int(obj["frame"])
     if mode != "full" or len(sequences) != len(history):
         return None
-    for m in range(len(history), 0, -1):
-        first, rest = history[:m], history[m:]
-        if any(h["frame"] > K for h in first) or any(_effective_params(h).restore > 0 for h in first):
-            continue
-        last = max(h["frame"] for h in first)
+    # the first m can only be among the leading edits at or before K that do not restore
+    lead = 0
+    while lead < len(history) and history[lead]["frame"] <= K and _effective_params(history[lead]).restore == 0:
+        lead += 1
+    for m in range(lead, 0, -1):
+        rest = history[m:]
+        last = max(h["frame"] for h in history[:m])
         if any(h["frame"] < last for h in rest):      # the root's run would apply it among the first m
             continue
         base = str(sequences[m - 1])

@@ -90,7 +90,7 @@ def report_table(rep: dict) -> str:
                     + [_fmt(e.get(k), ".0f") for k, _ in STAGES]
                     + [_fmt(e.get("total_ms"), ".0f"), _fmt(pct[0], "+.2f"), _fmt(pct[1], "+.2f"), _fmt(pct[2], ".0f"),
                        _fmt(pct[3], ".0f"), target])
-    keep = [j for j in range(len(head)) if j < 4 or any(r[j] != "-" for r in rows)]
+    keep = [j for j, t in enumerate(head) if t in ("edit", "frame", "kind", "status") or any(r[j] != "-" for r in rows)]
     head, rows = [head[j] for j in keep], [[r[j] for j in keep] for r in rows]
     widths = [max(len(r[c]) for r in [head] + rows) for c in range(len(head))]
     left = {j for j, t in enumerate(head) if t in ("kind", "status", "target")}     # text columns

@@ -228,36 +228,52 @@ def test_a_running_solve_shows_previews_and_stops_when_superseded(tank, monkeypa
     assert len(calls) == 1                                            # stopped at the next step
 
 
+#: a surface stroke on frame 1 of the 6-frame tank of the out-of-order tests (window 1)
+STROKE_AT_1 = {"frame": 1, "kind": "stroke", "target": "free_surface", "points": [[0.3, 0.5], [0.5, 0.56], [0.7, 0.5]],
+               "params": {"window": 1}}
+
+
+def replay_as_the_window(tmp_path, edits):
+    """A 6-frame 2D tank and ``edits`` accepted one by one as the window accepts them: (root, the replay's
+    (edit JSON, sequence, report) per edit), once the last accept's frames are checked to be those of
+    `liquidctl edit ROOT session.json`, bit for bit."""
+    from liquidctl.cli import main as cli
+
+    root = tmp_path / "tank6"
+    simulate(load_scene("tank2d").with_resolution(24).with_frames(6), root)
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(act.session_object(edits)))
+    done = list(act.replay_session(root, act.read_session(path, root), tmp_path / "work"))
+    assert cli(["edit", str(root), str(path), "--out", str(tmp_path / "cli")]) == 0
+    ours, theirs = Sequence.open(done[-1][1]), Sequence.open(tmp_path / "cli")
+    assert ours.frames_written == theirs.frames_written == 6
+    for k in range(6):
+        a, b = theirs.read_frame(k), ours.read_frame(k)
+        assert np.array_equal(a["x"], b["x"]) and np.array_equal(a["v"], b["v"])
+    return root, done
+
+
+def with_params(obj, **kw):
+    """A solved edit JSON with other parameters (an edit is applied with its solution's parameters)."""
+    return dict(obj, solution=dict(obj["solution"], params=dict(obj["solution"]["params"], **kw)))
+
+
 def test_an_out_of_order_accept_reuses_the_frames_shown(tmp_path):
     """An edit before an accepted edit's frame, when the later edit's window starts after it: only the later
     edit is re-applied, on the frames shown (the earlier edit's frames are taken as they are), and the
     frames are `liquidctl edit ROOT session.json`'s, bit for bit. Where it cannot be the same (a restore,
     a later edit's window reaching back to K, another mode) the session goes again on the root."""
-    from liquidctl.cli import main as cli
-
-    root = tmp_path / "tank6"
-    simulate(load_scene("tank2d").with_resolution(24).with_frames(6), root)
     w1 = {"window": 1}
-    edits = [{"frame": 1, "kind": "stroke", "target": "free_surface", "points": [[0.3, 0.5], [0.5, 0.56], [0.7, 0.5]],
-              "params": w1},
-             {"frame": 4, "kind": "drag", "from": [0.5, 0.3], "to": [0.6, 0.4], "params": w1},
-             {"frame": 2, "kind": "drag", "from": [0.3, 0.3], "to": [0.3, 0.45], "params": w1}]
-    path = tmp_path / "s.json"
-    path.write_text(json.dumps(act.session_object(edits)))
-    done = list(act.replay_session(root, act.read_session(path, root), tmp_path / "work"))
+    root, done = replay_as_the_window(tmp_path, [
+        STROKE_AT_1,
+        {"frame": 4, "kind": "drag", "from": [0.5, 0.3], "to": [0.6, 0.4], "params": w1},
+        {"frame": 2, "kind": "drag", "from": [0.3, 0.3], "to": [0.3, 0.45], "params": w1}])
     assert [o["frame"] for o, _, _ in done] == [1, 4, 2]
     assert Sequence.open(done[2][1]).manifest["parent"] == str(Path(done[1][1]).resolve())     # on the frames shown
     assert done[2][2]["reapplied"] == [{"frame": 4, "resolved_on_new_frames": True}]          # the first one is not
-    assert cli(["edit", str(root), str(path), "--out", str(tmp_path / "cli")]) == 0
-    for k in range(6):
-        a, b = Sequence.open(tmp_path / "cli").read_frame(k), Sequence.open(done[2][1]).read_frame(k)
-        assert np.array_equal(a["x"], b["x"]) and np.array_equal(a["v"], b["v"])
     history = [o for o, _, _ in done[:2]]
     shown, new = str(done[1][1]), done[2][0]
     assert act.accept_plan(str(root), shown, history, new) == (shown, [history[1]])
-
-    def with_params(obj, **kw):                  # a solved edit is applied with its solution's parameters
-        return dict(obj, solution=dict(obj["solution"], params=dict(obj["solution"]["params"], **kw)))
 
     reaching = [history[0], with_params(history[1], window=3)]           # it writes frames 2 on
     restoring = [with_params(history[0], restore=1), history[1]]
@@ -277,33 +293,19 @@ def test_an_out_of_order_accept_goes_on_the_earlier_edits_frames(tmp_path, tol, 
     back before K: it goes on the sequence of the accepted edits at or before K (the later one re-applied),
     not on the root, and gives `liquidctl edit ROOT session.json`'s frames bit for bit, whether its restore
     splices back before the later keyframe (``tol`` 0.5: that edit is replayed) or not (0.1: it is solved
-    again on the re-simulated frame). Not when one of those earlier edits restores, or the history
-    interleaves frames before and after K."""
-    from liquidctl.cli import main as cli
-
-    root = tmp_path / "tank6"
-    simulate(load_scene("tank2d").with_resolution(24).with_frames(6), root)
-    edits = [{"frame": 1, "kind": "stroke", "target": "free_surface", "points": [[0.3, 0.5], [0.5, 0.56], [0.7, 0.5]],
-              "params": {"window": 1}},
-             {"frame": 4, "kind": "drag", "from": [0.5, 0.3], "to": [0.6, 0.4], "params": {"window": 3}},
-             {"frame": 2, "kind": "drag", "from": [0.3, 0.45], "to": [0.3, 0.7],
-              "params": {"window": 2, "restore": 2, "restore_tol": tol}}]
-    path = tmp_path / "s.json"
-    path.write_text(json.dumps(act.session_object(edits)))
-    done = list(act.replay_session(root, act.read_session(path, root), tmp_path / "work"))
+    again on the re-simulated frame). Not when that earlier edit restores, or was accepted after the later
+    one (then no first accepted edit is at or before K)."""
+    root, done = replay_as_the_window(tmp_path, [
+        STROKE_AT_1,
+        {"frame": 4, "kind": "drag", "from": [0.5, 0.3], "to": [0.6, 0.4], "params": {"window": 3}},
+        {"frame": 2, "kind": "drag", "from": [0.3, 0.45], "to": [0.3, 0.7],
+         "params": {"window": 2, "restore": 2, "restore_tol": tol}}])
     assert Sequence.open(done[2][1]).manifest["parent"] == str(Path(done[0][1]).resolve())   # the first edit's frames
     assert (done[2][2]["restore"]["splice"] is None) == resolved
     assert done[2][2]["reapplied"] == [{"frame": 4, "resolved_on_new_frames": resolved}]
-    assert cli(["edit", str(root), str(path), "--out", str(tmp_path / "cli")]) == 0
-    ours, theirs = Sequence.open(done[2][1]), Sequence.open(tmp_path / "cli")
-    assert ours.frames_written == theirs.frames_written == 6
-    for k in range(6):
-        a, b = theirs.read_frame(k), ours.read_frame(k)
-        assert np.array_equal(a["x"], b["x"]) and np.array_equal(a["v"], b["v"])
     history, seqs, new = [o for o, _, _ in done[:2]], [str(o) for _, o, _ in done[:2]], done[2][0]
     assert act.accept_plan(str(root), seqs[1], history, new, sequences=seqs) == (seqs[0], [history[1]])
-    first = dict(history[0], solution=dict(history[0]["solution"],
-                                           params=dict(history[0]["solution"]["params"], restore=1)))
+    first = with_params(history[0], restore=1)
     assert act.accept_plan(str(root), seqs[1], [first, history[1]], new, sequences=seqs) == \
         (str(root), [first, history[1]])
     swapped = [history[1], history[0]]                     # frame 4 accepted first: no sequence of frame 1 alone
@@ -314,28 +316,16 @@ def test_an_out_of_order_accept_after_an_interleaved_history(tmp_path):
     """Accepted at frames 1, 4, 2, then an edit at 3 that restores: the run on the root applies frame 1's edit
     first and nothing else before it, so the new edit goes on that edit's sequence with the edits at 4 and 2
     re-applied, and the frames are `liquidctl edit ROOT session.json`'s bit for bit."""
-    from liquidctl.cli import main as cli
-
-    root = tmp_path / "tank6"
-    simulate(load_scene("tank2d").with_resolution(24).with_frames(6), root)
-    edits = [{"frame": 1, "kind": "stroke", "target": "free_surface", "points": [[0.3, 0.5], [0.5, 0.56], [0.7, 0.5]],
-              "params": {"window": 1}},
-             {"frame": 4, "kind": "drag", "from": [0.5, 0.3], "to": [0.6, 0.4], "params": {"window": 3}},
-             {"frame": 2, "kind": "drag", "from": [0.7, 0.45], "to": [0.7, 0.6], "params": {"window": 1}},
-             {"frame": 3, "kind": "drag", "from": [0.3, 0.45], "to": [0.3, 0.7], "params": {"window": 2, "restore": 2}}]
-    path = tmp_path / "s.json"
-    path.write_text(json.dumps(act.session_object(edits)))
-    done = list(act.replay_session(root, act.read_session(path, root), tmp_path / "work"))
+    root, done = replay_as_the_window(tmp_path, [
+        STROKE_AT_1,
+        {"frame": 4, "kind": "drag", "from": [0.5, 0.3], "to": [0.6, 0.4], "params": {"window": 3}},
+        {"frame": 2, "kind": "drag", "from": [0.7, 0.45], "to": [0.7, 0.6], "params": {"window": 1}},
+        {"frame": 3, "kind": "drag", "from": [0.3, 0.45], "to": [0.3, 0.7], "params": {"window": 2, "restore": 2}}])
     first = str(Path(done[0][1]).resolve())
     assert Sequence.open(done[2][1]).manifest["parent"] == first and \
         [r["frame"] for r in done[2][2]["reapplied"]] == [4]
     assert Sequence.open(done[3][1]).manifest["parent"] == first and \
         [r["frame"] for r in done[3][2]["reapplied"]] == [2, 4]          # in the order they ran
-    assert cli(["edit", str(root), str(path), "--out", str(tmp_path / "cli")]) == 0
-    ours, theirs = Sequence.open(done[3][1]), Sequence.open(tmp_path / "cli")
-    for k in range(6):
-        a, b = theirs.read_frame(k), ours.read_frame(k)
-        assert np.array_equal(a["x"], b["x"]) and np.array_equal(a["v"], b["v"])
     # had frame 2's edit been accepted first, the root's run would apply frame 1's edit before it: no first
     # few accepted edits are what that run applies first, so the session goes on the root (the decision only)
     history, seqs = [o for o, _, _ in done[:3]], [str(o) for _, o, _ in done[:3]]

@@ -145,7 +145,7 @@ def velocity_edit(model: Model, x: torch.Tensor, v: torch.Tensor, region: torch.
     stencils = face_stencils(grid, x)
     u, wsum = p2g(grid, x, v, stencils)
     phi, weights = particle_levelset(grid, x, kernel="linear", return_weights=True)
-    phi = fill_enclosed_air(phi, weights, model.solid_cells)
+    phi = fill_enclosed_air(phi, weights, model.solid_cells, p.rest_particles_per_cell())
     system = PoissonSystem(grid, phi, model.solid_cells, p.preconditioner)
     # the fall-off on the faces that carry liquid (a face no particle reached has no velocity to set) and
     # are open (a closed face's normal velocity is the solid's: the change there stays 0)

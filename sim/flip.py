@@ -252,7 +252,8 @@ def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) ->
         u = [ua + da for ua, da in zip(u, du)]
     u = apply_boundaries(model, u)
     phi, weights = particle_levelset(grid, state.x, kernel="linear", return_weights=True)
-    phi = fill_enclosed_air(phi, weights, model.solid_cells)      # no spurious p = 0 cell inside the liquid
+    # no spurious p = 0 cell inside the liquid or in a wall's corner
+    phi = fill_enclosed_air(phi, weights, model.solid_cells, p.rest_particles_per_cell())
     _sync(dev)
     t1 = time.perf_counter()
     system = PoissonSystem(grid, phi, model.solid_cells, p.preconditioner)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import torch
 
+from . import native
 from .grid import Grid, neighbour_views, shifted
 from .transfer import cell_stencil, quadratic_stencil, splat
 
@@ -31,16 +32,17 @@ def particle_levelset(grid: Grid, x: torch.Tensor, kernel: str = "quadratic", re
     ``return_weights``: also return the kernel weight sums per cell (*shape),
     the particle density the volume correction reads (sim/density.py).
     """
-    if kernel == "quadratic":
-        st = quadratic_stencil(x, grid.dx, grid.shape, [0.5] * grid.dim)
-        radius = 0.5
-    elif kernel == "linear":
-        st = cell_stencil(grid, x)
-        radius = 0.38
-    else:
+    if kernel not in ("quadratic", "linear"):
         raise ValueError(f"unknown kernel {kernel!r}")
-    wsum = splat(st, None)
-    mean = torch.stack([splat(st, x[:, a]) for a in range(grid.dim)], dim=-1)
+    radius = 0.5 if kernel == "quadratic" else 0.38
+    if kernel == "linear" and native.usable(x):
+        sums = native.splat(x, x, grid.dx, [0.5] * grid.dim, grid.shape)
+        wsum, mean = sums[-1], torch.movedim(sums[:-1], 0, -1)
+    else:
+        st = quadratic_stencil(x, grid.dx, grid.shape, [0.5] * grid.dim) if kernel == "quadratic" \
+            else cell_stencil(grid, x)
+        wsum = splat(st, None)
+        mean = torch.stack([splat(st, x[:, a]) for a in range(grid.dim)], dim=-1)
     centers = grid.cell_centers(x.device, x.dtype)
     has = wsum > 0
     mean = mean / wsum.clamp_min(1e-12)[..., None]
@@ -49,20 +51,28 @@ def particle_levelset(grid: Grid, x: torch.Tensor, kernel: str = "quadratic", re
     return (phi, wsum) if return_weights else phi
 
 
-def fill_enclosed_air(phi: torch.Tensor, weights: torch.Tensor, solid: torch.Tensor) -> torch.Tensor:
-    """The simulator's free surface without one-cell holes: an air cell that holds particles (``weights`` > 0)
-    and has no air neighbour (every axis neighbour fluid, solid or outside the domain) becomes liquid.
+def fill_enclosed_air(phi: torch.Tensor, weights: torch.Tensor, solid: torch.Tensor,
+                      full: float | None = None) -> torch.Tensor:
+    """The simulator's free surface without spurious air cells: an air cell becomes liquid when it holds
+    particles (``weights`` > 0) and has no air neighbour (every axis neighbour fluid, solid or outside the
+    domain), or when its weight sum reaches ``full``, the rest particles per cell (a cell holding a whole
+    cell's worth of particles is liquid, wherever their mean lies).
 
     phi: (*shape) m; weights: (*shape) kernel weight sums of :func:`particle_levelset`; solid: (*shape) bool.
-    Returns phi with those cells set to −|phi| (any negative value would do: all their faces are
-    fluid–fluid or closed, so no ghost-fluid θ reads it).
+    Returns phi with those cells set to −|phi| (any negative value would do for an enclosed cell: all its
+    faces are fluid–fluid or closed, so no ghost-fluid θ reads it).
 
     Why: x̄ of a few jittered particles strays from the cell centre, and most of all by a wall, where the
     tent stencil is clamped (a particle in the half cell by the wall puts its whole weight on the wall's
     cell), so now and then |c − x̄| exceeds the 0.38·dx radius in the middle of the liquid (the seeded
     64-cell dam-break column has one such cell on its floor). The pressure solve reads it as a
     bubble at p = 0 and the whole column feels the sink: the released column's initial face flux came out
-    35 % below the exact value that step (tests/test_dambreak_validation.py).
+    35 % below the exact value that step (tests/test_dambreak_validation.py). Where two walls meet the
+    same happens to a cell that does touch air: particles pushed out of both walls sit 0.05·dx from
+    them, x̄ a whole 0.57·dx from the centre, and the cell, read as air, swallows all the liquid that
+    reaches it (thousands of particles in one corner cell of a 48-cell dam break after 4 s, a fifth of
+    the volume lost by 8 s; tests/test_volume.py). Counted as liquid, its pressure pushes back and the
+    volume correction spreads the particles out again.
     """
     air = (phi >= 0) & ~solid
     touches_air = None
@@ -70,6 +80,8 @@ def fill_enclosed_air(phi: torch.Tensor, weights: torch.Tensor, solid: torch.Ten
         t = (lo + hi) > 0
         touches_air = t if touches_air is None else touches_air | t
     hole = air & ~touches_air & (weights > 0)
+    if full is not None:
+        hole = hole | (air & (weights >= full))
     return torch.where(hole, -phi.abs().clamp_min(torch.finfo(phi.dtype).tiny), phi)
 
 

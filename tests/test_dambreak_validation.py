@@ -48,7 +48,7 @@ def released_face_flux(cells: int, a: float = 0.25) -> float:
     u, _ = p2g(model.grid, s.x, s.v, face_stencils(model.grid, s.x))
     u = apply_boundaries(model, [ua + da for ua, da in zip(u, gravity_force(s, model, u, dt))])
     phi, w = particle_levelset(model.grid, s.x, kernel="linear", return_weights=True)
-    phi = fill_enclosed_air(phi, w, model.solid_cells)
+    phi = fill_enclosed_air(phi, w, model.solid_cells, model.params.rest_particles_per_cell())
     u, _, _ = project(model.grid, u, phi, model.solid_cells, 1e-6, 500)
     return float(u[0][cells, :2 * cells].double().sum()) * scene.dx / dt
 

@@ -87,3 +87,22 @@ def test_fill_enclosed_air_fills_one_cell_holes_that_hold_particles_only():
     assert torch.equal(out[:, 3], phi[:, 3])           # the open air stays air
     changed = out != phi
     assert int(changed.sum()) == 2
+
+
+def test_fill_enclosed_air_makes_a_full_cell_liquid_even_next_to_air():
+    """Exact on a 5×4 grid: an air cell in the floor's corner that touches the open air becomes liquid once its
+    weight sum reaches ``full`` (a whole cell's worth of particles: the corner sink of tests/test_volume.py);
+    one just under it stays air, and so does a full solid cell."""
+    phi = torch.full((5, 4), -0.5)
+    phi[:, 2:] = 0.5                                  # open air above y = 2
+    phi[0, 0] = phi[0, 1] = 0.3                       # the corner column reads as air, touching the air above
+    w = torch.full((5, 4), 8.0)
+    w[:, 2:] = 0.0
+    w[0, 0], w[0, 1] = 40.0, 7.9
+    solid = torch.zeros(5, 4, dtype=torch.bool)
+    solid[4, 0] = True
+    phi[4, 0] = 0.2
+    assert torch.equal(fill_enclosed_air(phi, w, solid), phi)          # without ``full``: all touch air, kept
+    out = fill_enclosed_air(phi, w, solid, full=8.0)
+    assert out[0, 0] == -0.3 and out[0, 1] == 0.3 and out[4, 0] == 0.2
+    assert int((out != phi).sum()) == 1

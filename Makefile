@@ -3,14 +3,15 @@ VENV     := .venv
 PY       := $(VENV)/bin/python
 STAMP    := $(VENV)/.installed
 APT_PKGS := libegl1 libgl1 libglx0 libx11-6 libudev1 libusb-1.0-0 libvulkan1 \
-            mesa-vulkan-drivers xvfb xauth xdotool imagemagick
+            mesa-vulkan-drivers xvfb xauth xdotool imagemagick g++ ninja-build
 DEMO_DIR ?= demo
 
 .PHONY: all setup system test demo bench clean
 
 all: test
 
-# Debian packages Open3D's renderer and the GUI tests link against (skipped when present).
+# Debian packages Open3D's renderer and the GUI tests link against, and the compiler and ninja that build
+# sim/native.cpp (skipped when present).
 system:
 	@missing=""; for p in $(APT_PKGS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
 	if [ -n "$$missing" ]; then \
@@ -25,6 +26,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0
 	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -c "from sim import native; assert native.module() is not None"   # build the compiled transfers once
 	touch $(STAMP)
 
 setup: system $(STAMP)

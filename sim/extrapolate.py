@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import torch
 
+from . import native
 from .grid import neighbour_views
 
 
@@ -12,8 +13,13 @@ def extrapolate(field: torch.Tensor, valid: torch.Tensor, layers: int | None = N
     ``valid`` has the lattice's shape; ``field`` that shape or a stack
     (B, *shape) extrapolated alike. Each layer extends the valid region by one
     sample; ``layers`` None extends until everything reachable is filled.
-    Returns the new field and validity mask.
+    Returns the new field and validity mask. CPU fields take :mod:`sim.native`'s kernel (the same
+    sums in the same order: bit for bit this).
     """
+    if native.usable(field) and valid.dim() <= 3:
+        single = field.dim() == valid.dim()
+        out, grown = native.extrapolate(field[None] if single else field, valid, layers)
+        return (out[0] if single else out), grown
     field = torch.where(valid, field, torch.zeros_like(field))
     valid = valid.clone()
     batched = field.dim() == valid.dim() + 1

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import torch
 
+from . import native
 from .grid import Grid, neighbour_views, shifted
 
 THETA_MIN = 0.05
@@ -45,6 +46,8 @@ class Operator:
         return s
 
     def apply(self, p: torch.Tensor) -> torch.Tensor:
+        if native.usable(p, self.diag):          # one pass over the cells instead of a dozen (issue 12)
+            return native.poisson_apply(p, self.diag, self.up)
         return self.diag * p - self.neighbours(p)
 
 
@@ -161,6 +164,11 @@ class Multigrid:
 
     def _gs(self, k: int, x: torch.Tensor, b: torch.Tensor, order) -> torch.Tensor:
         op = self.levels[k]
+        if native.usable(x, b, op.diag):
+            x = x.clone(memory_format=torch.contiguous_format)
+            for c in order:
+                native.poisson_smooth(x, b, op.inv_diag, op.up, c)
+            return x
         for c in order:
             mask = self.colors[k][c]
             x = x + mask * ((b + op.neighbours(x)) * op.inv_diag - x)

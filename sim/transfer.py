@@ -5,6 +5,9 @@ the offset, in cells, of its first sample from the world origin (0.5 on axes
 where the samples sit at cell centres, 0 on the axis normal to a face grid).
 A :class:`Stencil` (flat sample indices and weights per particle) is built
 once per particle set and lattice and reused for every transfer on it.
+:func:`interpolate`, :func:`g2p` and :func:`p2g` without given stencils take the
+compiled kernels of :mod:`sim.native` where they can (CPU, no autograd): the same
+arithmetic, to float rounding.
 """
 from __future__ import annotations
 
@@ -12,6 +15,7 @@ from dataclasses import dataclass
 
 import torch
 
+from . import native
 from .grid import Grid
 
 
@@ -123,6 +127,10 @@ def interpolate(fields: torch.Tensor, x: torch.Tensor, dx: float, offset) -> tor
     padding clamps exactly like :func:`stencil`. No forward-mode derivative:
     the editing code that needs one uses :func:`stencil` / its own lookups.
     """
+    if native.usable(fields, x) and x.shape[1] in (2, 3):
+        single = fields.dim() == x.shape[1]
+        out = native.sample(fields[None] if single else fields, x, dx, offset)
+        return out[0] if single else out
     return _sample(fields, x.flip(-1), dx, offset)
 
 
@@ -150,9 +158,14 @@ def p2g(grid: Grid, x: torch.Tensor, v: torch.Tensor, stencils: list[Stencil] | 
 
     Faces with zero weight received no particle; their velocity is 0.
     """
+    fast = not stencils and native.usable(x, v)
+
     def axis(a):
-        st = stencils[a] if stencils else stencil(x, grid.dx, grid.face_shape(a), face_offset(grid.dim, a))
-        num, den = splat(st, v[:, a]), splat(st, None)
+        if fast:
+            num, den = native.splat(x, v[:, a:a + 1], grid.dx, face_offset(grid.dim, a), grid.face_shape(a))
+        else:
+            st = stencils[a] if stencils else stencil(x, grid.dx, grid.face_shape(a), face_offset(grid.dim, a))
+            num, den = splat(st, v[:, a]), splat(st, None)
         return torch.where(den > 0, num / den.clamp_min(1e-12), torch.zeros_like(num)), den
 
     out = [axis(a) for a in range(grid.dim)]
@@ -164,6 +177,8 @@ def g2p(grid: Grid, u: list[torch.Tensor], x: torch.Tensor) -> torch.Tensor:
 
     (Measured: the fused grid_sample beats a gather through the P2G stencils.)
     """
+    if native.usable(x, *u):
+        return torch.stack([interpolate(ua, x, grid.dx, face_offset(grid.dim, a)) for a, ua in enumerate(u)], dim=-1)
     xr = x.flip(-1)
     return torch.stack([_sample(ua, xr, grid.dx, face_offset(grid.dim, a)) for a, ua in enumerate(u)], dim=-1)
 

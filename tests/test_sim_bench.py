@@ -5,6 +5,7 @@ from pathlib import Path
 
 import torch
 
+from sim import native
 from sim.grid import Grid
 from sim.scene import load_scene, seed_particles
 from sim.transfer import face_offset, splat, stencil
@@ -90,7 +91,8 @@ def test_simulate_peak_rss_reports_a_fresh_process():
 
 
 def test_step_allocations_finds_the_stencils():
-    r = step_allocations("dam3d", 8, steps=2, top=1000)
+    with native.disabled():                              # the eager transfers, whose stencils are known
+        r = step_allocations("dam3d", 8, steps=2, top=1000)
     n = r["particles"]
     assert r["particle_tensor_bytes"] == n * 12 and len(r["per_step"]) == 2
     for s in r["per_step"]:
@@ -101,6 +103,10 @@ def test_step_allocations_finds_the_stencils():
     outer = [s for s in r["sites"] if s["site"] == "sim/transfer.py:_outer"]
     assert outer and max(s["largest_bytes"] for s in outer) == 8 * n * 4
     assert math.isclose(max(s["largest_particle_tensors"] for s in outer), 8 / 3)
+    if native.module() is not None:                      # the compiled transfers build no stencils at all
+        fast = step_allocations("dam3d", 8, steps=2, top=1000)
+        assert not [s for s in fast["sites"] if s["site"] == "sim/transfer.py:_outer"]
+        assert max(s["largest_bytes"] for s in fast["sites"]) < 8 * n * 4
 
 
 def test_p2g_building_its_own_stencils_equals_p2g_on_precomputed_ones():
@@ -110,6 +116,7 @@ def test_p2g_building_its_own_stencils_equals_p2g_on_precomputed_ones():
     shape, dx = (6, 4, 5), 0.25
     x, v = particles(700, shape, dx, seed=2)
     grid = Grid(shape, dx)
-    u0, w0 = p2g(grid, x, v, face_stencils(grid, x))
-    u1, w1 = p2g(grid, x, v)
+    with native.disabled():                              # the compiled p2g: tests/test_native.py
+        u0, w0 = p2g(grid, x, v, face_stencils(grid, x))
+        u1, w1 = p2g(grid, x, v)
     assert all(torch.equal(a, b) for a, b in zip(u0 + w0, u1 + w1))

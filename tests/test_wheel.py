@@ -46,6 +46,7 @@ def test_wheel_holds_every_module_scene_and_the_console_script(wheel):
             assert rel in names, f"{rel} missing from {wheel.name}"
     scenes = sorted(p.name for p in (ROOT / "sim" / "scenes").glob("*.toml"))
     assert scenes and all(f"sim/scenes/{s}" in names for s in scenes)
+    assert "sim/native.cpp" in names                     # the compiled transfers' source, built on first use
     entry = next(n for n in names if n.endswith(".dist-info/entry_points.txt"))
     text = zipfile.ZipFile(wheel).read(entry).decode()
     assert "liquidctl = liquidctl.cli:main" in text

@@ -1,0 +1,357 @@
+// Multilinear particle <-> lattice transfers, the extrapolation and the Poisson operator's stencil for CPU
+// tensors (sim/native.py builds and loads this).
+//
+// The same arithmetic as sim/transfer.py's eager stencil path: a point x (metres) sits at
+// q = x / dx - offset lattice samples along each axis, clamped to [0, n - 1]; its 2^D corners are
+// the samples floor(q) (at most n - 2) and the next one, weighted by the product of 1 - f and f.
+// An axis of one sample reads that sample wherever the point is. Eager torch builds the (2^D, N)
+// index and weight tensors in a dozen passes over memory; here each particle's corners are
+// computed once, in registers.
+#include <torch/extension.h>
+
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <vector>
+
+namespace {
+
+// One particle's place on a lattice: the lowest corner's flat index and, per axis, the weights of
+// the lower and upper corner and the flat step to the upper one (0 on a one-sample axis).
+template <typename T, int D>
+struct Corners {
+  int64_t base;
+  int64_t low0;      // lattice index of the lowest corner along axis 0
+  int64_t step[D];
+  T w[D][2];
+};
+
+template <typename T, int D>
+inline Corners<T, D> locate(const T* xp, T inv_dx, const T* off, const int64_t* n, const int64_t* stride) {
+  Corners<T, D> c;
+  c.base = 0;
+  c.low0 = 0;
+  for (int a = 0; a < D; ++a) {
+    T q = xp[a] * inv_dx - off[a];
+    const T top = static_cast<T>(n[a] - 1);
+    if (!(q > 0)) q = 0;     // also a NaN coordinate: the first sample, never an index made from it
+    if (q > top) q = top;
+    int64_t i = static_cast<int64_t>(q);
+    if (i > n[a] - 2) i = n[a] > 1 ? n[a] - 2 : 0;
+    const T f = n[a] > 1 ? q - static_cast<T>(i) : T(0);
+    c.w[a][0] = 1 - f;
+    c.w[a][1] = f;
+    c.step[a] = n[a] > 1 ? stride[a] : 0;
+    c.base += i * stride[a];
+    if (a == 0) c.low0 = i;
+  }
+  return c;
+}
+
+// The 2^D corners' flat indices and weights, the last axis fastest.
+template <typename T, int D>
+inline void corners(const Corners<T, D>& c, int64_t* at, T* w) {
+  if constexpr (D == 2) {
+    for (int i = 0; i < 2; ++i)
+      for (int j = 0; j < 2; ++j) {
+        at[i * 2 + j] = c.base + i * c.step[0] + j * c.step[1];
+        w[i * 2 + j] = c.w[0][i] * c.w[1][j];
+      }
+  } else {
+    for (int i = 0; i < 2; ++i)
+      for (int j = 0; j < 2; ++j) {
+        const T wij = c.w[0][i] * c.w[1][j];
+        for (int k = 0; k < 2; ++k) {
+          at[i * 4 + j * 2 + k] = c.base + i * c.step[0] + j * c.step[1] + k * c.step[2];
+          w[i * 4 + j * 2 + k] = wij * c.w[2][k];
+        }
+      }
+  }
+}
+
+struct Lattice {
+  std::vector<int64_t> n, stride;
+  int64_t size = 1;
+  explicit Lattice(const std::vector<int64_t>& shape) : n(shape), stride(shape.size()) {
+    for (int a = static_cast<int>(shape.size()) - 1; a >= 0; --a) {
+      stride[a] = size;
+      size *= shape[a];
+    }
+  }
+};
+
+template <typename T, int D>
+void splat_kernel(const T* x, const T* v, int64_t N, int64_t C, T dx, const double* offset, const Lattice& L, T* out) {
+  T off[D];
+  for (int a = 0; a < D; ++a) off[a] = static_cast<T>(offset[a]);
+  const T inv = 1 / dx;
+  constexpr int K = 1 << D;
+  const int64_t corner_rows = K / 2;   // corners [0, K/2) lie on the lower axis-0 plane, the rest on the upper
+  // Parallel over slabs of axis 0, every slab scanning all particles in their order: each sample's
+  // sum runs over the particles in the same order whatever the thread count, so the result is
+  // bit for bit the serial one (and deterministic, which replays and resumes rely on).
+  at::parallel_for(0, L.n[0], 1, [&](int64_t lo, int64_t hi) {
+    const bool all = lo == 0 && hi == L.n[0];
+    for (int64_t p = 0; p < N; ++p) {
+      const Corners<T, D> c = locate<T, D>(x + p * D, inv, off, L.n.data(), L.stride.data());
+      const int64_t up0 = c.low0 + (c.step[0] ? 1 : 0);
+      if (!all && (up0 < lo || c.low0 >= hi)) continue;
+      int64_t at[K];
+      T w[K];
+      corners<T, D>(c, at, w);
+      const int k0 = all || c.low0 >= lo ? 0 : static_cast<int>(corner_rows);
+      const int k1 = all || up0 < hi ? K : static_cast<int>(corner_rows);
+      const T* vp = v + p * C;
+      for (int k = k0; k < k1; ++k) {
+        for (int64_t ch = 0; ch < C; ++ch) out[ch * L.size + at[k]] += w[k] * vp[ch];
+        out[C * L.size + at[k]] += w[k];
+      }
+    }
+  });
+}
+
+template <typename T, int D>
+void sample_kernel(const T* f, const T* x, int64_t N, int64_t C, T dx, const double* offset, const Lattice& L, T* out) {
+  T off[D];
+  for (int a = 0; a < D; ++a) off[a] = static_cast<T>(offset[a]);
+  const T inv = 1 / dx;
+  constexpr int K = 1 << D;
+  at::parallel_for(0, N, 2048, [&](int64_t lo, int64_t hi) {
+    for (int64_t p = lo; p < hi; ++p) {
+      const Corners<T, D> c = locate<T, D>(x + p * D, inv, off, L.n.data(), L.stride.data());
+      int64_t at[K];
+      T w[K];
+      corners<T, D>(c, at, w);
+      for (int64_t ch = 0; ch < C; ++ch) {
+        const T* fc = f + ch * L.size;
+        T acc = 0;
+        for (int k = 0; k < K; ++k) acc += w[k] * fc[at[k]];
+        out[ch * N + p] = acc;
+      }
+    }
+  });
+}
+
+// One layer of sim/extrapolate.py's extrapolation per pass: every invalid sample with a valid axis
+// neighbour takes the mean of its valid neighbours (outside the lattice counts as invalid), summed
+// in the eager path's order, (lo_0 + hi_0) + (lo_1 + hi_1) [+ (lo_2 + hi_2)], so the result is the
+// same bit for bit.
+template <typename T>
+int64_t extrapolate_layer(const T* f, const bool* valid, T* f_next, bool* valid_next, int64_t B, const Lattice& L) {
+  // the lattice as 3D, leading axes of one sample added: their neighbours are never valid, and the
+  // (0 + 0) terms they add in front of the sums change no value
+  const int pad = 3 - static_cast<int>(L.n.size());
+  int64_t n[3], st[3];
+  for (int a = 0; a < 3; ++a) {
+    n[a] = a < pad ? 1 : L.n[a - pad];
+    st[a] = a < pad ? L.size : L.stride[a - pad];
+  }
+  std::atomic<int64_t> added{0};
+  at::parallel_for(0, n[0], 1, [&](int64_t lo, int64_t hi) {
+    int64_t count_new = 0;
+    for (int64_t i = lo; i < hi; ++i)
+      for (int64_t j = 0; j < n[1]; ++j)
+        for (int64_t k = 0; k < n[2]; ++k) {
+          const int64_t at = i * st[0] + j * st[1] + k * st[2];
+          if (valid[at]) continue;
+          const int64_t c[3] = {i, j, k};
+          bool ok[3][2];
+          for (int a = 0; a < 3; ++a) {
+            ok[a][0] = c[a] > 0 && valid[at - st[a]];
+            ok[a][1] = c[a] + 1 < n[a] && valid[at + st[a]];
+          }
+          T count = 0;
+          for (int a = 0; a < 3; ++a) count += T(ok[a][0]) + T(ok[a][1]);
+          if (!(count > 0)) continue;
+          for (int64_t b = 0; b < B; ++b) {
+            const T* fb = f + b * L.size + at;
+            T total = 0;
+            for (int a = 0; a < 3; ++a) total += (ok[a][0] ? fb[-st[a]] : T(0)) + (ok[a][1] ? fb[st[a]] : T(0));
+            f_next[b * L.size + at] = total / count;
+          }
+          valid_next[at] = true;
+          ++count_new;
+        }
+    added += count_new;
+  });
+  return added.load();
+}
+
+void check(const torch::Tensor& x, int64_t d) {
+  TORCH_CHECK(x.device().is_cpu(), "native transfers take CPU tensors");
+  TORCH_CHECK(x.dim() == 2 && x.size(1) == d, "points must be (N, d)");
+}
+
+}  // namespace
+
+// Sum over particles of w * values and of w per lattice sample: (C + 1, *shape), the weight sums last.
+// x (N, d) metres; values (N, C), C >= 0.
+torch::Tensor splat(torch::Tensor x, torch::Tensor values, double dx, std::vector<double> offset,
+                    std::vector<int64_t> shape) {
+  const int64_t d = static_cast<int64_t>(shape.size());
+  TORCH_CHECK(d == 2 || d == 3, "2D or 3D lattices");
+  TORCH_CHECK(static_cast<int64_t>(offset.size()) == d, "one offset per axis");
+  check(x, d);
+  x = x.contiguous();
+  values = values.to(x.scalar_type()).contiguous();
+  TORCH_CHECK(values.dim() == 2 && values.size(0) == x.size(0), "values must be (N, C)");
+  const Lattice L(shape);
+  std::vector<int64_t> out_shape{values.size(1) + 1};
+  out_shape.insert(out_shape.end(), shape.begin(), shape.end());
+  auto out = torch::zeros(out_shape, x.options());
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "splat", [&] {
+    auto fn = d == 2 ? splat_kernel<scalar_t, 2> : splat_kernel<scalar_t, 3>;
+    fn(x.data_ptr<scalar_t>(), values.data_ptr<scalar_t>(), x.size(0), values.size(1), static_cast<scalar_t>(dx),
+       offset.data(), L, out.data_ptr<scalar_t>());
+  });
+  return out;
+}
+
+// Multilinear interpolation of fields (C, *shape) at x (N, d) metres: (C, N).
+torch::Tensor sample(torch::Tensor fields, torch::Tensor x, double dx, std::vector<double> offset) {
+  const int64_t d = fields.dim() - 1;
+  TORCH_CHECK(d == 2 || d == 3, "2D or 3D lattices");
+  TORCH_CHECK(static_cast<int64_t>(offset.size()) == d, "one offset per axis");
+  check(x, d);
+  x = x.contiguous();
+  fields = fields.to(x.scalar_type()).contiguous();
+  std::vector<int64_t> shape(fields.sizes().begin() + 1, fields.sizes().end());
+  const Lattice L(shape);
+  auto out = torch::empty({fields.size(0), x.size(0)}, x.options());
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "sample", [&] {
+    auto fn = d == 2 ? sample_kernel<scalar_t, 2> : sample_kernel<scalar_t, 3>;
+    fn(fields.data_ptr<scalar_t>(), x.data_ptr<scalar_t>(), x.size(0), fields.size(0), static_cast<scalar_t>(dx),
+       offset.data(), L, out.data_ptr<scalar_t>());
+  });
+  return out;
+}
+
+// sim/extrapolate.py's extrapolate: field (B, *shape) with valid (*shape) bool, ``layers`` passes
+// (negative: until nothing is added). Returns the field (invalid samples left unreached are 0) and
+// the grown mask.
+std::vector<torch::Tensor> extrapolate(torch::Tensor field, torch::Tensor valid, int64_t layers) {
+  TORCH_CHECK(field.device().is_cpu() && valid.device().is_cpu(), "native extrapolation takes CPU tensors");
+  TORCH_CHECK(valid.scalar_type() == torch::kBool, "valid must be bool");
+  const int64_t d = valid.dim();
+  TORCH_CHECK(d >= 1 && d <= 3 && field.dim() == d + 1, "field (B, *shape) over a 1D to 3D mask");
+  std::vector<int64_t> shape(valid.sizes().begin(), valid.sizes().end());
+  const Lattice L(shape);
+  auto v = valid.contiguous().clone();
+  auto f = torch::where(v, field, torch::zeros({}, field.options())).contiguous();
+  int64_t n = layers;
+  if (n < 0) n = 2 * *std::max_element(shape.begin(), shape.end());
+  const int64_t B = f.size(0);
+  AT_DISPATCH_FLOATING_TYPES(f.scalar_type(), "extrapolate", [&] {
+    for (int64_t layer = 0; layer < n; ++layer) {
+      if (v.all().item<bool>()) break;
+      auto f_next = f.clone();
+      auto v_next = v.clone();
+      const int64_t added = extrapolate_layer<scalar_t>(f.data_ptr<scalar_t>(), v.data_ptr<bool>(),
+                                                        f_next.data_ptr<scalar_t>(), v_next.data_ptr<bool>(), B, L);
+      if (!added) break;
+      f = f_next;
+      v = v_next;
+    }
+  });
+  return {f, v};
+}
+
+// ------------------------------------------------------------------ Poisson operator (sim/pressure.py)
+// The matrix-free operator of one multigrid level: per cell the diagonal and, per axis, the coupling
+// up[a] to the +a neighbour (the coupling to the -a neighbour is up[a] of that neighbour; zero at the
+// lattice's ends). The lattice is padded to 3D with leading one-sample axes, which have no couplings.
+template <typename T>
+struct Poisson {
+  int64_t n[3], st[3];
+  const T* up[3];
+  Poisson(const std::vector<torch::Tensor>& couplings, const Lattice& L) {
+    const int pad = 3 - static_cast<int>(L.n.size());
+    for (int a = 0; a < 3; ++a) {
+      n[a] = a < pad ? 1 : L.n[a - pad];
+      st[a] = a < pad ? L.size : L.stride[a - pad];
+      up[a] = a < pad ? nullptr : couplings[a - pad].data_ptr<T>();
+    }
+  }
+  // Σ_j c_ij p_j summed as the eager path does: per axis (c_up·p_hi + c_down·p_lo), the axes in order.
+  inline T neighbours(const T* p, int64_t at, int64_t i, int64_t j, int64_t k) const {
+    const int64_t c[3] = {i, j, k};
+    T s = 0;
+    for (int a = 0; a < 3; ++a) {
+      if (!up[a]) continue;
+      const T hi = c[a] + 1 < n[a] ? up[a][at] * p[at + st[a]] : T(0);
+      const T lo = c[a] > 0 ? up[a][at - st[a]] * p[at - st[a]] : T(0);
+      s += hi + lo;
+    }
+    return s;
+  }
+  // Rows (i, j) of the padded lattice in parallel, small levels serially.
+  template <typename F>
+  void rows(F&& body) const {
+    const int64_t grain = std::max<int64_t>(1, 16384 / n[2]);
+    at::parallel_for(0, n[0] * n[1], grain, [&](int64_t lo, int64_t hi) {
+      for (int64_t r = lo; r < hi; ++r) body(r / n[1], r % n[1]);
+    });
+  }
+};
+
+std::vector<torch::Tensor> contiguous_all(std::vector<torch::Tensor> ts) {
+  for (auto& t : ts) t = t.contiguous();
+  return ts;
+}
+
+// A p = diag·p − Σ_j c_ij p_j (sim/pressure.py's Operator.apply).
+torch::Tensor poisson_apply(torch::Tensor p, torch::Tensor diag, std::vector<torch::Tensor> up) {
+  TORCH_CHECK(p.device().is_cpu() && p.dim() >= 1 && p.dim() <= 3, "a CPU field over a 1D to 3D lattice");
+  TORCH_CHECK(static_cast<int64_t>(up.size()) == p.dim(), "one coupling per axis");
+  p = p.contiguous();
+  diag = diag.to(p.scalar_type()).contiguous();
+  up = contiguous_all(up);
+  const Lattice L(std::vector<int64_t>(p.sizes().begin(), p.sizes().end()));
+  auto out = torch::empty_like(p);
+  AT_DISPATCH_FLOATING_TYPES(p.scalar_type(), "poisson_apply", [&] {
+    const Poisson<scalar_t> A(up, L);
+    const scalar_t* pp = p.data_ptr<scalar_t>();
+    const scalar_t* dg = diag.data_ptr<scalar_t>();
+    scalar_t* o = out.data_ptr<scalar_t>();
+    A.rows([&](int64_t i, int64_t j) {
+      for (int64_t k = 0; k < A.n[2]; ++k) {
+        const int64_t at = i * A.st[0] + j * A.st[1] + k * A.st[2];
+        o[at] = dg[at] * pp[at] - A.neighbours(pp, at, i, j, k);
+      }
+    });
+  });
+  return out;
+}
+
+// One red–black Gauss–Seidel half-sweep in place: the cells whose index sum has the parity
+// ``colour`` take x = (b + Σ_j c_ij x_j) / diag (0 where inv_diag is 0). Their neighbours all have the
+// other colour, so the cells of one colour are independent and the sweep is the eager one's.
+void poisson_smooth(torch::Tensor x, torch::Tensor b, torch::Tensor inv_diag, std::vector<torch::Tensor> up,
+                    int64_t colour) {
+  TORCH_CHECK(x.device().is_cpu() && x.is_contiguous(), "x must be a contiguous CPU field");
+  TORCH_CHECK(static_cast<int64_t>(up.size()) == x.dim(), "one coupling per axis");
+  b = b.to(x.scalar_type()).contiguous();
+  inv_diag = inv_diag.to(x.scalar_type()).contiguous();
+  up = contiguous_all(up);
+  const Lattice L(std::vector<int64_t>(x.sizes().begin(), x.sizes().end()));
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "poisson_smooth", [&] {
+    const Poisson<scalar_t> A(up, L);
+    scalar_t* xp = x.data_ptr<scalar_t>();
+    const scalar_t* bp = b.data_ptr<scalar_t>();
+    const scalar_t* inv = inv_diag.data_ptr<scalar_t>();
+    A.rows([&](int64_t i, int64_t j) {
+      for (int64_t k = (i + j + colour) & 1; k < A.n[2]; k += 2) {
+        const int64_t at = i * A.st[0] + j * A.st[1] + k * A.st[2];
+        xp[at] = xp[at] + ((bp[at] + A.neighbours(xp, at, i, j, k)) * inv[at] - xp[at]);
+      }
+    });
+  });
+}
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("splat", &splat, "multilinear splat of values and weights onto a lattice");
+  m.def("sample", &sample, "multilinear interpolation of lattice fields at points");
+  m.def("extrapolate", &extrapolate, "layered extrapolation of lattice fields into invalid samples");
+  m.def("poisson_apply", &poisson_apply, "the Poisson operator of one multigrid level applied to a cell field");
+  m.def("poisson_smooth", &poisson_smooth, "one red-black Gauss-Seidel half-sweep in place");
+}

@@ -1,0 +1,104 @@
+"""Compiled multilinear transfers for CPU tensors (``native.cpp``), with the eager torch path as fallback.
+
+The particle transfers are most of a 3D step (issue 12): eager torch builds each
+stencil's (2^d, N) index and weight tensors in a dozen passes over memory and
+``grid_sample`` works one channel stack at a time; the kernels here compute each
+particle's corners once. They are built on first use with torch's C++
+extension loader (g++ and ninja; cached under ``TORCH_EXTENSIONS_DIR``, by default
+``~/.cache/torch_extensions``, ~30 s once per machine and source version) and used
+for CPU tensors that need no autograd. CUDA tensors, tensors that require grad,
+a machine that cannot build them and ``LIQUIDCTL_NATIVE=0`` take the eager path;
+:func:`disabled` switches them off for a block (tests and benchmarks compare
+both paths). The two agree to float rounding (tests/test_native.py).
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+import threading
+from pathlib import Path
+
+import torch
+
+_SOURCE = Path(__file__).with_name("native.cpp")
+_lock = threading.Lock()
+_module = None
+_failed = False
+_off = 0          # nesting depth of disabled()
+
+
+def module():
+    """The compiled module, building it on first use; None where it cannot be used."""
+    global _module, _failed
+    if _module is not None or _failed:
+        return _module
+    if os.environ.get("LIQUIDCTL_NATIVE", "1") == "0":
+        _failed = True
+        return None
+    with _lock:
+        if _module is None and not _failed:
+            try:
+                from torch.utils.cpp_extension import load
+                _module = load("liquidctl_native", [str(_SOURCE)], extra_cflags=["-O3", "-fopenmp", "-mtune=native"],
+                               extra_ldflags=["-fopenmp"], verbose=False)
+            except Exception as exc:   # no compiler, no ninja, unwritable cache: the eager path still works
+                _failed = True
+                reason = str(exc).strip().splitlines()
+                print(f"liquidctl: compiled transfers unavailable ({reason[0] if reason else type(exc).__name__}); "
+                      "using torch's slower ones", file=sys.stderr)
+    return _module
+
+
+def usable(*tensors: torch.Tensor) -> bool:
+    """Whether the compiled kernels take these tensors: CPU, float32/float64, no autograd, 2D or 3D."""
+    if _off:
+        return False
+    for t in tensors:
+        if t.device.type != "cpu" or t.dtype not in (torch.float32, torch.float64):
+            return False
+        if t.requires_grad and torch.is_grad_enabled():
+            return False
+    return module() is not None
+
+
+@contextlib.contextmanager
+def disabled():
+    """Use the eager torch path inside the block (the reference the compiled one is tested against)."""
+    global _off
+    _off += 1
+    try:
+        yield
+    finally:
+        _off -= 1
+
+
+def splat(x: torch.Tensor, values: torch.Tensor | None, dx: float, offset, shape) -> torch.Tensor:
+    """Σ_p w_pk · values_p (C channels) and Σ_p w_pk per sample k: (C + 1, *shape), weight sums last.
+
+    x (N, d) m; values (N, C) or None (weights only); ``offset`` cells of the first sample per axis.
+    """
+    if values is None:
+        values = x.new_zeros((x.shape[0], 0))
+    return _module.splat(x, values, float(dx), [float(o) for o in offset], [int(s) for s in shape])
+
+
+def sample(fields: torch.Tensor, x: torch.Tensor, dx: float, offset) -> torch.Tensor:
+    """Multilinear interpolation of fields (C, *shape) at x (N, d) m: (C, N)."""
+    return _module.sample(fields, x, float(dx), [float(o) for o in offset])
+
+
+def extrapolate(field: torch.Tensor, valid: torch.Tensor, layers: int | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`sim.extrapolate.extrapolate` of a stack field (B, *shape) over valid (*shape) bool."""
+    f, v = _module.extrapolate(field, valid, -1 if layers is None else int(layers))
+    return f, v
+
+
+def poisson_apply(p: torch.Tensor, diag: torch.Tensor, up: list[torch.Tensor]) -> torch.Tensor:
+    """:meth:`sim.pressure.Operator.apply`: diag·p − Σ_j c_ij p_j over cells (*shape), couplings ``up[a]`` to +a."""
+    return _module.poisson_apply(p, diag, up)
+
+
+def poisson_smooth(x: torch.Tensor, b: torch.Tensor, inv_diag: torch.Tensor, up: list[torch.Tensor], colour: int):
+    """One Gauss–Seidel half-sweep in place on the cells whose index sum has parity ``colour`` (x contiguous)."""
+    _module.poisson_smooth(x, b, inv_diag, up, int(colour))

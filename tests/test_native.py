@@ -1,0 +1,223 @@
+"""The compiled transfers (sim/native.cpp) against the eager torch path they replace on the CPU."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from sim import native
+from sim.extrapolate import extrapolate
+from sim.grid import Grid
+from sim.levelset import particle_levelset
+from sim.scene import load_scene, seed_particles
+from sim.transfer import g2p, interpolate, p2g, splat, stencil
+
+ROOT = Path(__file__).resolve().parents[1]
+TOL = {torch.float32: 1e-5, torch.float64: 1e-13}     # relative to the largest value compared (or 1)
+
+
+def test_the_kernels_are_built_here():
+    # `make setup` installs g++ and ninja: on this project's machines the fast path must be the one tested
+    assert native.module() is not None
+
+
+def points(n, shape, dtype, dx, seed=0):
+    """Points over the lattice's box and a cell beyond it on every side (the clamped border)."""
+    g = torch.Generator().manual_seed(seed)
+    hi = torch.tensor(shape, dtype=dtype) * dx
+    return -dx + torch.rand((n, len(shape)), generator=g, dtype=dtype) * (hi + 2 * dx)
+
+
+def close(a, b, dtype):
+    scale = max(float(b.abs().max()), 1.0)
+    return float((a - b).abs().max()) <= TOL[dtype] * scale
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("shape, offset", [((9, 7), (0.5, 0.0)), ((6, 5, 4), (0.0, 0.5, 0.5)),
+                                           ((1, 5, 4), (0.5, 0.5, 0.5)), ((7, 1), (0.0, 0.5))])
+def test_interpolation_matches_grid_sample(dtype, shape, offset):
+    dx = 0.1
+    fields = torch.randn((3,) + shape, generator=torch.Generator().manual_seed(1), dtype=dtype)
+    x = points(500, shape, dtype, dx)
+    fast = interpolate(fields, x, dx, offset)
+    with native.disabled():
+        ref = interpolate(fields, x, dx, offset)
+    assert fast.shape == ref.shape == (3, 500)
+    assert close(fast, ref, dtype)
+    single = interpolate(fields[1], x, dx, offset)
+    assert single.shape == (500,) and torch.equal(single, fast[1])
+
+
+def test_interpolation_reads_an_exact_linear_field():
+    # a linear field is reproduced exactly by multilinear interpolation inside the lattice
+    dx = 0.25
+    i, j, k = torch.meshgrid(*[torch.arange(n, dtype=torch.float64) for n in (5, 4, 6)], indexing="ij")
+    field = 2 * i - 3 * j + 0.5 * k + 1
+    x = torch.tensor([[0.3, 0.2, 0.9], [0.0, 0.0, 0.0], [1.0, 0.75, 1.25]], dtype=torch.float64)
+    q = x / dx
+    expect = 2 * q[:, 0] - 3 * q[:, 1] + 0.5 * q[:, 2] + 1
+    assert torch.allclose(interpolate(field, x, dx, (0, 0, 0)), expect, atol=1e-12, rtol=0)
+
+
+def test_a_nan_point_reads_the_first_sample_instead_of_memory_outside():
+    field = torch.arange(24.0).reshape(2, 3, 4)
+    x = torch.tensor([[float("nan"), 0.05, 0.05], [float("inf"), -float("inf"), 0.0]])
+    out = interpolate(field, x, 0.1, (0.5, 0.5, 0.5))
+    assert torch.equal(out, torch.tensor([field[0, 0, 0], field[1, 0, 0]]))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("shape, offset", [((9, 7), (0.5, 0.0)), ((6, 5, 4), (0.0, 0.5, 0.5))])
+@pytest.mark.parametrize("channels", [0, 1, 3])
+def test_splat_matches_the_eager_stencil(dtype, shape, offset, channels):
+    dx = 0.1
+    x = points(800, shape, dtype, dx, seed=2)
+    values = torch.randn((800, channels), generator=torch.Generator().manual_seed(3), dtype=dtype)
+    out = native.splat(x, values if channels else None, dx, offset, shape)
+    assert out.shape == (channels + 1,) + shape
+    st = stencil(x, dx, shape, offset)
+    assert close(out[-1], splat(st, None), dtype)
+    for c in range(channels):
+        assert close(out[c], splat(st, values[:, c]), dtype)
+    assert abs(float(out[-1].sum()) - 800) < 1e-3      # every particle's weights sum to one
+
+
+def test_splat_is_the_same_bit_for_bit_on_any_number_of_threads():
+    x = points(20_000, (17, 9, 11), torch.float32, 0.1, seed=4)
+    v = torch.randn((20_000, 2), generator=torch.Generator().manual_seed(5))
+    threads = torch.get_num_threads()
+    try:
+        outs = []
+        for n in (1, 2, 3):
+            torch.set_num_threads(n)
+            outs.append(native.splat(x, v, 0.1, (0.5, 0.5, 0.5), (17, 9, 11)))
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("shape", [(13,), (9, 6), (12, 7, 9)])
+@pytest.mark.parametrize("layers", [1, 3, None])
+def test_extrapolation_is_the_eager_one_bit_for_bit(dtype, shape, layers):
+    g = torch.Generator().manual_seed(6)
+    valid = torch.rand(shape, generator=g) < 0.08
+    field = torch.randn((2,) + shape, generator=g, dtype=dtype)
+    fast, grown = extrapolate(field, valid, layers)
+    with native.disabled():
+        ref, ref_grown = extrapolate(field, valid, layers)
+    assert torch.equal(fast, ref) and torch.equal(grown, ref_grown)
+    one, one_grown = extrapolate(field[0], valid, layers)
+    assert torch.equal(one, ref[0]) and torch.equal(one_grown, ref_grown)
+
+
+def test_extrapolation_of_a_known_layer():
+    # one valid sample in 2D: its four neighbours take its value, the diagonal ones the next layer
+    field = torch.zeros(5, 5, dtype=torch.float64)
+    field[2, 2] = 3.0
+    valid = torch.zeros(5, 5, dtype=torch.bool)
+    valid[2, 2] = True
+    out, grown = extrapolate(field, valid, 1)
+    assert int(grown.sum()) == 5 and float(out[1, 2]) == float(out[2, 3]) == 3.0 and float(out[1, 1]) == 0.0
+    out, grown = extrapolate(field, valid, 2)
+    assert int(grown.sum()) == 13 and float(out[1, 1]) == 3.0
+
+
+def test_the_step_transfers_match_the_eager_path():
+    scene = load_scene("dam3d").with_resolution(24)
+    grid = scene.model().grid
+    x = seed_particles(scene).x
+    v = torch.randn(x.shape, generator=torch.Generator().manual_seed(7))
+    fast_u, fast_w = p2g(grid, x, v)
+    fast_phi, fast_weights = particle_levelset(grid, x, kernel="linear", return_weights=True)
+    stacks = [torch.stack([u, 2 * u]) for u in fast_u]
+    fast_at = g2p(grid, stacks, x)
+    with native.disabled():
+        ref_u, ref_w = p2g(grid, x, v)
+        ref_phi, ref_weights = particle_levelset(grid, x, kernel="linear", return_weights=True)
+        ref_at = g2p(grid, stacks, x)
+    for a in range(3):
+        assert close(fast_u[a], ref_u[a], torch.float32) and close(fast_w[a], ref_w[a], torch.float32)
+    assert close(fast_weights, ref_weights, torch.float32)
+    assert close(fast_phi, ref_phi, torch.float32)
+    assert fast_at.shape == ref_at.shape and close(fast_at, ref_at, torch.float32)
+
+
+def test_tensors_that_need_gradients_take_the_differentiable_path():
+    grid = Grid((4, 3, 5), 0.1)
+    u = [torch.randn(grid.face_shape(a), dtype=torch.float64, requires_grad=True) for a in range(3)]
+    x = points(10, (4, 3, 5), torch.float64, 0.1)
+    assert not native.usable(x, *u)
+    g2p(grid, u, x).sum().backward()
+    assert all(ua.grad is not None and float(ua.grad.abs().sum()) > 0 for ua in u)
+    with torch.no_grad():
+        assert native.usable(x, *u)
+
+
+def run_python(code, env):
+    return subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+
+
+def test_switched_off_the_eager_path_runs_a_step():
+    env = dict(os.environ, LIQUIDCTL_NATIVE="0")
+    r = run_python("from sim import native; from sim.scene import load_scene, seed_particles; "
+                   "from sim.flip import step; sc = load_scene('dam2d').with_resolution(24); "
+                   "s, _ = step(seed_particles(sc), sc.model(), 0.01); "
+                   "print(native.module() is None, bool(s.x.isfinite().all()))", env)
+    assert r.returncode == 0 and r.stdout.split() == ["True", "True"] and r.stderr == ""
+
+
+def test_a_machine_that_cannot_build_them_says_so_in_one_line_and_goes_on(tmp_path):
+    # no ninja on the PATH: torch's loader refuses before compiling anything
+    env = dict(os.environ, PATH=str(tmp_path), TORCH_EXTENSIONS_DIR=str(tmp_path / "ext"))
+    r = run_python("from sim import native; import torch; from sim.transfer import interpolate; "
+                   "print(native.module() is None, float(interpolate(torch.ones(2, 2), torch.zeros(1, 2), 0.1, (0, 0))[0]))",
+                   env)
+    assert r.returncode == 0 and r.stdout.split() == ["True", "1.0"]
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("liquidctl: compiled transfers unavailable"), r.stderr
+
+
+def poisson_operator(shape, dtype, seed=0):
+    """A ghost-fluid operator on a random liquid (about 70 % of the cells) with random θ faces."""
+    from sim.pressure import build_operator, face_weights
+    g = torch.Generator().manual_seed(seed)
+    grid = Grid(shape, 0.1)
+    phi = (torch.rand(shape, generator=g, dtype=dtype) - 0.7) * 0.1
+    solid = torch.rand(shape, generator=g) < 0.05
+    fluid, w = face_weights(grid, phi, solid)
+    return build_operator(fluid, w), fluid
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("shape", [(9, 7), (6, 5, 4), (2, 5, 4), (13, 8, 11)])
+def test_the_poisson_operator_and_its_smoother_are_the_eager_ones_bit_for_bit(dtype, shape):
+    from sim.pressure import Multigrid
+    op, fluid = poisson_operator(shape, dtype)
+    g = torch.Generator().manual_seed(3)
+    p = torch.randn(shape, generator=g, dtype=dtype) * fluid
+    b = torch.randn(shape, generator=g, dtype=dtype) * fluid
+    fast = op.apply(p)
+    mg = Multigrid(op)
+    z = mg.vcycle(b)
+    with native.disabled():
+        ref = op.apply(p)
+        z_ref = mg.vcycle(b)
+    assert torch.equal(fast, ref)
+    assert torch.equal(z, z_ref)
+
+
+def test_the_pressure_solve_matches_the_eager_one():
+    from sim.pressure import pcg
+    op, fluid = poisson_operator((24, 12, 12), torch.float32, seed=5)
+    b = torch.randn((24, 12, 12), generator=torch.Generator().manual_seed(6)) * fluid
+    x, iters, res = pcg(op, b, 1e-5, 200)
+    with native.disabled():
+        x_ref, iters_ref, res_ref = pcg(op, b, 1e-5, 200)
+    assert iters == iters_ref and res <= 1e-5
+    assert close(x, x_ref, torch.float32)

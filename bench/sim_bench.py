@@ -2,8 +2,10 @@
 
 Cases: 2D 128×64 (4 particles/cell), 3D 64×32×32 and 128×64×64 (8/cell).
 Each of our steps uses the fixed dt = 1/120 s that the PhiFlow baseline takes.
-Our step runs twice, interleaved: with the volume correction (sim/density.py,
-the default) and without it; ``with/without`` is the ratio of their medians.
+Our step runs three ways, interleaved: the default (the compiled CPU kernels of
+sim/native.py, the volume correction of sim/density.py on), without the volume
+correction (``with/without`` is the ratio of their medians) and on the eager
+torch path (``eager/compiled``: what the compiled kernels buy, same run).
 Baselines, timed here and now (the machines are shared and noisy, so only
 ratios are reported as results):
 
@@ -29,6 +31,7 @@ Usage: python bench/sim_bench.py [--steps N] [--cases 2d128,3d64,3d128] [--no-ph
 from __future__ import annotations
 
 import argparse
+import contextlib
 import itertools
 import json
 import math
@@ -46,6 +49,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from sim import native  # noqa: E402
 from sim.sequence import atomic_write_json  # noqa: E402
 from sim.flip import step  # noqa: E402
 from sim.scene import load_scene, seed_particles  # noqa: E402
@@ -55,27 +59,30 @@ CASES = {"2d128": ("dam2d", 128), "3d64": ("dam3d", 64), "3d128": ("dam3d", 128)
 
 
 def time_ours(name: str, res: int, steps: int, device: str):
-    """Our step with the volume correction (the default) and without it, interleaved step by step.
+    """Our step three ways, interleaved step by step: the default (compiled CPU kernels, volume correction),
+    without the volume correction, and on the eager torch path (sim/native.py switched off).
 
-    Both runs start from the same seeded particles; alternating them makes the
-    shared machine's load fall on both alike, so their ratio is the
-    correction's cost. Returns the timings and the corrected run's last state.
+    All three start from the same seeded particles; alternating them makes the shared machine's load
+    fall on all alike, so ``with/without`` is the correction's cost and ``eager/compiled`` what the
+    compiled kernels buy. Returns the timings and the default run's last state.
     """
     scene = load_scene(name).with_resolution(res)
-    models = {True: scene.model(device), False: scene.model(device)}
-    models[False].params = replace(models[False].params, volume_correction=False)
+    models = {k: scene.model(device) for k in ("on", "off", "eager")}
+    models["off"].params = replace(models["off"].params, volume_correction=False)
+    modes = {"on": contextlib.nullcontext, "off": contextlib.nullcontext, "eager": native.disabled}
     states = {k: seed_particles(scene, device) for k in models}
     for k in models:
-        states[k], _ = step(states[k], models[k], DT)        # warm-up (allocator, first-call costs)
-    rows = {True: [], False: []}
+        with modes[k]():
+            states[k], _ = step(states[k], models[k], DT)        # warm-up (allocator, first-call costs)
+    rows = {k: [] for k in models}
     for _ in range(steps):
-        for k in (True, False):
-            t0 = time.perf_counter()
-            states[k], info = step(states[k], models[k], DT)
-            rows[k].append((time.perf_counter() - t0, info))
-    on, off = rows[True], rows[False]
-    med = statistics.median(r[0] for r in on)
-    med_off = statistics.median(r[0] for r in off)
+        for k in models:
+            with modes[k]():
+                t0 = time.perf_counter()
+                states[k], info = step(states[k], models[k], DT)
+                rows[k].append((time.perf_counter() - t0, info))
+    on = rows["on"]
+    med, med_off, med_eager = (statistics.median(r[0] for r in rows[k]) for k in ("on", "off", "eager"))
     return {"seconds_per_step": med,
             "transfer_s": statistics.median(r[1].transfer_s for r in on),
             "pressure_s": statistics.median(r[1].pressure_s for r in on),
@@ -85,7 +92,10 @@ def time_ours(name: str, res: int, steps: int, device: str):
             "volume_iterations": [r[1].volume_iterations for r in on],
             "seconds_per_step_uncorrected": med_off,
             "correction_cost_ratio": med / med_off,
-            "particles": int(states[True].x.shape[0]), "cells": list(scene.shape), "dx": scene.dx}, states[True]
+            "compiled_kernels": native.module() is not None,
+            "seconds_per_step_eager": med_eager,
+            "eager_over_compiled": med_eager / med,
+            "particles": int(states["on"].x.shape[0]), "cells": list(scene.shape), "dx": scene.dx}, states["on"]
 
 
 def time_scatter_floor(n_particles: int, shape, repeats: int = 5) -> float:
@@ -387,6 +397,7 @@ def main(argv=None):
         print("memory: done", flush=True)
     hdr = f"{'case':7s} {'cells':>12s} {'particles':>9s} {'s/step':>7s} {'transfer':>8s} {'pressure':>8s} " \
           f"{'volume':>7s} {'advect':>7s} {'CG it':>6s} {'vol it':>6s} {'w/o corr':>8s} {'with/without':>12s} " \
+          f"{'eager s/step':>12s} {'eager/compiled':>14s} " \
           f"{'PhiFlow s/step':>14s} {'speed-up':>8s} {'× scatter floor':>15s} {'floor ms':>8s} {'step/floor':>10s} " \
           f"{'transfer/floor':>14s}"
     print(hdr)
@@ -399,6 +410,7 @@ def main(argv=None):
               f"{o['transfer_s']:8.3f} {o['pressure_s']:8.3f} {o['volume_s']:7.3f} {o['advect_s']:7.3f} "
               f"{statistics.median(o['pressure_iterations']):6.0f} {statistics.median(o['volume_iterations']):6.0f} "
               f"{o['seconds_per_step_uncorrected']:8.3f} {o['correction_cost_ratio']:11.2f}x "
+              f"{o['seconds_per_step_eager']:12.3f} {o['eager_over_compiled']:13.2f}x "
               f"{pf_s:>14s} {sp_s:>8s} "
               f"{row['ours_over_floor']:14.0f}x {1e3 * row['transfer_floor']['floor_s']:8.1f} "
               f"{row['ours_over_transfer_floor']:9.1f}x {row['transfer_over_transfer_floor']:13.1f}x")

@@ -106,7 +106,9 @@ def test_step_allocations_finds_the_stencils():
     if native.module() is not None:                      # the compiled transfers build no stencils at all
         fast = step_allocations("dam3d", 8, steps=2, top=1000)
         assert not [s for s in fast["sites"] if s["site"] == "sim/transfer.py:_outer"]
-        assert max(s["largest_bytes"] for s in fast["sites"]) < 8 * n * 4
+        # what the transfers still allocate is their result: G2P's 3 channels × N × 3, no 2^3 × N stencil
+        transfer = [s for s in fast["sites"] if s["site"].startswith("sim/transfer.py")]
+        assert transfer and max(s["largest_bytes"] for s in transfer) <= 3 * n * 12
 
 
 def test_p2g_building_its_own_stencils_equals_p2g_on_precomputed_ones():

@@ -10,7 +10,6 @@
 #include <torch/extension.h>
 
 #include <algorithm>
-#include <atomic>
 #include <cmath>
 #include <vector>
 
@@ -26,19 +25,26 @@ struct Corners {
   T w[D][2];
 };
 
+// Along one axis of n samples: the lower corner's index of a point at q samples and its fraction.
+template <typename T>
+inline int64_t lower_corner(T q, int64_t n, T* frac) {
+  const T top = static_cast<T>(n - 1);
+  if (!(q > 0)) q = 0;     // also a NaN coordinate: the first sample, never an index made from it
+  if (q > top) q = top;
+  int64_t i = static_cast<int64_t>(q);
+  if (i > n - 2) i = n > 1 ? n - 2 : 0;
+  *frac = n > 1 ? q - static_cast<T>(i) : T(0);
+  return i;
+}
+
 template <typename T, int D>
 inline Corners<T, D> locate(const T* xp, T inv_dx, const T* off, const int64_t* n, const int64_t* stride) {
   Corners<T, D> c;
   c.base = 0;
   c.low0 = 0;
   for (int a = 0; a < D; ++a) {
-    T q = xp[a] * inv_dx - off[a];
-    const T top = static_cast<T>(n[a] - 1);
-    if (!(q > 0)) q = 0;     // also a NaN coordinate: the first sample, never an index made from it
-    if (q > top) q = top;
-    int64_t i = static_cast<int64_t>(q);
-    if (i > n[a] - 2) i = n[a] > 1 ? n[a] - 2 : 0;
-    const T f = n[a] > 1 ? q - static_cast<T>(i) : T(0);
+    T f;
+    const int64_t i = lower_corner<T>(xp[a] * inv_dx - off[a], n[a], &f);
     c.w[a][0] = 1 - f;
     c.w[a][1] = f;
     c.step[a] = n[a] > 1 ? stride[a] : 0;
@@ -87,15 +93,47 @@ void splat_kernel(const T* x, const T* v, int64_t N, int64_t C, T dx, const doub
   const T inv = 1 / dx;
   constexpr int K = 1 << D;
   const int64_t corner_rows = K / 2;   // corners [0, K/2) lie on the lower axis-0 plane, the rest on the upper
-  // Parallel over slabs of axis 0, every slab scanning all particles in their order: each sample's
-  // sum runs over the particles in the same order whatever the thread count, so the result is
-  // bit for bit the serial one (and deterministic, which replays and resumes rely on).
-  at::parallel_for(0, L.n[0], 1, [&](int64_t lo, int64_t hi) {
-    const bool all = lo == 0 && hi == L.n[0];
+  // Parallel over slabs of axis-0 planes, every slab scanning all particles in their order: each
+  // sample's sum runs over the particles in the same order whatever the slabs, so the result is bit
+  // for bit the serial one (and deterministic, which replays and resumes rely on). The slabs hold
+  // equal shares of the particles' corner planes, not of the lattice: a dam break's liquid fills a
+  // quarter of axis 0, and equal planes left one thread all the work.
+  const int64_t n0 = L.n[0];
+  const int64_t parts = std::min<int64_t>(at::get_num_threads(), n0);
+  std::vector<int64_t> bound{0, n0};
+  std::vector<int32_t> plane;     // each particle's lower axis-0 corner, so a slab skips the others cheaply
+  if (parts > 1) {
+    plane.resize(N);
+    at::parallel_for(0, N, 16384, [&](int64_t lo, int64_t hi) {
+      for (int64_t p = lo; p < hi; ++p) {
+        T f;
+        plane[p] = static_cast<int32_t>(lower_corner<T>(x[p * D] * inv - off[0], n0, &f));
+      }
+    });
+    std::vector<int64_t> load(n0, 0);
     for (int64_t p = 0; p < N; ++p) {
+      ++load[plane[p]];
+      if (n0 > 1) ++load[plane[p] + 1];
+    }
+    int64_t total = 0;
+    for (int64_t i = 0; i < n0; ++i) total += load[i];
+    bound.assign(1, 0);
+    int64_t seen = 0;
+    for (int64_t i = 0; i < n0 && static_cast<int64_t>(bound.size()) < parts; ++i) {
+      seen += load[i];
+      if (seen * parts >= total * static_cast<int64_t>(bound.size())) bound.push_back(i + 1);
+    }
+    bound.push_back(n0);
+  }
+  const int64_t slabs = static_cast<int64_t>(bound.size()) - 1;
+  at::parallel_for(0, slabs, 1, [&](int64_t s0, int64_t s1) {
+    const int64_t lo = bound[s0], hi = bound[s1];
+    if (lo >= hi) return;
+    const bool all = lo == 0 && hi == n0;
+    for (int64_t p = 0; p < N; ++p) {
+      if (!all && (plane[p] + 1 < lo || plane[p] >= hi)) continue;
       const Corners<T, D> c = locate<T, D>(x + p * D, inv, off, L.n.data(), L.stride.data());
       const int64_t up0 = c.low0 + (c.step[0] ? 1 : 0);
-      if (!all && (up0 < lo || c.low0 >= hi)) continue;
       int64_t at[K];
       T w[K];
       corners<T, D>(c, at, w);
@@ -132,50 +170,118 @@ void sample_kernel(const T* f, const T* x, int64_t N, int64_t C, T dx, const dou
   });
 }
 
-// One layer of sim/extrapolate.py's extrapolation per pass: every invalid sample with a valid axis
-// neighbour takes the mean of its valid neighbours (outside the lattice counts as invalid), summed
-// in the eager path's order, (lo_0 + hi_0) + (lo_1 + hi_1) [+ (lo_2 + hi_2)], so the result is the
-// same bit for bit.
+// sim/extrapolate.py's extrapolation: per layer, every invalid sample with a valid axis neighbour
+// takes the mean of its valid neighbours (outside the lattice counts as invalid), summed in the eager
+// path's order, (lo_0 + hi_0) + (lo_1 + hi_1) [+ (lo_2 + hi_2)], so the result is the same bit for
+// bit. Only the first layer scans the lattice: the samples a layer can add are the invalid
+// neighbours of those the layer before added (the eager path, and this one before, scanned every
+// sample every layer, though all but a thin shell around the liquid is settled).
 template <typename T>
-int64_t extrapolate_layer(const T* f, const bool* valid, T* f_next, bool* valid_next, int64_t B, const Lattice& L) {
-  // the lattice as 3D, leading axes of one sample added: their neighbours are never valid, and the
-  // (0 + 0) terms they add in front of the sums change no value
-  const int pad = 3 - static_cast<int>(L.n.size());
-  int64_t n[3], st[3];
-  for (int a = 0; a < 3; ++a) {
-    n[a] = a < pad ? 1 : L.n[a - pad];
-    st[a] = a < pad ? L.size : L.stride[a - pad];
+struct Extrapolation {
+  int64_t n[3], st[3], size, B;
+  T* f;
+  bool* valid;
+
+  Extrapolation(T* field, bool* mask, int64_t channels, const Lattice& L) : size(L.size), B(channels), f(field), valid(mask) {
+    // the lattice as 3D, leading axes of one sample added: their neighbours are never valid, and the
+    // (0 + 0) terms they add in front of the sums change no value
+    const int pad = 3 - static_cast<int>(L.n.size());
+    for (int a = 0; a < 3; ++a) {
+      n[a] = a < pad ? 1 : L.n[a - pad];
+      st[a] = a < pad ? L.size : L.stride[a - pad];
+    }
   }
-  std::atomic<int64_t> added{0};
-  at::parallel_for(0, n[0], 1, [&](int64_t lo, int64_t hi) {
-    int64_t count_new = 0;
-    for (int64_t i = lo; i < hi; ++i)
-      for (int64_t j = 0; j < n[1]; ++j)
-        for (int64_t k = 0; k < n[2]; ++k) {
-          const int64_t at = i * st[0] + j * st[1] + k * st[2];
-          if (valid[at]) continue;
-          const int64_t c[3] = {i, j, k};
-          bool ok[3][2];
-          for (int a = 0; a < 3; ++a) {
-            ok[a][0] = c[a] > 0 && valid[at - st[a]];
-            ok[a][1] = c[a] + 1 < n[a] && valid[at + st[a]];
+
+  void coords(int64_t at, int64_t* c) const {
+    for (int a = 0; a < 3; ++a) {
+      c[a] = at / st[a];
+      at %= st[a];
+    }
+  }
+
+  // The new values of the invalid sample at lattice index c (flat ``at``) into out[B]; false when it
+  // has no valid neighbour.
+  bool mean_of_valid(int64_t at, const int64_t* c, T* out) const {
+    bool ok[3][2];
+    for (int a = 0; a < 3; ++a) {
+      ok[a][0] = c[a] > 0 && valid[at - st[a]];
+      ok[a][1] = c[a] + 1 < n[a] && valid[at + st[a]];
+    }
+    T count = 0;
+    for (int a = 0; a < 3; ++a) count += T(ok[a][0]) + T(ok[a][1]);
+    if (!(count > 0)) return false;
+    for (int64_t b = 0; b < B; ++b) {
+      const T* fb = f + b * size + at;
+      T total = 0;
+      for (int a = 0; a < 3; ++a) total += (ok[a][0] ? fb[-st[a]] : T(0)) + (ok[a][1] ? fb[st[a]] : T(0));
+      out[b] = total / count;
+    }
+    return true;
+  }
+
+  // Every sample's neighbours are read before any of this layer's values is written.
+  void commit(const std::vector<int64_t>& added, const std::vector<T>& values) {
+    for (size_t i = 0; i < added.size(); ++i) {
+      for (int64_t b = 0; b < B; ++b) f[b * size + added[i]] = values[i * B + b];
+      valid[added[i]] = true;
+    }
+  }
+
+  // The first layer: a scan of the whole lattice, rows in parallel, the rows' lists joined in order.
+  std::vector<int64_t> first_layer() {
+    const int64_t rows = n[0] * n[1];
+    const int threads = std::max(1, at::get_num_threads());
+    std::vector<std::vector<int64_t>> part_at(threads);
+    std::vector<std::vector<T>> part_val(threads);
+    const int64_t chunk = (rows + threads - 1) / threads;
+    at::parallel_for(0, threads, 1, [&](int64_t t0, int64_t t1) {
+      std::vector<T> tmp(B);
+      for (int64_t t = t0; t < t1; ++t)
+        for (int64_t row = t * chunk; row < std::min(rows, (t + 1) * chunk); ++row)
+          for (int64_t k = 0; k < n[2]; ++k) {
+            const int64_t c[3] = {row / n[1], row % n[1], k};
+            const int64_t at = c[0] * st[0] + c[1] * st[1] + k * st[2];
+            if (valid[at] || !mean_of_valid(at, c, tmp.data())) continue;
+            part_at[t].push_back(at);
+            part_val[t].insert(part_val[t].end(), tmp.begin(), tmp.end());
           }
-          T count = 0;
-          for (int a = 0; a < 3; ++a) count += T(ok[a][0]) + T(ok[a][1]);
-          if (!(count > 0)) continue;
-          for (int64_t b = 0; b < B; ++b) {
-            const T* fb = f + b * L.size + at;
-            T total = 0;
-            for (int a = 0; a < 3; ++a) total += (ok[a][0] ? fb[-st[a]] : T(0)) + (ok[a][1] ? fb[st[a]] : T(0));
-            f_next[b * L.size + at] = total / count;
-          }
-          valid_next[at] = true;
-          ++count_new;
-        }
-    added += count_new;
-  });
-  return added.load();
-}
+    });
+    std::vector<int64_t> added;
+    std::vector<T> values;
+    for (int t = 0; t < threads; ++t) {
+      added.insert(added.end(), part_at[t].begin(), part_at[t].end());
+      values.insert(values.end(), part_val[t].begin(), part_val[t].end());
+    }
+    commit(added, values);
+    return added;
+  }
+
+  // A later layer: the invalid neighbours of the samples the last layer added.
+  std::vector<int64_t> next_layer(const std::vector<int64_t>& last) {
+    std::vector<int64_t> cand;
+    cand.reserve(last.size() * 2);
+    for (const int64_t at : last) {
+      int64_t c[3];
+      coords(at, c);
+      for (int a = 0; a < 3; ++a) {
+        if (c[a] > 0 && !valid[at - st[a]]) cand.push_back(at - st[a]);
+        if (c[a] + 1 < n[a] && !valid[at + st[a]]) cand.push_back(at + st[a]);
+      }
+    }
+    std::sort(cand.begin(), cand.end());
+    cand.erase(std::unique(cand.begin(), cand.end()), cand.end());
+    std::vector<T> values(cand.size() * B);
+    at::parallel_for(0, static_cast<int64_t>(cand.size()), 4096, [&](int64_t lo, int64_t hi) {
+      for (int64_t i = lo; i < hi; ++i) {   // each has a valid neighbour: the one that put it on the list
+        int64_t c[3];
+        coords(cand[i], c);
+        mean_of_valid(cand[i], c, values.data() + i * B);
+      }
+    });
+    commit(cand, values);
+    return cand;
+  }
+};
 
 void check(const torch::Tensor& x, int64_t d) {
   TORCH_CHECK(x.device().is_cpu(), "native transfers take CPU tensors");
@@ -242,15 +348,11 @@ std::vector<torch::Tensor> extrapolate(torch::Tensor field, torch::Tensor valid,
   if (n < 0) n = 2 * *std::max_element(shape.begin(), shape.end());
   const int64_t B = f.size(0);
   AT_DISPATCH_FLOATING_TYPES(f.scalar_type(), "extrapolate", [&] {
+    Extrapolation<scalar_t> ex(f.data_ptr<scalar_t>(), v.data_ptr<bool>(), B, L);
+    std::vector<int64_t> last;
     for (int64_t layer = 0; layer < n; ++layer) {
-      if (v.all().item<bool>()) break;
-      auto f_next = f.clone();
-      auto v_next = v.clone();
-      const int64_t added = extrapolate_layer<scalar_t>(f.data_ptr<scalar_t>(), v.data_ptr<bool>(),
-                                                        f_next.data_ptr<scalar_t>(), v_next.data_ptr<bool>(), B, L);
-      if (!added) break;
-      f = f_next;
-      v = v_next;
+      last = layer == 0 ? ex.first_layer() : ex.next_layer(last);
+      if (last.empty()) break;
     }
   });
   return {f, v};
@@ -348,10 +450,84 @@ void poisson_smooth(torch::Tensor x, torch::Tensor b, torch::Tensor inv_diag, st
   });
 }
 
+// ------------------------------------------------------------------ multigrid transfers (sim/pressure.py)
+// The lattice padded to 3D with leading one-sample axes (their second child is outside, so it adds 0).
+struct Padded3 {
+  int64_t n[3];
+  explicit Padded3(const torch::Tensor& t) {
+    const int pad = 3 - static_cast<int>(t.dim());
+    for (int a = 0; a < 3; ++a) n[a] = a < pad ? 1 : t.size(a - pad);
+  }
+};
+
+// Sum over each block of 2^d children (zero past the lattice's end): sim/pressure.py's restrict.
+torch::Tensor restrict_sum(torch::Tensor r) {
+  TORCH_CHECK(r.device().is_cpu() && r.dim() >= 1 && r.dim() <= 3, "a CPU field over a 1D to 3D lattice");
+  r = r.contiguous();
+  const Padded3 f(r);
+  std::vector<int64_t> shape;
+  for (int64_t a = 0; a < r.dim(); ++a) shape.push_back((r.size(a) + 1) / 2);
+  auto out = torch::empty(shape, r.options());
+  const int64_t m[3] = {(f.n[0] + 1) / 2, (f.n[1] + 1) / 2, (f.n[2] + 1) / 2};
+  const int lead = 3 - static_cast<int>(r.dim());      // padded axes are not halved: one sample stays one
+  const int64_t mc[3] = {lead > 0 ? 1 : m[0], lead > 1 ? 1 : m[1], m[2]};
+  AT_DISPATCH_FLOATING_TYPES(r.scalar_type(), "restrict", [&] {
+    const scalar_t* rp = r.data_ptr<scalar_t>();
+    scalar_t* o = out.data_ptr<scalar_t>();
+    at::parallel_for(0, mc[0] * mc[1], std::max<int64_t>(1, 4096 / mc[2]), [&](int64_t lo, int64_t hi) {
+      for (int64_t row = lo; row < hi; ++row) {
+        const int64_t I = row / mc[1], J = row % mc[1];
+        for (int64_t K = 0; K < mc[2]; ++K) {
+          // the eager path's order: the first child, then each next one (a child past the end adds
+          // 0, as the eager path's padding does, which turns a -0 sum into +0 there too)
+          scalar_t acc = rp[((2 * I) * f.n[1] + (lead > 1 ? 0 : 2 * J)) * f.n[2] + 2 * K];
+          for (int c = 1; c < 8; ++c) {
+            const int i = c >> 2, j = (c >> 1) & 1, k = c & 1;
+            if ((lead > 0 && i) || (lead > 1 && j)) continue;     // no such child on a padded axis
+            const int64_t a0 = 2 * I + i, a1 = 2 * J + j, a2 = 2 * K + k;
+            acc += a0 < f.n[0] && a1 < f.n[1] && a2 < f.n[2] ? rp[(a0 * f.n[1] + a1) * f.n[2] + a2] : scalar_t(0);
+          }
+          o[(I * mc[1] + J) * mc[2] + K] = acc;
+        }
+      }
+    });
+  });
+  return out;
+}
+
+// x + omega * (xc prolonged by piecewise-constant injection onto x's lattice): the V-cycle's
+// coarse correction (sim/pressure.py's prolong), in one pass.
+torch::Tensor prolong_add(torch::Tensor x, torch::Tensor xc, double omega) {
+  TORCH_CHECK(x.device().is_cpu() && x.dim() >= 1 && x.dim() <= 3 && xc.dim() == x.dim(), "CPU fields of one dimension");
+  x = x.contiguous();
+  xc = xc.to(x.scalar_type()).contiguous();
+  const Padded3 f(x), c(xc);
+  const int lead = 3 - static_cast<int>(x.dim());
+  auto out = torch::empty_like(x);
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "prolong_add", [&] {
+    const scalar_t* xp = x.data_ptr<scalar_t>();
+    const scalar_t* cp = xc.data_ptr<scalar_t>();
+    scalar_t* o = out.data_ptr<scalar_t>();
+    const scalar_t w = static_cast<scalar_t>(omega);
+    at::parallel_for(0, f.n[0] * f.n[1], std::max<int64_t>(1, 4096 / f.n[2]), [&](int64_t lo, int64_t hi) {
+      for (int64_t row = lo; row < hi; ++row) {
+        const int64_t i = row / f.n[1], j = row % f.n[1];
+        const int64_t ci = lead > 0 ? 0 : i / 2, cj = lead > 1 ? 0 : j / 2;
+        const scalar_t* crow = cp + (ci * c.n[1] + cj) * c.n[2];
+        const int64_t at = row * f.n[2];
+        for (int64_t k = 0; k < f.n[2]; ++k) o[at + k] = xp[at + k] + w * crow[k / 2];
+      }
+    });
+  });
+  return out;
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("splat", &splat, "multilinear splat of values and weights onto a lattice");
   m.def("sample", &sample, "multilinear interpolation of lattice fields at points");
   m.def("extrapolate", &extrapolate, "layered extrapolation of lattice fields into invalid samples");
   m.def("poisson_apply", &poisson_apply, "the Poisson operator of one multigrid level applied to a cell field");
   m.def("poisson_smooth", &poisson_smooth, "one red-black Gauss-Seidel half-sweep in place");
+  m.def("restrict_sum", &restrict_sum, "sum over blocks of 2^d children: the multigrid's restriction");
+  m.def("prolong_add", &prolong_add, "x + omega * the piecewise-constant prolongation of a coarse field");
 }

@@ -80,25 +80,35 @@ def splat(x: torch.Tensor, values: torch.Tensor | None, dx: float, offset, shape
     """
     if values is None:
         values = x.new_zeros((x.shape[0], 0))
-    return _module.splat(x, values, float(dx), [float(o) for o in offset], [int(s) for s in shape])
+    return module().splat(x, values, float(dx), [float(o) for o in offset], [int(s) for s in shape])
 
 
 def sample(fields: torch.Tensor, x: torch.Tensor, dx: float, offset) -> torch.Tensor:
     """Multilinear interpolation of fields (C, *shape) at x (N, d) m: (C, N)."""
-    return _module.sample(fields, x, float(dx), [float(o) for o in offset])
+    return module().sample(fields, x, float(dx), [float(o) for o in offset])
 
 
 def extrapolate(field: torch.Tensor, valid: torch.Tensor, layers: int | None) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`sim.extrapolate.extrapolate` of a stack field (B, *shape) over valid (*shape) bool."""
-    f, v = _module.extrapolate(field, valid, -1 if layers is None else int(layers))
+    f, v = module().extrapolate(field, valid, -1 if layers is None else int(layers))
     return f, v
 
 
 def poisson_apply(p: torch.Tensor, diag: torch.Tensor, up: list[torch.Tensor]) -> torch.Tensor:
     """:meth:`sim.pressure.Operator.apply`: diag·p − Σ_j c_ij p_j over cells (*shape), couplings ``up[a]`` to +a."""
-    return _module.poisson_apply(p, diag, up)
+    return module().poisson_apply(p, diag, up)
 
 
 def poisson_smooth(x: torch.Tensor, b: torch.Tensor, inv_diag: torch.Tensor, up: list[torch.Tensor], colour: int):
     """One Gauss–Seidel half-sweep in place on the cells whose index sum has parity ``colour`` (x contiguous)."""
-    _module.poisson_smooth(x, b, inv_diag, up, int(colour))
+    module().poisson_smooth(x, b, inv_diag, up, int(colour))
+
+
+def restrict(r: torch.Tensor) -> torch.Tensor:
+    """:func:`sim.pressure.restrict`: the sum over each block of 2^d cells (zero past the end), (ceil(n/2), …)."""
+    return module().restrict_sum(r)
+
+
+def prolong_add(x: torch.Tensor, xc: torch.Tensor, omega: float) -> torch.Tensor:
+    """x + omega · :func:`sim.pressure.prolong` (xc, x.shape) in one pass."""
+    return module().prolong_add(x, xc, float(omega))

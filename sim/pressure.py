@@ -15,6 +15,7 @@ diagonal (``"jacobi"``).
 """
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import torch
@@ -106,9 +107,16 @@ def _blocks(t: torch.Tensor) -> torch.Tensor:
 
 
 def restrict(r: torch.Tensor) -> torch.Tensor:
-    """Sum over 2^d children (the transpose of piecewise-constant prolongation)."""
+    """Sum over 2^d children (the transpose of piecewise-constant prolongation), children added in
+    lexicographic order (a fixed order, which the compiled kernel repeats bit for bit)."""
+    if native.usable(r):
+        return native.restrict(r)
     b = _blocks(r)
-    return b.sum(dim=tuple(range(1, b.dim(), 2)))
+    out = None
+    for child in itertools.product((0, 1), repeat=r.dim()):
+        t = b[tuple(x for c in child for x in (slice(None), c))]
+        out = t if out is None else out + t
+    return out
 
 
 def prolong(xc: torch.Tensor, shape) -> torch.Tensor:
@@ -116,6 +124,13 @@ def prolong(xc: torch.Tensor, shape) -> torch.Tensor:
     for a in range(xc.dim()):
         x = x.repeat_interleave(2, dim=a)
     return x[tuple(slice(0, n) for n in shape)]
+
+
+def correct(x: torch.Tensor, xc: torch.Tensor, omega: float) -> torch.Tensor:
+    """The V-cycle's coarse correction x + ω·prolong(xc)."""
+    if native.usable(x, xc):
+        return native.prolong_add(x, xc, omega)
+    return x + omega * prolong(xc, x.shape)
 
 
 def coarsen(op: Operator) -> Operator:
@@ -183,7 +198,7 @@ class Multigrid:
         for _ in range(self.sweeps - 1):
             x = self._gs(k, x, b, (0, 1))
         r = b - op.apply(x)
-        x = x + self.omega * prolong(self.vcycle(restrict(r), k + 1), b.shape)
+        x = correct(x, self.vcycle(restrict(r), k + 1), self.omega)
         for _ in range(self.sweeps):
             x = self._gs(k, x, b, (1, 0))
         return x
@@ -279,12 +294,15 @@ class Projection:
 def fluid_box(fluid: torch.Tensor) -> list[tuple[int, int]] | None:
     """Per axis, the half-open index range of cells holding fluid (None when there are none)."""
     box = []
-    for a in range(fluid.dim()):
-        other = tuple(k for k in range(fluid.dim()) if k != a)
-        occ = fluid.any(dim=other).nonzero()
+    # axis by axis, the leading axis's occupancy, then that axis folded away (bool any() over
+    # non-contiguous axes took 7 ms of a 128×64×64 step; a uint8 max over the leading axis is cheap)
+    m = fluid.to(torch.uint8)
+    for _ in range(fluid.dim()):
+        occ = m.reshape(m.shape[0], -1).amax(1).nonzero()
         if occ.numel() == 0:
             return None
         box.append((int(occ[0]), int(occ[-1]) + 1))
+        m = m.amax(0)
     return box
 
 

@@ -236,7 +236,7 @@ class Solids:
         Newton steps on the solid field take each offending particle to
         ``sdf = margin``; one still inside after that returns to ``x_safe``
         (its last position, known to be outside), so no particle is ever left
-        inside a solid. Returns new ``(x, v)``.
+        inside a solid. Returns new ``(x, v)``; ``x`` and ``v`` themselves when no particle is inside.
 
         Moving solids: the velocity removed is the inward part *relative to the
         solid's* (a particle leaves a paddle's face at least as fast as the face
@@ -244,11 +244,11 @@ class Solids:
         face may start deeper inside), and ``x_safe`` is used only where it is
         outside the solids at their current pose.
         """
-        x = x.clone()
-        v = v.clone()
         inside = self.sdf(x) < margin
         if not bool(inside.any()):
             return x, v
+        x = x.clone()
+        v = v.clone()
         idx = inside.nonzero().squeeze(1)
         xi = x[idx]
         for _ in range(12 if self.moving else 4):

@@ -87,18 +87,22 @@ def test_splat_matches_the_eager_stencil(dtype, shape, offset, channels):
     assert abs(float(out[-1].sum()) - 800) < 1e-3      # every particle's weights sum to one
 
 
-def test_splat_is_the_same_bit_for_bit_on_any_number_of_threads():
+@pytest.mark.parametrize("squeeze", [1.0, 0.2])
+def test_splat_is_the_same_bit_for_bit_on_any_number_of_threads(squeeze):
+    # squeeze 0.2: the particles fill a fifth of axis 0, as a dam break's do, and the threads' slabs
+    # (equal shares of the particles, not of the planes) all lie in it
     x = points(20_000, (17, 9, 11), torch.float32, 0.1, seed=4)
+    x[:, 0] *= squeeze
     v = torch.randn((20_000, 2), generator=torch.Generator().manual_seed(5))
     threads = torch.get_num_threads()
     try:
         outs = []
-        for n in (1, 2, 3):
+        for n in (1, 2, 3, 5):
             torch.set_num_threads(n)
             outs.append(native.splat(x, v, 0.1, (0.5, 0.5, 0.5), (17, 9, 11)))
     finally:
         torch.set_num_threads(threads)
-    assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])
+    assert all(torch.equal(outs[0], o) for o in outs[1:])
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -221,3 +225,20 @@ def test_the_pressure_solve_matches_the_eager_one():
         x_ref, iters_ref, res_ref = pcg(op, b, 1e-5, 200)
     assert iters == iters_ref and res <= 1e-5
     assert close(x, x_ref, torch.float32)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("shape", [(7,), (9, 7), (1, 5, 3), (6, 5, 4), (13, 8, 11)])
+def test_the_multigrid_transfers_are_the_eager_ones_bit_for_bit(dtype, shape):
+    from sim.pressure import correct, restrict
+    g = torch.Generator().manual_seed(8)
+    r = torch.randn(shape, generator=g, dtype=dtype)
+    r[0] = -0.0                                      # a block of -0 children sums to -0 inside, +0 at a padded end
+    coarse = restrict(r)
+    xc = torch.randn(coarse.shape, generator=g, dtype=dtype)
+    fine = correct(r, xc, 1.8)
+    with native.disabled():
+        coarse_ref = restrict(r)
+        fine_ref = correct(r, xc, 1.8)
+    assert torch.equal(coarse, coarse_ref) and torch.equal(torch.signbit(coarse), torch.signbit(coarse_ref))
+    assert torch.equal(fine, fine_ref)

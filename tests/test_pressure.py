@@ -95,3 +95,25 @@ def test_multigrid_iterations_grow_slowly_with_resolution():
         _, _, info = project(g, u, phi, torch.zeros(g.shape, dtype=torch.bool), tol=1e-5)
         its.append(info.iterations)
     assert its[-1] <= its[0] + 6, its
+
+
+@pytest.mark.parametrize("eager", [False, True])
+def test_restriction_sums_the_children_and_correction_injects_the_coarse_values(eager):
+    import contextlib
+    from sim import native
+    from sim.pressure import correct, restrict
+    with native.disabled() if eager else contextlib.nullcontext():
+        coarse = restrict(torch.ones(3, 5))
+        # blocks of 2×2 children, the last row and column of blocks cut off by the lattice's end
+        assert torch.equal(coarse, torch.tensor([[4.0, 4.0, 2.0], [2.0, 2.0, 1.0]]))
+        fine = correct(torch.zeros(3, 5), torch.tensor([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]), 2.0)
+    assert torch.equal(fine, 2 * torch.tensor([[1.0, 1, 2, 2, 3], [1, 1, 2, 2, 3], [4, 4, 5, 5, 6]]))
+
+
+def test_fluid_box_is_the_index_range_of_the_fluid_cells_per_axis():
+    from sim.pressure import fluid_box
+    fluid = torch.zeros(7, 5, 6, dtype=torch.bool)
+    fluid[2, 1, 3] = fluid[4, 3, 1] = True
+    assert fluid_box(fluid) == [(2, 5), (1, 4), (1, 4)]
+    assert fluid_box(torch.zeros(3, 3, dtype=torch.bool)) is None
+    assert fluid_box(torch.ones(4, dtype=torch.bool)) == [(0, 4)]

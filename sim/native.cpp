@@ -86,8 +86,10 @@ struct Lattice {
   }
 };
 
-template <typename T, int D>
-void splat_kernel(const T* x, const T* v, int64_t N, int64_t C, T dx, const double* offset, const Lattice& L, T* out) {
+// CC: the channel count when known at compile time (the common 0 to 4, unrolled), else -1 and C.
+template <typename T, int D, int CC>
+void splat_kernel(const T* x, const T* v, int64_t N, int64_t C_, T dx, const double* offset, const Lattice& L, T* out) {
+  const int64_t C = CC >= 0 ? CC : C_;
   T off[D];
   for (int a = 0; a < D; ++a) off[a] = static_cast<T>(offset[a]);
   const T inv = 1 / dx;
@@ -148,8 +150,11 @@ void splat_kernel(const T* x, const T* v, int64_t N, int64_t C, T dx, const doub
   });
 }
 
-template <typename T, int D>
-void sample_kernel(const T* f, const T* x, int64_t N, int64_t C, T dx, const double* offset, const Lattice& L, T* out) {
+template <typename T, int D, int CC>
+// out[(ch * N + p) * ostride + ooff]: (C, N) with ostride 1, one component of (C, N, d) with ostride d.
+void sample_kernel(const T* f, const T* x, int64_t N, int64_t C_, T dx, const double* offset, const Lattice& L, T* out,
+                   int64_t ostride, int64_t ooff) {
+  const int64_t C = CC >= 0 ? CC : C_;
   T off[D];
   for (int a = 0; a < D; ++a) off[a] = static_cast<T>(offset[a]);
   const T inv = 1 / dx;
@@ -164,7 +169,7 @@ void sample_kernel(const T* f, const T* x, int64_t N, int64_t C, T dx, const dou
         const T* fc = f + ch * L.size;
         T acc = 0;
         for (int k = 0; k < K; ++k) acc += w[k] * fc[at[k]];
-        out[ch * N + p] = acc;
+        out[(ch * N + p) * ostride + ooff] = acc;
       }
     }
   });
@@ -283,6 +288,37 @@ struct Extrapolation {
   }
 };
 
+// The kernel instance for d dimensions and C channels.
+template <typename T, int D, int CC>
+struct SplatKernel {
+  static constexpr auto fn = splat_kernel<T, D, CC>;
+};
+template <typename T, int D, int CC>
+struct SampleKernel {
+  static constexpr auto fn = sample_kernel<T, D, CC>;
+};
+template <typename T, template <typename, int, int> class K>
+auto pick(int64_t d, int64_t C) {
+  if (d == 2) {
+    switch (C) {
+      case 0: return K<T, 2, 0>::fn;
+      case 1: return K<T, 2, 1>::fn;
+      case 2: return K<T, 2, 2>::fn;
+      case 3: return K<T, 2, 3>::fn;
+      case 4: return K<T, 2, 4>::fn;
+      default: return K<T, 2, -1>::fn;
+    }
+  }
+  switch (C) {
+    case 0: return K<T, 3, 0>::fn;
+    case 1: return K<T, 3, 1>::fn;
+    case 2: return K<T, 3, 2>::fn;
+    case 3: return K<T, 3, 3>::fn;
+    case 4: return K<T, 3, 4>::fn;
+    default: return K<T, 3, -1>::fn;
+  }
+}
+
 void check(const torch::Tensor& x, int64_t d) {
   TORCH_CHECK(x.device().is_cpu(), "native transfers take CPU tensors");
   TORCH_CHECK(x.dim() == 2 && x.size(1) == d, "points must be (N, d)");
@@ -306,7 +342,7 @@ torch::Tensor splat(torch::Tensor x, torch::Tensor values, double dx, std::vecto
   out_shape.insert(out_shape.end(), shape.begin(), shape.end());
   auto out = torch::zeros(out_shape, x.options());
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "splat", [&] {
-    auto fn = d == 2 ? splat_kernel<scalar_t, 2> : splat_kernel<scalar_t, 3>;
+    auto fn = pick<scalar_t, SplatKernel>(d, values.size(1));
     fn(x.data_ptr<scalar_t>(), values.data_ptr<scalar_t>(), x.size(0), values.size(1), static_cast<scalar_t>(dx),
        offset.data(), L, out.data_ptr<scalar_t>());
   });
@@ -325,10 +361,35 @@ torch::Tensor sample(torch::Tensor fields, torch::Tensor x, double dx, std::vect
   const Lattice L(shape);
   auto out = torch::empty({fields.size(0), x.size(0)}, x.options());
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "sample", [&] {
-    auto fn = d == 2 ? sample_kernel<scalar_t, 2> : sample_kernel<scalar_t, 3>;
+    auto fn = pick<scalar_t, SampleKernel>(d, fields.size(0));
     fn(fields.data_ptr<scalar_t>(), x.data_ptr<scalar_t>(), x.size(0), fields.size(0), static_cast<scalar_t>(dx),
-       offset.data(), L, out.data_ptr<scalar_t>());
+       offset.data(), L, out.data_ptr<scalar_t>(), 1, 0);
   });
+  return out;
+}
+
+// sim/transfer.py's g2p: face stacks faces[a] (C, *face_shape(a)) at x (N, d) metres, with
+// offsets[a] the face lattice's offsets: (C, N, d), each component written in place (no stack).
+torch::Tensor sample_faces(std::vector<torch::Tensor> faces, torch::Tensor x, double dx,
+                           std::vector<std::vector<double>> offsets) {
+  const int64_t d = static_cast<int64_t>(faces.size());
+  TORCH_CHECK(d == 2 || d == 3, "2D or 3D lattices");
+  TORCH_CHECK(static_cast<int64_t>(offsets.size()) == d, "one offset list per face lattice");
+  check(x, d);
+  x = x.contiguous();
+  const int64_t C = faces[0].size(0);
+  auto out = torch::empty({C, x.size(0), d}, x.options());
+  for (int64_t a = 0; a < d; ++a) {
+    TORCH_CHECK(faces[a].dim() == d + 1 && faces[a].size(0) == C, "face stacks (C, *shape) of one C");
+    auto f = faces[a].to(x.scalar_type()).contiguous();
+    std::vector<int64_t> shape(f.sizes().begin() + 1, f.sizes().end());
+    const Lattice L(shape);
+    AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "sample_faces", [&] {
+      auto fn = pick<scalar_t, SampleKernel>(d, C);
+      fn(f.data_ptr<scalar_t>(), x.data_ptr<scalar_t>(), x.size(0), C, static_cast<scalar_t>(dx),
+         offsets[a].data(), L, out.data_ptr<scalar_t>(), d, a);
+    });
+  }
   return out;
 }
 
@@ -525,6 +586,7 @@ torch::Tensor prolong_add(torch::Tensor x, torch::Tensor xc, double omega) {
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("splat", &splat, "multilinear splat of values and weights onto a lattice");
   m.def("sample", &sample, "multilinear interpolation of lattice fields at points");
+  m.def("sample_faces", &sample_faces, "multilinear interpolation of each face lattice's stack at points, (C, N, d)");
   m.def("extrapolate", &extrapolate, "layered extrapolation of lattice fields into invalid samples");
   m.def("poisson_apply", &poisson_apply, "the Poisson operator of one multigrid level applied to a cell field");
   m.def("poisson_smooth", &poisson_smooth, "one red-black Gauss-Seidel half-sweep in place");

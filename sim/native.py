@@ -88,6 +88,12 @@ def sample(fields: torch.Tensor, x: torch.Tensor, dx: float, offset) -> torch.Te
     return module().sample(fields, x, float(dx), [float(o) for o in offset])
 
 
+def sample_faces(faces: list[torch.Tensor], x: torch.Tensor, dx: float, offsets) -> torch.Tensor:
+    """Each face lattice's stack faces[a] (C, *shape_a) interpolated at x (N, d) m: (C, N, d), component a from
+    faces[a] (``offsets[a]``: that lattice's offsets in cells)."""
+    return module().sample_faces(faces, x, float(dx), [[float(o) for o in off] for off in offsets])
+
+
 def extrapolate(field: torch.Tensor, valid: torch.Tensor, layers: int | None) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`sim.extrapolate.extrapolate` of a stack field (B, *shape) over valid (*shape) bool."""
     f, v = module().extrapolate(field, valid, -1 if layers is None else int(layers))

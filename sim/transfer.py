@@ -177,8 +177,11 @@ def g2p(grid: Grid, u: list[torch.Tensor], x: torch.Tensor) -> torch.Tensor:
 
     (Measured: the fused grid_sample beats a gather through the P2G stencils.)
     """
-    if native.usable(x, *u):
-        return torch.stack([interpolate(ua, x, grid.dx, face_offset(grid.dim, a)) for a, ua in enumerate(u)], dim=-1)
+    if native.usable(x, *u) and grid.dim in (2, 3):
+        single = u[0].dim() == grid.dim
+        out = native.sample_faces([ua[None] if single else ua for ua in u], x, grid.dx,
+                                  [face_offset(grid.dim, a) for a in range(grid.dim)])
+        return out[0] if single else out
     xr = x.flip(-1)
     return torch.stack([_sample(ua, xr, grid.dx, face_offset(grid.dim, a)) for a, ua in enumerate(u)], dim=-1)
 

@@ -132,8 +132,9 @@ def test_extrapolation_of_a_known_layer():
     assert int(grown.sum()) == 13 and float(out[1, 1]) == 3.0
 
 
-def test_the_step_transfers_match_the_eager_path():
-    scene = load_scene("dam3d").with_resolution(24)
+@pytest.mark.parametrize("name", ["dam2d", "dam3d"])
+def test_the_step_transfers_match_the_eager_path(name):
+    scene = load_scene(name).with_resolution(24)
     grid = scene.model().grid
     x = seed_particles(scene).x
     v = torch.randn(x.shape, generator=torch.Generator().manual_seed(7))
@@ -141,11 +142,14 @@ def test_the_step_transfers_match_the_eager_path():
     fast_phi, fast_weights = particle_levelset(grid, x, kernel="linear", return_weights=True)
     stacks = [torch.stack([u, 2 * u]) for u in fast_u]
     fast_at = g2p(grid, stacks, x)
+    fast_one = g2p(grid, fast_u, x)
     with native.disabled():
         ref_u, ref_w = p2g(grid, x, v)
         ref_phi, ref_weights = particle_levelset(grid, x, kernel="linear", return_weights=True)
         ref_at = g2p(grid, stacks, x)
-    for a in range(3):
+        ref_one = g2p(grid, fast_u, x)
+    assert fast_one.shape == ref_one.shape == x.shape and close(fast_one, ref_one, torch.float32)
+    for a in range(grid.dim):
         assert close(fast_u[a], ref_u[a], torch.float32) and close(fast_w[a], ref_w[a], torch.float32)
     assert close(fast_weights, ref_weights, torch.float32)
     assert close(fast_phi, ref_phi, torch.float32)

@@ -143,8 +143,9 @@ void splat_kernel(const T* x, const T* v, int64_t N, int64_t C_, T dx, const dou
       const int k1 = all || up0 < hi ? K : static_cast<int>(corner_rows);
       const T* vp = v + p * C;
       for (int k = k0; k < k1; ++k) {
-        for (int64_t ch = 0; ch < C; ++ch) out[ch * L.size + at[k]] += w[k] * vp[ch];
-        out[C * L.size + at[k]] += w[k];
+        T* o = out + at[k] * (C + 1);
+        for (int64_t ch = 0; ch < C; ++ch) o[ch] += w[k] * vp[ch];
+        o[C] += w[k];
       }
     }
   });
@@ -338,15 +339,16 @@ torch::Tensor splat(torch::Tensor x, torch::Tensor values, double dx, std::vecto
   values = values.to(x.scalar_type()).contiguous();
   TORCH_CHECK(values.dim() == 2 && values.size(0) == x.size(0), "values must be (N, C)");
   const Lattice L(shape);
-  std::vector<int64_t> out_shape{values.size(1) + 1};
-  out_shape.insert(out_shape.end(), shape.begin(), shape.end());
+  // accumulated channels last (a corner's C + 1 sums share a cache line), returned channels first
+  std::vector<int64_t> out_shape(shape.begin(), shape.end());
+  out_shape.push_back(values.size(1) + 1);
   auto out = torch::zeros(out_shape, x.options());
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "splat", [&] {
     auto fn = pick<scalar_t, SplatKernel>(d, values.size(1));
     fn(x.data_ptr<scalar_t>(), values.data_ptr<scalar_t>(), x.size(0), values.size(1), static_cast<scalar_t>(dx),
        offset.data(), L, out.data_ptr<scalar_t>());
   });
-  return out;
+  return out.movedim(-1, 0).contiguous();
 }
 
 // Multilinear interpolation of fields (C, *shape) at x (N, d) metres: (C, N).

@@ -14,7 +14,9 @@ ratios are reported as results):
 - the transfer floor (:func:`transfer_floor`): on the particles of the
   benchmarked step, the 2^d multilinear weights on each face lattice, a
   scatter of the d velocity components and a gather of them back, the least
-  any FLIP step on these particles must do; ``step/floor`` is ours over it;
+  any FLIP step on these particles must do; ``step/floor`` is ours over it
+  (vectorised eager torch: the compiled transfers beat it, so the same work
+  is also timed on the compiled kernels, ``step/c.floor``);
 - the older, looser one: one ``index_add_`` of N values into a grid of the
   same size (not the same work: one component, one weight per particle).
 
@@ -190,6 +192,25 @@ def transfer_floor(x: torch.Tensor, v: torch.Tensor, dx: float, shape, repeats: 
         t3 = time.perf_counter()
         for k, s in (("floor_s", t3 - t0), ("weights_s", t1 - t0), ("scatter_s", t2 - t1), ("gather_s", t3 - t2)):
             best[k] = min(best[k], s)
+    return best
+
+
+def compiled_transfer_floor(x: torch.Tensor, v: torch.Tensor, dx: float, shape, repeats: int = 5) -> float | None:
+    """Seconds of the same floor on the compiled kernels (sim/native.py), best of ``repeats``: each velocity
+    component splatted onto its face lattice with its weight sums, then the d components gathered back. The
+    compiled transfers beat the eager floor above, so this is the floor they are measured against.
+    None where the kernels are not built (or x is not a CPU tensor)."""
+    if not native.usable(x, v):
+        return None
+    d = x.shape[1]
+    faces = [tuple(n + (1 if k == a else 0) for k, n in enumerate(shape)) for a in range(d)]
+    offsets = [[0.0 if k == a else 0.5 for k in range(d)] for a in range(d)]
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        grids = [native.splat(x, v[:, a:a + 1], dx, offsets[a], faces[a])[:1] for a in range(d)]
+        native.sample_faces(grids, x, dx, offsets)
+        best = min(best, time.perf_counter() - t0)
     return best
 
 
@@ -379,9 +400,13 @@ def main(argv=None):
         ours, last = time_ours(name, res, args.steps, args.device)
         floor = time_scatter_floor(ours["particles"], ours["cells"])
         tfloor = transfer_floor(last.x, last.v, ours["dx"], ours["cells"])
+        tfloor["compiled_floor_s"] = compiled_transfer_floor(last.x, last.v, ours["dx"], ours["cells"])
         row = {"ours": ours, "scatter_floor_s": floor, "ours_over_floor": ours["seconds_per_step"] / floor,
                "transfer_floor": tfloor, "ours_over_transfer_floor": ours["seconds_per_step"] / tfloor["floor_s"],
                "transfer_over_transfer_floor": ours["transfer_s"] / tfloor["floor_s"]}
+        if tfloor["compiled_floor_s"]:
+            row["ours_over_compiled_floor"] = ours["seconds_per_step"] / tfloor["compiled_floor_s"]
+            row["transfer_over_compiled_floor"] = ours["transfer_s"] / tfloor["compiled_floor_s"]
         if phiflow is not None:
             dim = 2 if key.startswith("2d") else 3
             pf = phiflow.time_phiflow_flip(dim, res, steps=2 if res >= 128 and dim == 3 else args.steps)
@@ -399,7 +424,7 @@ def main(argv=None):
           f"{'volume':>7s} {'advect':>7s} {'CG it':>6s} {'vol it':>6s} {'w/o corr':>8s} {'with/without':>12s} " \
           f"{'eager s/step':>12s} {'eager/compiled':>14s} " \
           f"{'PhiFlow s/step':>14s} {'speed-up':>8s} {'× scatter floor':>15s} {'floor ms':>8s} {'step/floor':>10s} " \
-          f"{'transfer/floor':>14s}"
+          f"{'transfer/floor':>14s} {'compiled floor ms':>17s} {'step/c.floor':>12s} {'transfer/c.floor':>16s}"
     print(hdr)
     for key, row in results["cases"].items():
         o = row["ours"]
@@ -413,7 +438,10 @@ def main(argv=None):
               f"{o['seconds_per_step_eager']:12.3f} {o['eager_over_compiled']:13.2f}x "
               f"{pf_s:>14s} {sp_s:>8s} "
               f"{row['ours_over_floor']:14.0f}x {1e3 * row['transfer_floor']['floor_s']:8.1f} "
-              f"{row['ours_over_transfer_floor']:9.1f}x {row['transfer_over_transfer_floor']:13.1f}x")
+              f"{row['ours_over_transfer_floor']:9.1f}x {row['transfer_over_transfer_floor']:13.1f}x "
+              + (f"{1e3 * row['transfer_floor']['compiled_floor_s']:17.1f} {row['ours_over_compiled_floor']:11.1f}x "
+                 f"{row['transfer_over_compiled_floor']:15.1f}x" if "ours_over_compiled_floor" in row else
+                 f"{'-':>17s} {'-':>12s} {'-':>16s}"))
     if "memory" in results:
         print_memory(results["memory"])
     atomic_write_json(Path(args.out), results)

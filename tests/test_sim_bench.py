@@ -107,7 +107,7 @@ def test_step_allocations_finds_the_stencils():
         fast = step_allocations("dam3d", 8, steps=2, top=1000)
         assert not [s for s in fast["sites"] if s["site"] == "sim/transfer.py:_outer"]
         # what the transfers still allocate is their result: G2P's 3 channels × N × 3, no 2^3 × N stencil
-        transfer = [s for s in fast["sites"] if s["site"].startswith("sim/transfer.py")]
+        transfer = [s for s in fast["sites"] if s["site"].startswith(("sim/transfer.py", "sim/native.py"))]
         assert transfer and max(s["largest_bytes"] for s in transfer) <= 3 * n * 12
 
 

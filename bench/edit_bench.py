@@ -16,7 +16,9 @@ same run:
   depend on the particle count), and post-warp time on the preview, the
   tenth and the full frame;
 - the full frame's post-warp through the node map (``deform.map_warp``)
-  against RK4 of every particle, with the distance between the two.
+  against RK4 of every particle, with the distance between the two, and
+  against the warp before issue 12 (RK4 of every particle on the eager torch
+  interpolation, sim/native.py switched off).
 
 Writes bench/results/edit.json. Usage: python bench/edit_bench.py [--repeats 3]
 """
@@ -39,6 +41,7 @@ from liquidctl.deform import integrate, jacobian_volume_change, map_warp, warp_v
 from liquidctl.keyframe import EditParams, initial_theta, solve_controls, warp  # noqa: E402
 from liquidctl.objective import make_residual  # noqa: E402
 from liquidctl.preprocess import downsample, preprocess  # noqa: E402
+from sim import native  # noqa: E402
 from sim.sequence import atomic_write_json  # noqa: E402
 from sim.scene import load_scene, seed_particles  # noqa: E402
 
@@ -139,17 +142,26 @@ def main(argv=None):
     # the full frame's warp through the node map against RK4 of every particle (the reference path)
     field = BasisField(model.solids, model.grid.dx, 3, params.f0, params.epsilon)
     u = warp_velocity(field, theta, model.grid, full.dtype)
-    rk4_ms, map_ms = [], []
-    for _ in range(3):                       # interleaved, best of 3: the machine's load moves both alike
+    # and against the warp before issue 12: RK4 of every particle on the eager torch interpolation
+    rk4_ms, map_ms, eager_ms = [], [], []
+    for _ in range(3):                       # interleaved, best of 3: the machine's load moves all alike
         t0 = time.perf_counter()
         y_rk4 = integrate(u, full, params.warp_steps, model.grid)
         rk4_ms.append((time.perf_counter() - t0) * 1e3)
         t0 = time.perf_counter()
         y_map = map_warp(u, full, params.warp_steps, model.grid)
         map_ms.append((time.perf_counter() - t0) * 1e3)
+        t0 = time.perf_counter()
+        with native.disabled():
+            y_eager = integrate(u, full, params.warp_steps, model.grid)
+        eager_ms.append((time.perf_counter() - t0) * 1e3)
     gap = (y_map - y_rk4).norm(dim=1) / model.grid.dx
+    gap_eager = (y_map - y_eager).norm(dim=1) / model.grid.dx
     warp_map = {"rk4_ms": min(rk4_ms), "map_ms": min(map_ms), "speedup": min(rk4_ms) / min(map_ms),
                 "rk4_ms_all": rk4_ms, "map_ms_all": map_ms,
+                "rk4_eager_ms": min(eager_ms), "rk4_eager_ms_all": eager_ms,
+                "speedup_vs_eager_rk4": min(eager_ms) / min(map_ms),
+                "max_cells_from_eager_rk4": float(gap_eager.max()),
                 "max_cells_from_rk4": float(gap.max()), "rms_cells_from_rk4": float(gap.pow(2).mean().sqrt()),
                 "max_displacement_cells": float(((y_rk4 - full).norm(dim=1) / model.grid.dx).max()),
                 "volume_change_rk4": jacobian_volume_change(u, full, params.warp_steps, model.grid)}
@@ -244,6 +256,8 @@ def main(argv=None):
     print(f"  full-frame warp: node map {warp_map['map_ms']:.0f} ms vs RK4 of every particle {warp_map['rk4_ms']:.0f} ms "
           f"({warp_map['speedup']:.1f}x); distance to RK4 max {warp_map['max_cells_from_rk4']:.1e} cells, "
           f"rms {warp_map['rms_cells_from_rk4']:.1e} (displacements up to {warp_map['max_displacement_cells']:.1f} cells)")
+    print(f"  vs the pre-issue-12 warp (RK4 of every particle, eager torch): {warp_map['rk4_eager_ms']:.0f} ms "
+          f"({warp_map['speedup_vs_eager_rk4']:.1f}x), map within {warp_map['max_cells_from_eager_rk4']:.1e} cells of it")
     print(f"  Jacobian near solids (washer's CSG, {near_solids['points']} points, {near_solids['bases']} bases): "
           f"{near_solids['fast_ms']:.1f} ms vs {near_solids['reference_ms']:.1f} ms reference "
           f"({near_solids['speedup']:.1f}x), largest difference {near_solids['max_relative_difference']:.1e} relative")

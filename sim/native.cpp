@@ -151,8 +151,8 @@ void splat_kernel(const T* x, const T* v, int64_t N, int64_t C_, T dx, const dou
   });
 }
 
-template <typename T, int D, int CC>
 // out[(ch * N + p) * ostride + ooff]: (C, N) with ostride 1, one component of (C, N, d) with ostride d.
+template <typename T, int D, int CC>
 void sample_kernel(const T* f, const T* x, int64_t N, int64_t C_, T dx, const double* offset, const Lattice& L, T* out,
                    int64_t ostride, int64_t ooff) {
   const int64_t C = CC >= 0 ? CC : C_;

@@ -167,9 +167,21 @@ def post_warp(field: BasisField, theta: torch.Tensor, x: torch.Tensor, steps: in
 
 
 def _pool(x: torch.Tensor, kernel: int, padding: int) -> torch.Tensor:
-    """Max over a kernel^d window (stride 1) of a d-dimensional tensor."""
-    pool = torch.nn.functional.max_pool2d if x.dim() == 2 else torch.nn.functional.max_pool3d
-    return pool(x[None, None], kernel, stride=1, padding=padding)[0, 0]
+    """Max over a kernel^d window (stride 1) of a d-dimensional float tensor, ``padding`` samples of
+    −inf on each side (``max_pool3d``'s result, exactly). Separable, one axis at a time: torch's CPU
+    max_pool3d took 10–17 ms on the 67³ node lattice, a quarter of the whole-frame warp."""
+    for a in range(x.dim()):
+        if padding:
+            side = list(x.shape)
+            side[a] = padding
+            pad = x.new_full(side, float("-inf"))
+            x = torch.cat([pad, x, pad], a)
+        n = x.shape[a] - kernel + 1
+        out = x.narrow(a, 0, n)
+        for k in range(1, kernel):
+            out = torch.maximum(out, x.narrow(a, k, n))
+        x = out
+    return x
 
 
 def _lattice(n: int, stride: int, dtype, device) -> torch.Tensor:
@@ -265,8 +277,8 @@ def map_warp(u: list[torch.Tensor], x: torch.Tensor, steps: int, grid: Grid, fra
     # the nodes around the occupied cells are at least as many as those cells (each cell's lowest
     # corner is its own), so counting the cells first settles a small set (a preview) without the
     # node set's max-pools over the whole lattice; the decision is the same
-    if 3 * int(torch.unique(_flat_index(fine_cell, fine_cells)).numel()) > x.shape[0] or \
-            3 * int(_nodes_around(fine_cell, fine_cells).sum()) > x.shape[0]:
+    occupied = _occupied(_flat_index(fine_cell, fine_cells), fine_cells)
+    if 3 * int(occupied.sum()) > x.shape[0] or 3 * int(_ring(occupied).sum()) > x.shape[0]:
         return integrate(u, x, steps, grid, fraction)
     shape = [c + 1 for c in fine_cells]
     fine_coords = [_lattice(k, 1, x.dtype, x.device) for k in n]
@@ -285,7 +297,8 @@ def map_warp(u: list[torch.Tensor], x: torch.Tensor, steps: int, grid: Grid, fra
         cs, si, cells, cell = locate(stride, left)
         ix = tuple(_fine_position(cs[a], n[a]).round().long().view([-1 if b == a else 1 for b in range(d)])
                    for a in range(d))
-        new = _nodes_around(cell, cells) & ~have[ix]
+        flat = _flat_index(cell, cells)
+        new = _ring(_occupied(flat, cells)) & ~have[ix]
         idx = new.nonzero()
         if idx.shape[0]:
             p = torch.stack([cs[a][idx[:, a]] for a in range(d)], 1) * h
@@ -293,7 +306,6 @@ def map_warp(u: list[torch.Tensor], x: torch.Tensor, steps: int, grid: Grid, fra
             D[(slice(None),) + at] = ((integrate(u, p, steps, grid, fraction) - p) / h).T
             have[at] = True
         Dc, seen_c = D[(slice(None),) + ix], have[ix]
-        flat = _flat_index(cell, cells)
         t = si - cell                                                   # (P, d) position in the cell
         bound = torch.zeros(left.shape, dtype=x.dtype, device=x.device)
         for a in range(d):
@@ -345,13 +357,22 @@ def _flat_index(cell: torch.Tensor, shape) -> torch.Tensor:
     return flat
 
 
-def _nodes_around(cell: torch.Tensor, shape: list[int]) -> torch.Tensor:
-    """The lattice nodes ((shape + 1)^d bool) at the corners of the cells (P, d), and one ring more
-    (for the second differences)."""
-    flat = _flat_index(cell, shape)
-    occupied = torch.zeros(shape, dtype=torch.float32, device=cell.device)
+def _occupied(flat: torch.Tensor, shape: list[int]) -> torch.Tensor:
+    """The cells (``shape``, float32 0/1) holding any of the flat cell indices ``flat`` (P,)."""
+    occupied = torch.zeros(shape, dtype=torch.float32, device=flat.device)
     occupied.view(-1)[flat] = 1
+    return occupied
+
+
+def _ring(occupied: torch.Tensor) -> torch.Tensor:
+    """The lattice nodes ((shape + 1)^d bool) at the corners of the occupied cells, and one ring more
+    (for the second differences)."""
     return _pool(_pool(occupied, 2, 1), 3, 1) > 0
+
+
+def _nodes_around(cell: torch.Tensor, shape: list[int]) -> torch.Tensor:
+    """:func:`_ring` of the cells (P, d) of a grid of ``shape`` cells."""
+    return _ring(_occupied(_flat_index(cell, shape), shape))
 
 
 def warp_velocity(field: BasisField, theta: torch.Tensor, grid: Grid, dtype: torch.dtype,

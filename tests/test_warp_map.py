@@ -165,3 +165,17 @@ def test_a_swirl_narrower_than_the_coarse_stride_is_not_missed():
     for strides in ((1,), deform.MAP_STRIDES):
         err = (map_warp(u, x, 10, g, strides=strides) - ref).norm(dim=1) / g.dx
         assert float(err.max()) < 2 * MAP_TOL, strides
+
+
+@pytest.mark.parametrize("shape", [(9, 7), (6, 5, 8)])
+@pytest.mark.parametrize("kernel,padding", [(2, 0), (2, 1), (3, 1)])
+def test_the_separable_max_pool_is_torch_max_pool_exactly(shape, kernel, padding):
+    x = torch.rand(shape, generator=torch.Generator().manual_seed(4))
+    x[x > 0.8] = float("inf")                         # the bound's "not integrated" nodes
+    pool = torch.nn.functional.max_pool2d if len(shape) == 2 else torch.nn.functional.max_pool3d
+    expect = pool(x[None, None], kernel, stride=1, padding=padding)[0, 0]
+    got = deform._pool(x, kernel, padding)
+    assert got.shape == expect.shape and torch.equal(got, expect)
+    # a hand-checked 1-sample case: the max of each 2-window, −inf padding never wins
+    assert torch.equal(deform._pool(torch.tensor([[1.0, 3.0, 2.0]]), 2, 1),
+                       torch.tensor([[1.0, 3.0, 3.0, 2.0], [1.0, 3.0, 3.0, 2.0]]))

@@ -35,8 +35,8 @@ def particle_levelset(grid: Grid, x: torch.Tensor, kernel: str = "quadratic", re
     if kernel not in ("quadratic", "linear"):
         raise ValueError(f"unknown kernel {kernel!r}")
     radius = 0.5 if kernel == "quadratic" else 0.38
-    if kernel == "linear" and native.usable(x):
-        sums = native.splat(x, x, grid.dx, [0.5] * grid.dim, grid.shape)
+    if native.usable(x) and x.shape[1] in (2, 3):
+        sums = native.splat(x, x, grid.dx, [0.5] * grid.dim, grid.shape, quadratic=kernel == "quadratic")
         wsum, mean = sums[-1], torch.movedim(sums[:-1], 0, -1)
     else:
         st = quadratic_stencil(x, grid.dx, grid.shape, [0.5] * grid.dim) if kernel == "quadratic" \

@@ -86,6 +86,27 @@ struct Lattice {
   }
 };
 
+// Slabs of axis-0 planes holding about equal shares of the particles' planes, for ``parts`` threads:
+// particle p loads planes plane[p] .. plane[p] + span - 1 (those on the lattice). Returns the slab
+// bounds 0 = b_0 <= b_1 <= ... = n0. A dam break's liquid fills a quarter of axis 0: equal slabs of
+// the lattice left one of two threads all the work.
+inline std::vector<int64_t> balanced_slabs(const std::vector<int32_t>& plane, int64_t n0, int span, int64_t parts) {
+  std::vector<int64_t> load(n0, 0);
+  for (const int32_t first : plane)
+    for (int s = 0; s < span; ++s)
+      if (first + s >= 0 && first + s < n0) ++load[first + s];
+  int64_t total = 0;
+  for (int64_t i = 0; i < n0; ++i) total += load[i];
+  std::vector<int64_t> bound{0};
+  int64_t seen = 0;
+  for (int64_t i = 0; i < n0 && static_cast<int64_t>(bound.size()) < parts; ++i) {
+    seen += load[i];
+    if (seen * parts >= total * static_cast<int64_t>(bound.size())) bound.push_back(i + 1);
+  }
+  bound.push_back(n0);
+  return bound;
+}
+
 // CC: the channel count when known at compile time (the common 0 to 4, unrolled), else -1 and C.
 template <typename T, int D, int CC>
 void splat_kernel(const T* x, const T* v, int64_t N, int64_t C_, T dx, const double* offset, const Lattice& L, T* out) {
@@ -95,11 +116,9 @@ void splat_kernel(const T* x, const T* v, int64_t N, int64_t C_, T dx, const dou
   const T inv = 1 / dx;
   constexpr int K = 1 << D;
   const int64_t corner_rows = K / 2;   // corners [0, K/2) lie on the lower axis-0 plane, the rest on the upper
-  // Parallel over slabs of axis-0 planes, every slab scanning all particles in their order: each
-  // sample's sum runs over the particles in the same order whatever the slabs, so the result is bit
-  // for bit the serial one (and deterministic, which replays and resumes rely on). The slabs hold
-  // equal shares of the particles' corner planes, not of the lattice: a dam break's liquid fills a
-  // quarter of axis 0, and equal planes left one thread all the work.
+  // Parallel over slabs of axis-0 planes (balanced_slabs), every slab scanning all particles in their
+  // order: each sample's sum runs over the particles in the same order whatever the slabs, so the
+  // result is bit for bit the serial one (and deterministic, which replays and resumes rely on).
   const int64_t n0 = L.n[0];
   const int64_t parts = std::min<int64_t>(at::get_num_threads(), n0);
   std::vector<int64_t> bound{0, n0};
@@ -112,20 +131,7 @@ void splat_kernel(const T* x, const T* v, int64_t N, int64_t C_, T dx, const dou
         plane[p] = static_cast<int32_t>(lower_corner<T>(x[p * D] * inv - off[0], n0, &f));
       }
     });
-    std::vector<int64_t> load(n0, 0);
-    for (int64_t p = 0; p < N; ++p) {
-      ++load[plane[p]];
-      if (n0 > 1) ++load[plane[p] + 1];
-    }
-    int64_t total = 0;
-    for (int64_t i = 0; i < n0; ++i) total += load[i];
-    bound.assign(1, 0);
-    int64_t seen = 0;
-    for (int64_t i = 0; i < n0 && static_cast<int64_t>(bound.size()) < parts; ++i) {
-      seen += load[i];
-      if (seen * parts >= total * static_cast<int64_t>(bound.size())) bound.push_back(i + 1);
-    }
-    bound.push_back(n0);
+    bound = balanced_slabs(plane, n0, n0 > 1 ? 2 : 1, parts);
   }
   const int64_t slabs = static_cast<int64_t>(bound.size()) - 1;
   at::parallel_for(0, slabs, 1, [&](int64_t s0, int64_t s1) {
@@ -146,6 +152,86 @@ void splat_kernel(const T* x, const T* v, int64_t N, int64_t C_, T dx, const dou
         T* o = out + at[k] * (C + 1);
         for (int64_t ch = 0; ch < C; ++ch) o[ch] += w[k] * vp[ch];
         o[C] += w[k];
+      }
+    }
+  });
+}
+
+// Along one axis: the first of the three quadratic B-spline samples of a point at q samples and the
+// three weights (0 for a sample off the lattice), as sim/transfer.py's quadratic_stencil.
+template <typename T>
+inline int64_t quadratic_base(T q) {
+  // a NaN or huge coordinate would make an undefined integer: it gets samples far off the lattice
+  return std::abs(q) < T(1e9) ? static_cast<int64_t>(std::floor(q + T(0.5))) - 1 : int64_t(-16);
+}
+
+template <typename T>
+inline int64_t quadratic_weights(T q, int64_t n, T* w) {
+  const int64_t base = quadratic_base<T>(q);
+  for (int j = 0; j < 3; ++j) {
+    const int64_t i = base + j;
+    const T t = std::abs(q - static_cast<T>(i));
+    const T r = std::max(T(1.5) - t, T(0));
+    const T wt = t < T(0.5) ? T(0.75) - t * t : T(0.5) * (r * r);
+    w[j] = i >= 0 && i < n ? wt : T(0);
+  }
+  return base;
+}
+
+// Σ_p w_pk · values_p and Σ_p w_pk with the quadratic B-spline (support 1.5 cells, 3^D samples),
+// channels last, into out (*shape, C + 1); slabs of axis 0 as splat_kernel's.
+template <typename T, int D, int CC>
+void splat_quadratic_kernel(const T* x, const T* v, int64_t N, int64_t C_, T dx, const double* offset, const Lattice& L,
+                            T* out) {
+  const int64_t C = CC >= 0 ? CC : C_;
+  T off[D];
+  for (int a = 0; a < D; ++a) off[a] = static_cast<T>(offset[a]);
+  const T inv = 1 / dx;
+  const int64_t n0 = L.n[0];
+  const int64_t parts = std::min<int64_t>(at::get_num_threads(), n0);
+  std::vector<int64_t> bound{0, n0};
+  std::vector<int32_t> plane;
+  if (parts > 1) {
+    plane.resize(N);
+    at::parallel_for(0, N, 16384, [&](int64_t lo, int64_t hi) {
+      for (int64_t p = lo; p < hi; ++p)
+        plane[p] = static_cast<int32_t>(quadratic_base<T>(x[p * D] * inv - off[0]));
+    });
+    bound = balanced_slabs(plane, n0, 3, parts);
+  }
+  const int64_t slabs = static_cast<int64_t>(bound.size()) - 1;
+  at::parallel_for(0, slabs, 1, [&](int64_t s0, int64_t s1) {
+    const int64_t lo = bound[s0], hi = bound[s1];
+    if (lo >= hi) return;
+    for (int64_t p = 0; p < N; ++p) {
+      if (!plane.empty() && (plane[p] + 2 < lo || plane[p] >= hi)) continue;
+      T w[D][3];
+      int64_t base[D];
+      for (int a = 0; a < D; ++a) base[a] = quadratic_weights<T>(x[p * D + a] * inv - off[a], L.n[a], w[a]);
+      const T* vp = v + p * C;
+      for (int i = 0; i < 3; ++i) {
+        const int64_t i0 = base[0] + i;
+        if (i0 < lo || i0 >= hi || w[0][i] == T(0)) continue;
+        for (int j = 0; j < 3; ++j) {
+          const int64_t i1 = base[1] + j;
+          if (w[1][j] == T(0)) continue;
+          if constexpr (D == 2) {
+            // the eager product's order: the last axis's weight times the one before, and so on
+            const T wk = w[1][j] * w[0][i];
+            T* o = out + (i0 * L.stride[0] + i1 * L.stride[1]) * (C + 1);
+            for (int64_t ch = 0; ch < C; ++ch) o[ch] += wk * vp[ch];
+            o[C] += wk;
+          } else {
+            for (int k = 0; k < 3; ++k) {
+              const int64_t i2 = base[2] + k;
+              if (w[2][k] == T(0)) continue;
+              const T wk = (w[2][k] * w[1][j]) * w[0][i];
+              T* o = out + (i0 * L.stride[0] + i1 * L.stride[1] + i2 * L.stride[2]) * (C + 1);
+              for (int64_t ch = 0; ch < C; ++ch) o[ch] += wk * vp[ch];
+              o[C] += wk;
+            }
+          }
+        }
       }
     }
   });
@@ -295,6 +381,10 @@ struct SplatKernel {
   static constexpr auto fn = splat_kernel<T, D, CC>;
 };
 template <typename T, int D, int CC>
+struct SplatQuadraticKernel {
+  static constexpr auto fn = splat_quadratic_kernel<T, D, CC>;
+};
+template <typename T, int D, int CC>
 struct SampleKernel {
   static constexpr auto fn = sample_kernel<T, D, CC>;
 };
@@ -330,7 +420,7 @@ void check(const torch::Tensor& x, int64_t d) {
 // Sum over particles of w * values and of w per lattice sample: (C + 1, *shape), the weight sums last.
 // x (N, d) metres; values (N, C), C >= 0.
 torch::Tensor splat(torch::Tensor x, torch::Tensor values, double dx, std::vector<double> offset,
-                    std::vector<int64_t> shape) {
+                    std::vector<int64_t> shape, bool quadratic) {
   const int64_t d = static_cast<int64_t>(shape.size());
   TORCH_CHECK(d == 2 || d == 3, "2D or 3D lattices");
   TORCH_CHECK(static_cast<int64_t>(offset.size()) == d, "one offset per axis");
@@ -344,7 +434,7 @@ torch::Tensor splat(torch::Tensor x, torch::Tensor values, double dx, std::vecto
   out_shape.push_back(values.size(1) + 1);
   auto out = torch::zeros(out_shape, x.options());
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "splat", [&] {
-    auto fn = pick<scalar_t, SplatKernel>(d, values.size(1));
+    auto fn = quadratic ? pick<scalar_t, SplatQuadraticKernel>(d, values.size(1)) : pick<scalar_t, SplatKernel>(d, values.size(1));
     fn(x.data_ptr<scalar_t>(), values.data_ptr<scalar_t>(), x.size(0), values.size(1), static_cast<scalar_t>(dx),
        offset.data(), L, out.data_ptr<scalar_t>());
   });

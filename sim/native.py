@@ -73,14 +73,17 @@ def disabled():
         _off -= 1
 
 
-def splat(x: torch.Tensor, values: torch.Tensor | None, dx: float, offset, shape) -> torch.Tensor:
+def splat(x: torch.Tensor, values: torch.Tensor | None, dx: float, offset, shape,
+          quadratic: bool = False) -> torch.Tensor:
     """Σ_p w_pk · values_p (C channels) and Σ_p w_pk per sample k: (C + 1, *shape), weight sums last.
 
     x (N, d) m; values (N, C) or None (weights only); ``offset`` cells of the first sample per axis.
+    ``quadratic``: the weights of :func:`sim.transfer.quadratic_stencil` (3^d samples, 0 off the
+    lattice) instead of the multilinear ones.
     """
     if values is None:
         values = x.new_zeros((x.shape[0], 0))
-    return module().splat(x, values, float(dx), [float(o) for o in offset], [int(s) for s in shape])
+    return module().splat(x, values, float(dx), [float(o) for o in offset], [int(s) for s in shape], bool(quadratic))
 
 
 def sample(fields: torch.Tensor, x: torch.Tensor, dx: float, offset) -> torch.Tensor:

@@ -87,6 +87,42 @@ def test_splat_matches_the_eager_stencil(dtype, shape, offset, channels):
     assert abs(float(out[-1].sum()) - 800) < 1e-3      # every particle's weights sum to one
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("shape", [(9, 7), (6, 5, 4)])
+@pytest.mark.parametrize("channels", [0, 3, 5])
+def test_quadratic_splat_matches_the_eager_stencil(dtype, shape, channels):
+    from sim.transfer import quadratic_stencil
+    dx = 0.1
+    x = points(800, shape, dtype, dx, seed=5)        # a cell past every side: samples off the lattice weigh 0
+    values = torch.randn((800, channels), generator=torch.Generator().manual_seed(6), dtype=dtype)
+    out = native.splat(x, values if channels else None, dx, [0.5] * len(shape), shape, quadratic=True)
+    assert out.shape == (channels + 1,) + shape
+    st = quadratic_stencil(x, dx, shape, [0.5] * len(shape))
+    assert close(out[-1], splat(st, None), dtype)
+    for c in range(channels):
+        assert close(out[c], splat(st, values[:, c]), dtype)
+    inside = ((x > 1.5 * dx) & (x < torch.tensor(shape, dtype=dtype) * dx - 1.5 * dx)).all(1)
+    # a particle whose support lies on the lattice puts exactly its unit weight there
+    one = native.splat(x[inside], None, dx, [0.5] * len(shape), shape, quadratic=True)
+    assert abs(float(one.sum()) - int(inside.sum())) < 1e-3
+
+
+def test_quadratic_splat_is_the_same_on_any_number_of_threads_and_skips_nan_points():
+    x = points(20_000, (17, 9, 11), torch.float32, 0.1, seed=7)
+    x[:, 0] *= 0.3
+    x[5] = float("nan")
+    threads = torch.get_num_threads()
+    try:
+        outs = []
+        for n in (1, 2, 3):
+            torch.set_num_threads(n)
+            outs.append(native.splat(x, x, 0.1, (0.5, 0.5, 0.5), (17, 9, 11), quadratic=True))
+    finally:
+        torch.set_num_threads(threads)
+    assert all(torch.equal(outs[0], o) for o in outs[1:])
+    assert bool(torch.isfinite(outs[0]).all())
+
+
 @pytest.mark.parametrize("squeeze", [1.0, 0.2])
 def test_splat_is_the_same_bit_for_bit_on_any_number_of_threads(squeeze):
     # squeeze 0.2: the particles fill a fifth of axis 0, as a dam break's do, and the threads' slabs
@@ -140,12 +176,14 @@ def test_the_step_transfers_match_the_eager_path(name):
     v = torch.randn(x.shape, generator=torch.Generator().manual_seed(7))
     fast_u, fast_w = p2g(grid, x, v)
     fast_phi, fast_weights = particle_levelset(grid, x, kernel="linear", return_weights=True)
+    fast_shape = particle_levelset(grid, x)                  # the quadratic kernel: editing and measuring
     stacks = [torch.stack([u, 2 * u]) for u in fast_u]
     fast_at = g2p(grid, stacks, x)
     fast_one = g2p(grid, fast_u, x)
     with native.disabled():
         ref_u, ref_w = p2g(grid, x, v)
         ref_phi, ref_weights = particle_levelset(grid, x, kernel="linear", return_weights=True)
+        ref_shape = particle_levelset(grid, x)
         ref_at = g2p(grid, stacks, x)
         ref_one = g2p(grid, fast_u, x)
     assert fast_one.shape == ref_one.shape == x.shape and close(fast_one, ref_one, torch.float32)
@@ -153,6 +191,7 @@ def test_the_step_transfers_match_the_eager_path(name):
         assert close(fast_u[a], ref_u[a], torch.float32) and close(fast_w[a], ref_w[a], torch.float32)
     assert close(fast_weights, ref_weights, torch.float32)
     assert close(fast_phi, ref_phi, torch.float32)
+    assert close(fast_shape, ref_shape, torch.float32)
     assert fast_at.shape == ref_at.shape and close(fast_at, ref_at, torch.float32)
 
 

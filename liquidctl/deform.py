@@ -370,11 +370,6 @@ def _ring(occupied: torch.Tensor) -> torch.Tensor:
     return _pool(_pool(occupied, 2, 1), 3, 1) > 0
 
 
-def _nodes_around(cell: torch.Tensor, shape: list[int]) -> torch.Tensor:
-    """:func:`_ring` of the cells (P, d) of a grid of ``shape`` cells."""
-    return _ring(_occupied(_flat_index(cell, shape), shape))
-
-
 def warp_velocity(field: BasisField, theta: torch.Tensor, grid: Grid, dtype: torch.dtype,
                   exact: bool = True) -> list[torch.Tensor]:
     """V on the MAC faces in m per unit fictitious time (list of d face tensors).

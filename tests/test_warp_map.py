@@ -135,7 +135,9 @@ def test_occupied_cells_bound_the_map_nodes_from_below():
     for n in (1, 5, 60, 400, 504):
         cells = torch.stack([torch.randint(0, k, (n,), generator=g) for k in shape], 1)
         distinct = torch.unique(cells, dim=0).shape[0]
-        assert int(deform._nodes_around(cells, shape).sum()) >= distinct
+        occupied = deform._occupied(deform._flat_index(cells, shape), shape)
+        assert int(occupied.sum()) == distinct             # the scatter counts each occupied cell once
+        assert int(deform._ring(occupied).sum()) >= distinct
 
 
 def test_2d_frames_are_integrated_directly():

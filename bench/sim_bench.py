@@ -54,7 +54,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sim import native  # noqa: E402
 from sim.sequence import atomic_write_json  # noqa: E402
 from sim.flip import step  # noqa: E402
+from sim.grid import Grid  # noqa: E402
 from sim.scene import load_scene, seed_particles  # noqa: E402
+from sim.transfer import face_offset  # noqa: E402
 
 DT = 1.0 / 120.0
 CASES = {"2d128": ("dam2d", 128), "3d64": ("dam3d", 64), "3d128": ("dam3d", 128)}
@@ -202,13 +204,13 @@ def compiled_transfer_floor(x: torch.Tensor, v: torch.Tensor, dx: float, shape, 
     None where the kernels are not built (or x is not a CPU tensor)."""
     if not native.usable(x, v):
         return None
-    d = x.shape[1]
-    faces = [tuple(n + (1 if k == a else 0) for k, n in enumerate(shape)) for a in range(d)]
-    offsets = [[0.0 if k == a else 0.5 for k in range(d)] for a in range(d)]
+    grid = Grid(tuple(shape), dx)
+    faces = [grid.face_shape(a) for a in range(grid.dim)]
+    offsets = [face_offset(grid.dim, a) for a in range(grid.dim)]
     best = math.inf
     for _ in range(repeats):
         t0 = time.perf_counter()
-        grids = [native.splat(x, v[:, a:a + 1], dx, offsets[a], faces[a])[:1] for a in range(d)]
+        grids = [native.splat(x, v[:, a:a + 1], dx, offsets[a], faces[a])[:1] for a in range(grid.dim)]
         native.sample_faces(grids, x, dx, offsets)
         best = min(best, time.perf_counter() - t0)
     return best

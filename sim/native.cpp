@@ -1,5 +1,6 @@
-// Multilinear particle <-> lattice transfers, the extrapolation and the Poisson operator's stencil for CPU
-// tensors (sim/native.py builds and loads this).
+// Multilinear particle <-> lattice transfers, the quadratic B-spline splat, the extrapolation, the
+// Poisson operator's stencil and the multigrid's transfers for CPU tensors (sim/native.py builds and
+// loads this).
 //
 // The same arithmetic as sim/transfer.py's eager stencil path: a point x (metres) sits at
 // q = x / dx - offset lattice samples along each axis, clamped to [0, n - 1]; its 2^D corners are
@@ -84,6 +85,21 @@ struct Lattice {
       size *= shape[a];
     }
   }
+  explicit Lattice(const torch::Tensor& t) : Lattice(std::vector<int64_t>(t.sizes().begin(), t.sizes().end())) {}
+};
+
+// A 1D to 3D lattice seen as 3D, with ``lead`` leading axes of one sample added: a neighbour along
+// them is never on the lattice, so the grid kernels below (extrapolation, Poisson operator, multigrid
+// transfers) are written once, for 3D.
+struct Lattice3 {
+  int64_t n[3], st[3], size;
+  int lead;
+  explicit Lattice3(const Lattice& L) : size(L.size), lead(3 - static_cast<int>(L.n.size())) {
+    for (int a = 0; a < 3; ++a) {
+      n[a] = a < lead ? 1 : L.n[a - lead];
+      st[a] = a < lead ? L.size : L.stride[a - lead];
+    }
+  }
 };
 
 // Slabs of axis-0 planes holding about equal shares of the particles' planes, for ``parts`` threads:
@@ -107,6 +123,32 @@ inline std::vector<int64_t> balanced_slabs(const std::vector<int32_t>& plane, in
   return bound;
 }
 
+// The splats' parallel loop: slabs of axis-0 planes in parallel (balanced_slabs; first(p), the lowest
+// of the ``span`` planes particle p loads), each slab scanning all particles in their order and calling
+// each(p, lo, hi, all) for those that load one of its planes [lo, hi) (``all``: the slab is the whole
+// lattice). Each sample's sum runs over the particles in the same order whatever the slabs, so the
+// result is bit for bit the serial one (and deterministic, which replays and resumes rely on).
+template <typename First, typename Each>
+void over_slabs(int64_t N, int64_t n0, int span, First first, Each each) {
+  const int64_t parts = std::min<int64_t>(at::get_num_threads(), n0);
+  std::vector<int64_t> bound{0, n0};
+  std::vector<int32_t> plane;     // each particle's lowest plane, so a slab skips the others cheaply
+  if (parts > 1) {
+    plane.resize(N);
+    at::parallel_for(0, N, 16384, [&](int64_t lo, int64_t hi) {
+      for (int64_t p = lo; p < hi; ++p) plane[p] = static_cast<int32_t>(first(p));
+    });
+    bound = balanced_slabs(plane, n0, span, parts);
+  }
+  at::parallel_for(0, static_cast<int64_t>(bound.size()) - 1, 1, [&](int64_t s0, int64_t s1) {
+    const int64_t lo = bound[s0], hi = bound[s1];
+    if (lo >= hi) return;
+    const bool all = lo == 0 && hi == n0;
+    for (int64_t p = 0; p < N; ++p)
+      if (all || (plane[p] + span > lo && plane[p] < hi)) each(p, lo, hi, all);
+  });
+}
+
 // CC: the channel count when known at compile time (the common 0 to 4, unrolled), else -1 and C.
 template <typename T, int D, int CC>
 void splat_kernel(const T* x, const T* v, int64_t N, int64_t C_, T dx, const double* offset, const Lattice& L, T* out) {
@@ -116,55 +158,37 @@ void splat_kernel(const T* x, const T* v, int64_t N, int64_t C_, T dx, const dou
   const T inv = 1 / dx;
   constexpr int K = 1 << D;
   const int64_t corner_rows = K / 2;   // corners [0, K/2) lie on the lower axis-0 plane, the rest on the upper
-  // Parallel over slabs of axis-0 planes (balanced_slabs), every slab scanning all particles in their
-  // order: each sample's sum runs over the particles in the same order whatever the slabs, so the
-  // result is bit for bit the serial one (and deterministic, which replays and resumes rely on).
   const int64_t n0 = L.n[0];
-  const int64_t parts = std::min<int64_t>(at::get_num_threads(), n0);
-  std::vector<int64_t> bound{0, n0};
-  std::vector<int32_t> plane;     // each particle's lower axis-0 corner, so a slab skips the others cheaply
-  if (parts > 1) {
-    plane.resize(N);
-    at::parallel_for(0, N, 16384, [&](int64_t lo, int64_t hi) {
-      for (int64_t p = lo; p < hi; ++p) {
-        T f;
-        plane[p] = static_cast<int32_t>(lower_corner<T>(x[p * D] * inv - off[0], n0, &f));
-      }
-    });
-    bound = balanced_slabs(plane, n0, n0 > 1 ? 2 : 1, parts);
-  }
-  const int64_t slabs = static_cast<int64_t>(bound.size()) - 1;
-  at::parallel_for(0, slabs, 1, [&](int64_t s0, int64_t s1) {
-    const int64_t lo = bound[s0], hi = bound[s1];
-    if (lo >= hi) return;
-    const bool all = lo == 0 && hi == n0;
-    for (int64_t p = 0; p < N; ++p) {
-      if (!all && (plane[p] + 1 < lo || plane[p] >= hi)) continue;
-      const Corners<T, D> c = locate<T, D>(x + p * D, inv, off, L.n.data(), L.stride.data());
-      const int64_t up0 = c.low0 + (c.step[0] ? 1 : 0);
-      int64_t at[K];
-      T w[K];
-      corners<T, D>(c, at, w);
-      const int k0 = all || c.low0 >= lo ? 0 : static_cast<int>(corner_rows);
-      const int k1 = all || up0 < hi ? K : static_cast<int>(corner_rows);
-      const T* vp = v + p * C;
-      for (int k = k0; k < k1; ++k) {
-        T* o = out + at[k] * (C + 1);
-        for (int64_t ch = 0; ch < C; ++ch) o[ch] += w[k] * vp[ch];
-        o[C] += w[k];
-      }
+  auto first = [&](int64_t p) {
+    T f;
+    return lower_corner<T>(x[p * D] * inv - off[0], n0, &f);
+  };
+  over_slabs(N, n0, n0 > 1 ? 2 : 1, first, [&](int64_t p, int64_t lo, int64_t hi, bool all) {
+    const Corners<T, D> c = locate<T, D>(x + p * D, inv, off, L.n.data(), L.stride.data());
+    const int64_t up0 = c.low0 + (c.step[0] ? 1 : 0);
+    int64_t at[K];
+    T w[K];
+    corners<T, D>(c, at, w);
+    const int k0 = all || c.low0 >= lo ? 0 : static_cast<int>(corner_rows);
+    const int k1 = all || up0 < hi ? K : static_cast<int>(corner_rows);
+    const T* vp = v + p * C;
+    for (int k = k0; k < k1; ++k) {
+      T* o = out + at[k] * (C + 1);
+      for (int64_t ch = 0; ch < C; ++ch) o[ch] += w[k] * vp[ch];
+      o[C] += w[k];
     }
   });
 }
 
-// Along one axis: the first of the three quadratic B-spline samples of a point at q samples and the
-// three weights (0 for a sample off the lattice), as sim/transfer.py's quadratic_stencil.
+// Along one axis: the first of the three quadratic B-spline samples of a point at q samples.
 template <typename T>
 inline int64_t quadratic_base(T q) {
   // a NaN or huge coordinate would make an undefined integer: it gets samples far off the lattice
   return std::abs(q) < T(1e9) ? static_cast<int64_t>(std::floor(q + T(0.5))) - 1 : int64_t(-16);
 }
 
+// The first sample and the three weights (0 for a sample off the lattice), as sim/transfer.py's
+// quadratic_stencil.
 template <typename T>
 inline int64_t quadratic_weights(T q, int64_t n, T* w) {
   const int64_t base = quadratic_base<T>(q);
@@ -187,50 +211,29 @@ void splat_quadratic_kernel(const T* x, const T* v, int64_t N, int64_t C_, T dx,
   T off[D];
   for (int a = 0; a < D; ++a) off[a] = static_cast<T>(offset[a]);
   const T inv = 1 / dx;
-  const int64_t n0 = L.n[0];
-  const int64_t parts = std::min<int64_t>(at::get_num_threads(), n0);
-  std::vector<int64_t> bound{0, n0};
-  std::vector<int32_t> plane;
-  if (parts > 1) {
-    plane.resize(N);
-    at::parallel_for(0, N, 16384, [&](int64_t lo, int64_t hi) {
-      for (int64_t p = lo; p < hi; ++p)
-        plane[p] = static_cast<int32_t>(quadratic_base<T>(x[p * D] * inv - off[0]));
-    });
-    bound = balanced_slabs(plane, n0, 3, parts);
-  }
-  const int64_t slabs = static_cast<int64_t>(bound.size()) - 1;
-  at::parallel_for(0, slabs, 1, [&](int64_t s0, int64_t s1) {
-    const int64_t lo = bound[s0], hi = bound[s1];
-    if (lo >= hi) return;
-    for (int64_t p = 0; p < N; ++p) {
-      if (!plane.empty() && (plane[p] + 2 < lo || plane[p] >= hi)) continue;
-      T w[D][3];
-      int64_t base[D];
-      for (int a = 0; a < D; ++a) base[a] = quadratic_weights<T>(x[p * D + a] * inv - off[a], L.n[a], w[a]);
-      const T* vp = v + p * C;
-      for (int i = 0; i < 3; ++i) {
-        const int64_t i0 = base[0] + i;
-        if (i0 < lo || i0 >= hi || w[0][i] == T(0)) continue;
-        for (int j = 0; j < 3; ++j) {
-          const int64_t i1 = base[1] + j;
-          if (w[1][j] == T(0)) continue;
-          if constexpr (D == 2) {
-            // the eager product's order: the last axis's weight times the one before, and so on
-            const T wk = w[1][j] * w[0][i];
-            T* o = out + (i0 * L.stride[0] + i1 * L.stride[1]) * (C + 1);
-            for (int64_t ch = 0; ch < C; ++ch) o[ch] += wk * vp[ch];
-            o[C] += wk;
-          } else {
-            for (int k = 0; k < 3; ++k) {
-              const int64_t i2 = base[2] + k;
-              if (w[2][k] == T(0)) continue;
-              const T wk = (w[2][k] * w[1][j]) * w[0][i];
-              T* o = out + (i0 * L.stride[0] + i1 * L.stride[1] + i2 * L.stride[2]) * (C + 1);
-              for (int64_t ch = 0; ch < C; ++ch) o[ch] += wk * vp[ch];
-              o[C] += wk;
-            }
-          }
+  auto first = [&](int64_t p) { return quadratic_base<T>(x[p * D] * inv - off[0]); };
+  over_slabs(N, L.n[0], 3, first, [&](int64_t p, int64_t lo, int64_t hi, bool) {
+    T w[D][3];
+    int64_t base[D];
+    for (int a = 0; a < D; ++a) base[a] = quadratic_weights<T>(x[p * D + a] * inv - off[a], L.n[a], w[a]);
+    const T* vp = v + p * C;
+    auto add = [&](int64_t at, T wk) {
+      T* o = out + at * (C + 1);
+      for (int64_t ch = 0; ch < C; ++ch) o[ch] += wk * vp[ch];
+      o[C] += wk;
+    };
+    for (int i = 0; i < 3; ++i) {
+      const int64_t i0 = base[0] + i;
+      if (i0 < lo || i0 >= hi || w[0][i] == T(0)) continue;
+      for (int j = 0; j < 3; ++j) {
+        if (w[1][j] == T(0)) continue;
+        const int64_t at01 = i0 * L.stride[0] + (base[1] + j) * L.stride[1];
+        // the eager product's order: the last axis's weight times the one before, and so on
+        if constexpr (D == 2) {
+          add(at01, w[1][j] * w[0][i]);
+        } else {
+          for (int k = 0; k < 3; ++k)
+            if (w[2][k] != T(0)) add(at01 + (base[2] + k) * L.stride[2], (w[2][k] * w[1][j]) * w[0][i]);
         }
       }
     }
@@ -268,21 +271,15 @@ void sample_kernel(const T* f, const T* x, int64_t N, int64_t C_, T dx, const do
 // bit. Only the first layer scans the lattice: the samples a layer can add are the invalid
 // neighbours of those the layer before added (the eager path, and this one before, scanned every
 // sample every layer, though all but a thin shell around the liquid is settled).
+// (On the padded axes of Lattice3 no neighbour is valid: the (0 + 0) terms they add in front of the
+// sums change no value.)
 template <typename T>
-struct Extrapolation {
-  int64_t n[3], st[3], size, B;
+struct Extrapolation : Lattice3 {
+  int64_t B;
   T* f;
   bool* valid;
 
-  Extrapolation(T* field, bool* mask, int64_t channels, const Lattice& L) : size(L.size), B(channels), f(field), valid(mask) {
-    // the lattice as 3D, leading axes of one sample added: their neighbours are never valid, and the
-    // (0 + 0) terms they add in front of the sums change no value
-    const int pad = 3 - static_cast<int>(L.n.size());
-    for (int a = 0; a < 3; ++a) {
-      n[a] = a < pad ? 1 : L.n[a - pad];
-      st[a] = a < pad ? L.size : L.stride[a - pad];
-    }
-  }
+  Extrapolation(T* field, bool* mask, int64_t channels, const Lattice& L) : Lattice3(L), B(channels), f(field), valid(mask) {}
 
   void coords(int64_t at, int64_t* c) const {
     for (int a = 0; a < 3; ++a) {
@@ -388,26 +385,20 @@ template <typename T, int D, int CC>
 struct SampleKernel {
   static constexpr auto fn = sample_kernel<T, D, CC>;
 };
+template <typename T, template <typename, int, int> class K, int D>
+auto pick_channels(int64_t C) {
+  switch (C) {
+    case 0: return K<T, D, 0>::fn;
+    case 1: return K<T, D, 1>::fn;
+    case 2: return K<T, D, 2>::fn;
+    case 3: return K<T, D, 3>::fn;
+    case 4: return K<T, D, 4>::fn;
+    default: return K<T, D, -1>::fn;
+  }
+}
 template <typename T, template <typename, int, int> class K>
 auto pick(int64_t d, int64_t C) {
-  if (d == 2) {
-    switch (C) {
-      case 0: return K<T, 2, 0>::fn;
-      case 1: return K<T, 2, 1>::fn;
-      case 2: return K<T, 2, 2>::fn;
-      case 3: return K<T, 2, 3>::fn;
-      case 4: return K<T, 2, 4>::fn;
-      default: return K<T, 2, -1>::fn;
-    }
-  }
-  switch (C) {
-    case 0: return K<T, 3, 0>::fn;
-    case 1: return K<T, 3, 1>::fn;
-    case 2: return K<T, 3, 2>::fn;
-    case 3: return K<T, 3, 3>::fn;
-    case 4: return K<T, 3, 4>::fn;
-    default: return K<T, 3, -1>::fn;
-  }
+  return d == 2 ? pick_channels<T, K, 2>(C) : pick_channels<T, K, 3>(C);
 }
 
 void check(const torch::Tensor& x, int64_t d) {
@@ -429,7 +420,8 @@ torch::Tensor splat(torch::Tensor x, torch::Tensor values, double dx, std::vecto
   values = values.to(x.scalar_type()).contiguous();
   TORCH_CHECK(values.dim() == 2 && values.size(0) == x.size(0), "values must be (N, C)");
   const Lattice L(shape);
-  // accumulated channels last (a corner's C + 1 sums share a cache line), returned channels first
+  // accumulated channels last (a corner's C + 1 sums share a cache line), returned as a channels-first
+  // view of that memory (a level set reads its means channels-last: no copy either way)
   std::vector<int64_t> out_shape(shape.begin(), shape.end());
   out_shape.push_back(values.size(1) + 1);
   auto out = torch::zeros(out_shape, x.options());
@@ -438,7 +430,7 @@ torch::Tensor splat(torch::Tensor x, torch::Tensor values, double dx, std::vecto
     fn(x.data_ptr<scalar_t>(), values.data_ptr<scalar_t>(), x.size(0), values.size(1), static_cast<scalar_t>(dx),
        offset.data(), L, out.data_ptr<scalar_t>());
   });
-  return out.movedim(-1, 0).contiguous();
+  return out.movedim(-1, 0);
 }
 
 // Multilinear interpolation of fields (C, *shape) at x (N, d) metres: (C, N).
@@ -516,16 +508,10 @@ std::vector<torch::Tensor> extrapolate(torch::Tensor field, torch::Tensor valid,
 // up[a] to the +a neighbour (the coupling to the -a neighbour is up[a] of that neighbour; zero at the
 // lattice's ends). The lattice is padded to 3D with leading one-sample axes, which have no couplings.
 template <typename T>
-struct Poisson {
-  int64_t n[3], st[3];
+struct Poisson : Lattice3 {
   const T* up[3];
-  Poisson(const std::vector<torch::Tensor>& couplings, const Lattice& L) {
-    const int pad = 3 - static_cast<int>(L.n.size());
-    for (int a = 0; a < 3; ++a) {
-      n[a] = a < pad ? 1 : L.n[a - pad];
-      st[a] = a < pad ? L.size : L.stride[a - pad];
-      up[a] = a < pad ? nullptr : couplings[a - pad].data_ptr<T>();
-    }
+  Poisson(const std::vector<torch::Tensor>& couplings, const Lattice& L) : Lattice3(L) {
+    for (int a = 0; a < 3; ++a) up[a] = a < lead ? nullptr : couplings[a - lead].data_ptr<T>();
   }
   // Σ_j c_ij p_j summed as the eager path does: per axis (c_up·p_hi + c_down·p_lo), the axes in order.
   inline T neighbours(const T* p, int64_t at, int64_t i, int64_t j, int64_t k) const {
@@ -561,7 +547,7 @@ torch::Tensor poisson_apply(torch::Tensor p, torch::Tensor diag, std::vector<tor
   p = p.contiguous();
   diag = diag.to(p.scalar_type()).contiguous();
   up = contiguous_all(up);
-  const Lattice L(std::vector<int64_t>(p.sizes().begin(), p.sizes().end()));
+  const Lattice L(p);
   auto out = torch::empty_like(p);
   AT_DISPATCH_FLOATING_TYPES(p.scalar_type(), "poisson_apply", [&] {
     const Poisson<scalar_t> A(up, L);
@@ -588,7 +574,7 @@ void poisson_smooth(torch::Tensor x, torch::Tensor b, torch::Tensor inv_diag, st
   b = b.to(x.scalar_type()).contiguous();
   inv_diag = inv_diag.to(x.scalar_type()).contiguous();
   up = contiguous_all(up);
-  const Lattice L(std::vector<int64_t>(x.sizes().begin(), x.sizes().end()));
+  const Lattice L(x);
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "poisson_smooth", [&] {
     const Poisson<scalar_t> A(up, L);
     scalar_t* xp = x.data_ptr<scalar_t>();
@@ -604,26 +590,16 @@ void poisson_smooth(torch::Tensor x, torch::Tensor b, torch::Tensor inv_diag, st
 }
 
 // ------------------------------------------------------------------ multigrid transfers (sim/pressure.py)
-// The lattice padded to 3D with leading one-sample axes (their second child is outside, so it adds 0).
-struct Padded3 {
-  int64_t n[3];
-  explicit Padded3(const torch::Tensor& t) {
-    const int pad = 3 - static_cast<int>(t.dim());
-    for (int a = 0; a < 3; ++a) n[a] = a < pad ? 1 : t.size(a - pad);
-  }
-};
-
 // Sum over each block of 2^d children (zero past the lattice's end): sim/pressure.py's restrict.
 torch::Tensor restrict_sum(torch::Tensor r) {
   TORCH_CHECK(r.device().is_cpu() && r.dim() >= 1 && r.dim() <= 3, "a CPU field over a 1D to 3D lattice");
   r = r.contiguous();
-  const Padded3 f(r);
+  const Lattice3 f{Lattice(r)};
+  const int lead = f.lead;
   std::vector<int64_t> shape;
   for (int64_t a = 0; a < r.dim(); ++a) shape.push_back((r.size(a) + 1) / 2);
   auto out = torch::empty(shape, r.options());
-  const int64_t m[3] = {(f.n[0] + 1) / 2, (f.n[1] + 1) / 2, (f.n[2] + 1) / 2};
-  const int lead = 3 - static_cast<int>(r.dim());      // padded axes are not halved: one sample stays one
-  const int64_t mc[3] = {lead > 0 ? 1 : m[0], lead > 1 ? 1 : m[1], m[2]};
+  const int64_t mc[3] = {(f.n[0] + 1) / 2, (f.n[1] + 1) / 2, (f.n[2] + 1) / 2};   // a padded axis's 1 stays 1
   AT_DISPATCH_FLOATING_TYPES(r.scalar_type(), "restrict", [&] {
     const scalar_t* rp = r.data_ptr<scalar_t>();
     scalar_t* o = out.data_ptr<scalar_t>();
@@ -654,8 +630,8 @@ torch::Tensor prolong_add(torch::Tensor x, torch::Tensor xc, double omega) {
   TORCH_CHECK(x.device().is_cpu() && x.dim() >= 1 && x.dim() <= 3 && xc.dim() == x.dim(), "CPU fields of one dimension");
   x = x.contiguous();
   xc = xc.to(x.scalar_type()).contiguous();
-  const Padded3 f(x), c(xc);
-  const int lead = 3 - static_cast<int>(x.dim());
+  const Lattice3 f{Lattice(x)}, c{Lattice(xc)};
+  const int lead = f.lead;
   auto out = torch::empty_like(x);
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "prolong_add", [&] {
     const scalar_t* xp = x.data_ptr<scalar_t>();

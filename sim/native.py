@@ -1,15 +1,18 @@
-"""Compiled multilinear transfers for CPU tensors (``native.cpp``), with the eager torch path as fallback.
+"""Compiled CPU kernels (``native.cpp``) for the simulator's hot loops, with the eager torch code as fallback.
 
 The particle transfers are most of a 3D step (issue 12): eager torch builds each
 stencil's (2^d, N) index and weight tensors in a dozen passes over memory and
 ``grid_sample`` works one channel stack at a time; the kernels here compute each
-particle's corners once. They are built on first use with torch's C++
-extension loader (g++ and ninja; cached under ``TORCH_EXTENSIONS_DIR``, by default
-``~/.cache/torch_extensions``, ~30 s once per machine and source version) and used
+particle's corners once. Also here: the quadratic B-spline splat of the shape level
+set, the velocity extrapolation and the multigrid's operator, smoother, restriction
+and coarse correction. They are built on first use with torch's C++ extension loader
+(g++ and ninja; cached under ``TORCH_EXTENSIONS_DIR``, by default
+``~/.cache/torch_extensions``, once per machine and source version) and used
 for CPU tensors that need no autograd. CUDA tensors, tensors that require grad,
 a machine that cannot build them and ``LIQUIDCTL_NATIVE=0`` take the eager path;
 :func:`disabled` switches them off for a block (tests and benchmarks compare
-both paths). The two agree to float rounding (tests/test_native.py).
+both paths). The transfers agree with it to float rounding, the grid kernels bit
+for bit (tests/test_native.py).
 """
 from __future__ import annotations
 
@@ -75,7 +78,8 @@ def disabled():
 
 def splat(x: torch.Tensor, values: torch.Tensor | None, dx: float, offset, shape,
           quadratic: bool = False) -> torch.Tensor:
-    """Σ_p w_pk · values_p (C channels) and Σ_p w_pk per sample k: (C + 1, *shape), weight sums last.
+    """Σ_p w_pk · values_p (C channels) and Σ_p w_pk per sample k: (C + 1, *shape), weight sums last
+    (a view of channels-last memory).
 
     x (N, d) m; values (N, C) or None (weights only); ``offset`` cells of the first sample per axis.
     ``quadratic``: the weights of :func:`sim.transfer.quadratic_stencil` (3^d samples, 0 off the

@@ -12,7 +12,7 @@ import torch
 from sim import native
 from sim.extrapolate import extrapolate
 from sim.grid import Grid
-from sim.levelset import particle_levelset
+from sim.levelset import FAR, particle_levelset
 from sim.scene import load_scene, seed_particles
 from sim.transfer import g2p, interpolate, p2g, splat, stencil
 
@@ -190,8 +190,12 @@ def test_the_step_transfers_match_the_eager_path(name):
     for a in range(grid.dim):
         assert close(fast_u[a], ref_u[a], torch.float32) and close(fast_w[a], ref_w[a], torch.float32)
     assert close(fast_weights, ref_weights, torch.float32)
-    assert close(fast_phi, ref_phi, torch.float32)
-    assert close(fast_shape, ref_shape, torch.float32)
+    for fast, ref in ((fast_phi, ref_phi), (fast_shape, ref_shape)):
+        # the same cells reached, and there the same distance to 1e-4 cells (the FAR value of the cells no
+        # particle reaches would make a tolerance relative to the largest value meaningless)
+        reached = ref < 0.5 * FAR * grid.dx
+        assert torch.equal(fast < 0.5 * FAR * grid.dx, reached) and bool(reached.any())
+        assert float((fast - ref)[reached].abs().max()) <= 1e-4 * grid.dx
     assert fast_at.shape == ref_at.shape and close(fast_at, ref_at, torch.float32)
 
 

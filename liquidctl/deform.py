@@ -11,6 +11,7 @@ from collections import OrderedDict
 
 import torch
 
+from sim import native
 from sim.grid import Grid, curl_to_faces
 from sim.solids import Solids
 from sim.transfer import face_offset, g2p, interpolate
@@ -262,26 +263,22 @@ def map_warp(u: list[torch.Tensor], x: torch.Tensor, steps: int, grid: Grid, fra
     n = list(grid.shape)
     if min(n) < 2:
         return integrate(u, x, steps, grid, fraction)
-    fine_si = torch.stack([_fine_position(x[:, a] / h, n[a]) for a in range(d)], 1)   # (N, d)
+    fast = native.usable(x, *u) and d in (2, 3)
+    x = x.contiguous()
+    fine_coords = [_lattice(k, 1, x.dtype, x.device) for k in n]
     fine_cells = [k + 2 for k in n]
-
-    def locate(stride, rows):
-        """The stride's node coordinates per axis, and the particles' fractional indices and cells in it."""
-        cs = [_lattice(k, stride, x.dtype, x.device) for k in n]
-        si = fine_si[rows] if stride == 1 else torch.stack(
-            [_fractional_index(x[rows, a] / h, cs[a]) for a in range(d)], 1)
-        cells = [c.shape[0] - 1 for c in cs]
-        return cs, si, cells, torch.minimum(si.floor().long(), torch.tensor(cells, device=x.device) - 1)
-
-    fine_cell = torch.minimum(fine_si.floor().long(), torch.tensor(fine_cells, device=x.device) - 1)
+    if fast:
+        fine_flat = native.lattice_cells(x, None, fine_coords, h)
+    else:
+        fine_si = torch.stack([_fine_position(x[:, a] / h, n[a]) for a in range(d)], 1)   # (N, d)
+        fine_flat = _flat_index(_cell_of(fine_si, fine_cells), fine_cells)
     # the nodes around the occupied cells are at least as many as those cells (each cell's lowest
     # corner is its own), so counting the cells first settles a small set (a preview) without the
     # node set's max-pools over the whole lattice; the decision is the same
-    occupied = _occupied(_flat_index(fine_cell, fine_cells), fine_cells)
+    occupied = _occupied(fine_flat, fine_cells)
     if 3 * int(occupied.sum()) > x.shape[0] or 3 * int(_ring(occupied).sum()) > x.shape[0]:
         return integrate(u, x, steps, grid, fraction)
     shape = [c + 1 for c in fine_cells]
-    fine_coords = [_lattice(k, 1, x.dtype, x.device) for k in n]
     # V at every stride-1 node (cells per unit time): a coarse stride's nodes may all lie outside a
     # flow feature narrower than the stride, so its D would look smooth there; V is known everywhere
     nodes = torch.stack(torch.meshgrid(*fine_coords, indexing="ij"), -1).reshape(-1, d)
@@ -294,10 +291,17 @@ def map_warp(u: list[torch.Tensor], x: torch.Tensor, steps: int, grid: Grid, fra
     for stride in strides:
         if not left.numel():
             break
-        cs, si, cells, cell = locate(stride, left)
+        cs = [_lattice(k, stride, x.dtype, x.device) for k in n]
+        cells = [c.shape[0] - 1 for c in cs]
+        if fast:
+            flat = native.lattice_cells(x, left, cs, h)
+        else:
+            si = fine_si[left] if stride == 1 else torch.stack(
+                [_fractional_index(x[left, a] / h, cs[a]) for a in range(d)], 1)
+            cell = _cell_of(si, cells)
+            flat = _flat_index(cell, cells)
         ix = tuple(_fine_position(cs[a], n[a]).round().long().view([-1 if b == a else 1 for b in range(d)])
                    for a in range(d))
-        flat = _flat_index(cell, cells)
         new = _ring(_occupied(flat, cells)) & ~have[ix]
         idx = new.nonzero()
         if idx.shape[0]:
@@ -306,20 +310,28 @@ def map_warp(u: list[torch.Tensor], x: torch.Tensor, steps: int, grid: Grid, fra
             D[(slice(None),) + at] = ((integrate(u, p, steps, grid, fraction) - p) / h).T
             have[at] = True
         Dc, seen_c = D[(slice(None),) + ix], have[ix]
-        t = si - cell                                                   # (P, d) position in the cell
-        bound = torch.zeros(left.shape, dtype=x.dtype, device=x.device)
+        worst = []
         for a in range(d):
             # no bound where a node's three-node stencil was not all integrated (the ring's outer nodes)
             k = seen_c.shape[a] - 2
             seen = seen_c.narrow(a, 0, k) & seen_c.narrow(a, 1, k) & seen_c.narrow(a, 2, k)
             edge = torch.ones_like(seen.narrow(a, 0, 1))
             seen = torch.cat([edge, seen, edge], a)
-            worst = _pool(torch.where(seen, _interval_bound(Dc, cs[a], a), inf), 2, 0).reshape(-1)[flat]
-            # linear interpolation at t errs by t(1 − t)/2 · L²|f''|: 4t(1 − t) of the interval's worst
-            bound = bound + 4 * t[:, a] * (1 - t[:, a]) * worst
-        take = bound <= tol                                             # inf · 0 is NaN: not taken
+            worst.append(_pool(torch.where(seen, _interval_bound(Dc, cs[a], a), inf), 2, 0).reshape(-1))
+        ok = None
         if stride > 1:
-            take &= _coarse_flow_ok(V, Dc, fine_coords, cs, ix, cells, stride, tol / max(fraction, 1e-12)).reshape(-1)[flat]
+            ok = _coarse_flow_ok(V, Dc, fine_coords, cs, ix, cells, stride, tol / max(fraction, 1e-12)).reshape(-1)
+        if fast:
+            left = native.map_take(x, y, left, cs, h, worst, ok, Dc, tol)
+            continue
+        # linear interpolation at t errs by t(1 − t)/2 · L²|f''|: 4t(1 − t) of the interval's worst
+        t = si - cell                                                   # (P, d) position in the cell
+        bound = torch.zeros(left.shape, dtype=x.dtype, device=x.device)
+        for a in range(d):
+            bound = bound + 4 * t[:, a] * (1 - t[:, a]) * worst[a][flat]
+        take = bound <= tol                                             # inf · 0 is NaN: not taken
+        if ok is not None:
+            take &= ok[flat]
         if bool(take.any()):
             rows = left[take]
             y[rows] = x[rows] + interpolate(Dc, si[take], 1.0, [0.0] * d).T * h
@@ -327,6 +339,11 @@ def map_warp(u: list[torch.Tensor], x: torch.Tensor, steps: int, grid: Grid, fra
     if left.numel():
         y[left] = integrate(u, x[left], steps, grid, fraction)
     return y
+
+
+def _cell_of(si: torch.Tensor, cells: list[int]) -> torch.Tensor:
+    """Fractional lattice indices si (P, d) → their cells (P, d) int64 in a lattice of ``cells`` cells per axis."""
+    return torch.minimum(si.floor().long(), torch.tensor(cells, device=si.device) - 1)
 
 
 def _coarse_flow_ok(V: torch.Tensor, Dc: torch.Tensor, fine_coords: list, cs: list, ix: tuple, cells: list,
@@ -341,8 +358,7 @@ def _coarse_flow_ok(V: torch.Tensor, Dc: torch.Tensor, fine_coords: list, cs: li
     at = torch.stack(torch.meshgrid(*[_fractional_index(fine_coords[a], cs[a]) for a in range(d)],
                                     indexing="ij"), -1)            # the fine nodes in coarse indices
     miss = (V - interpolate(Vc, at.reshape(-1, d), 1.0, [0.0] * d).reshape(V.shape)).abs().amax(0)
-    cell = torch.minimum(at.floor().long(), torch.tensor(cells, device=V.device) - 1).reshape(-1, d)
-    flat = _flat_index(cell, cells)
+    flat = _flat_index(_cell_of(at.reshape(-1, d), cells), cells)
     worst = torch.zeros(cells, dtype=V.dtype, device=V.device).reshape(-1)
     worst = worst.scatter_reduce(0, flat, miss.reshape(-1), "amax").reshape(cells)
     far = _pool(Dc.norm(dim=0), 2, 0) > stride                      # corners moved past the neighbours
@@ -383,6 +399,8 @@ def warp_velocity(field: BasisField, theta: torch.Tensor, grid: Grid, dtype: tor
 def integrate(u: list[torch.Tensor], x: torch.Tensor, steps: int, grid: Grid, fraction: float = 1.0) -> torch.Tensor:
     """RK4 of points x (N, d) m through the face velocity u for ``fraction`` of unit time."""
     dt = fraction / steps
+    if native.usable(x, *u) and grid.dim in (2, 3):
+        return native.integrate_faces(u, x, grid.dx, [face_offset(grid.dim, a) for a in range(grid.dim)], steps, dt)
     y = x
     for _ in range(steps):
         k1 = g2p(grid, u, y)

@@ -12,6 +12,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <type_traits>
 #include <vector>
 
 namespace {
@@ -372,6 +373,169 @@ struct Extrapolation : Lattice3 {
   }
 };
 
+// A MAC velocity's d face lattices, one channel each, read at a point as sample_kernel reads them
+// (the same corners, weights and summation order, so the result is the same bit for bit).
+template <typename T, int D>
+struct FaceVelocity {
+  const T* f[D];
+  const Lattice* L[D];
+  T off[D][D];
+  T inv;
+
+  T component(const T* y, int a) const {
+    constexpr int K = 1 << D;
+    const Corners<T, D> c = locate<T, D>(y, inv, off[a], L[a]->n.data(), L[a]->stride.data());
+    int64_t at[K];
+    T w[K];
+    corners<T, D>(c, at, w);
+    T acc = 0;
+    for (int k = 0; k < K; ++k) acc += w[k] * f[a][at[k]];
+    return acc;
+  }
+};
+
+// liquidctl.deform.integrate: ``steps`` classical RK4 steps of each point through the face velocity,
+// in the eager code's order of operations (y + (dt/2)·k1, ..., y + (dt/6)·(((k1 + 2k2) + 2k3) + k4)),
+// without its ten (N, d) temporaries per step. Blocks of points go through each stage one face
+// lattice at a time, as the separate transfers did: a point at a time, alternating the d lattices,
+// was 10 % slower than them.
+template <typename T, int D>
+void rk4_kernel(const FaceVelocity<T, D>& V, const T* x, int64_t N, int64_t steps, T half, T full, T sixth, T* out) {
+  constexpr int B = 64;
+  at::parallel_for(0, (N + B - 1) / B, 16, [&](int64_t lo, int64_t hi) {
+    T y[B][D], q[B][D], k[4][B][D];
+    for (int64_t blk = lo; blk < hi; ++blk) {
+      const int64_t p0 = blk * B, n = std::min<int64_t>(B, N - p0);
+      for (int64_t i = 0; i < n; ++i)
+        for (int a = 0; a < D; ++a) y[i][a] = x[(p0 + i) * D + a];
+      for (int64_t s = 0; s < steps; ++s) {
+        for (int st = 0; st < 4; ++st) {
+          const T(*from)[D] = st == 0 ? y : q;
+          for (int a = 0; a < D; ++a)
+            for (int64_t i = 0; i < n; ++i) k[st][i][a] = V.component(from[i], a);
+          if (st == 3) break;
+          const T c = st == 2 ? full : half;
+          for (int64_t i = 0; i < n; ++i)
+            for (int a = 0; a < D; ++a) q[i][a] = y[i][a] + c * k[st][i][a];
+        }
+        for (int64_t i = 0; i < n; ++i)
+          for (int a = 0; a < D; ++a)
+            y[i][a] = y[i][a] + sixth * (((k[0][i][a] + T(2) * k[1][i][a]) + T(2) * k[2][i][a]) + k[3][i][a]);
+      }
+      for (int64_t i = 0; i < n; ++i)
+        for (int a = 0; a < D; ++a) out[(p0 + i) * D + a] = y[i][a];
+    }
+  });
+}
+
+// A rectilinear lattice's node coordinates per axis (increasing, cells), for the flow map's nodes, with
+// a table per axis of the interval holding each bucket's start (buckets of the narrowest interval's width,
+// so at most one node falls inside a bucket): a lookup and at most a step instead of a binary search
+// (7 unpredictable branches per axis were half the map's own time).
+template <typename T, int D>
+struct Rectilinear {
+  const T* c[D];
+  int64_t K[D];
+  std::vector<int32_t> table[D];
+  T inv_width[D];
+
+  explicit Rectilinear(const std::vector<torch::Tensor>& coords) {
+    for (int a = 0; a < D; ++a) {
+      TORCH_CHECK(coords[a].dim() == 1 && coords[a].size(0) >= 2 && coords[a].is_contiguous(), "node coordinates (K >= 2,)");
+      c[a] = coords[a].data_ptr<T>();
+      K[a] = coords[a].size(0);
+      T width = c[a][1] - c[a][0];
+      for (int64_t i = 1; i + 1 < K[a]; ++i) width = std::min(width, c[a][i + 1] - c[a][i]);
+      TORCH_CHECK(width > 0, "node coordinates must increase");
+      const double span = static_cast<double>(c[a][K[a] - 1] - c[a][0]);
+      const int64_t buckets = std::min<int64_t>(static_cast<int64_t>(span / width) + 2, int64_t(1) << 22);
+      inv_width[a] = static_cast<T>((buckets - 1) / span);
+      table[a].resize(buckets);
+      int64_t i = 0;
+      for (int64_t b = 0; b < buckets; ++b) {
+        const T q = c[a][0] + static_cast<T>(b / static_cast<double>(inv_width[a]));
+        while (i < K[a] - 2 && c[a][i + 1] <= q) ++i;
+        table[a][b] = static_cast<int32_t>(i);
+      }
+    }
+  }
+
+  // liquidctl.deform._fractional_index along axis a: q clamped to the coordinates, the interval
+  // [c_i, c_i+1) holding it (the last one for q at the end), and i + (q - c_i) / (c_i+1 - c_i).
+  T index(T q, int a) const {
+    const T* ca = c[a];
+    const int64_t k = K[a];
+    if (!(q >= ca[0])) q = ca[0];     // also NaN: the first node, never an index made from it
+    if (q > ca[k - 1]) q = ca[k - 1];
+    int64_t b = static_cast<int64_t>((q - ca[0]) * inv_width[a]);
+    b = std::min<int64_t>(b, static_cast<int64_t>(table[a].size()) - 1);
+    int64_t i = table[a][b];
+    while (i < k - 2 && ca[i + 1] <= q) ++i;    // the bucket's rounding, either way
+    while (i > 0 && ca[i] > q) --i;
+    return static_cast<T>(i) + (q - ca[i]) / (ca[i + 1] - ca[i]);
+  }
+
+  // Point p's fractional indices si[D], cells (floor, at most K - 2) and the cell's row-major flat index.
+  int64_t cell(const T* xp, T h, T* si, int64_t* ci) const {
+    int64_t flat = 0;
+    for (int a = 0; a < D; ++a) {
+      si[a] = index(xp[a] / h, a);
+      ci[a] = std::min<int64_t>(static_cast<int64_t>(std::floor(si[a])), K[a] - 2);
+      flat = flat * (K[a] - 1) + ci[a];
+    }
+    return flat;
+  }
+};
+
+template <typename T, int D>
+void lattice_cells_kernel(const T* x, const int64_t* rows, int64_t P, const Rectilinear<T, D>& R, T h, int64_t* out) {
+  at::parallel_for(0, P, 4096, [&](int64_t lo, int64_t hi) {
+    T si[D];
+    int64_t ci[D];
+    for (int64_t p = lo; p < hi; ++p) out[p] = R.cell(x + (rows ? rows[p] : p) * D, h, si, ci);
+  });
+}
+
+// liquidctl.deform.map_warp's use of one lattice: particle rows[p] takes x + h · D(si) (multilinear in
+// the node displacements D, cells) where its bound Σ_a 4 t_a (1 - t_a) worst_a[cell] is at most tol
+// (and ok[cell], when given); the others are returned in their order.
+template <typename T, int D>
+int64_t map_take_kernel(const T* x, T* y, const int64_t* rows, int64_t P, const Rectilinear<T, D>& R, T h,
+                        const T* const* worst, const bool* ok, const T* disp, const Lattice& L, T tol, int64_t* left) {
+  std::vector<uint8_t> taken(P);
+  constexpr int K = 1 << D;
+  const T zero[D] = {};
+  at::parallel_for(0, P, 4096, [&](int64_t lo, int64_t hi) {
+    T si[D];
+    int64_t ci[D];
+    for (int64_t p = lo; p < hi; ++p) {
+      const int64_t r = rows[p];
+      const int64_t flat = R.cell(x + r * D, h, si, ci);
+      T bound = 0;
+      for (int a = 0; a < D; ++a) {
+        const T t = si[a] - static_cast<T>(ci[a]);
+        bound = bound + T(4) * t * (T(1) - t) * worst[a][flat];
+      }
+      taken[p] = bound <= tol && (!ok || ok[flat]);     // an inf bound times t = 0 is NaN: not taken
+      if (!taken[p]) continue;
+      const Corners<T, D> c = locate<T, D>(si, T(1), zero, L.n.data(), L.stride.data());
+      int64_t at[K];
+      T w[K];
+      corners<T, D>(c, at, w);
+      for (int a = 0; a < D; ++a) {
+        const T* fa = disp + a * L.size;
+        T acc = 0;
+        for (int k = 0; k < K; ++k) acc += w[k] * fa[at[k]];
+        y[r * D + a] = x[r * D + a] + acc * h;
+      }
+    }
+  });
+  int64_t n = 0;
+  for (int64_t p = 0; p < P; ++p)
+    if (!taken[p]) left[n++] = rows[p];
+  return n;
+}
+
 // The kernel instance for d dimensions and C channels.
 template <typename T, int D, int CC>
 struct SplatKernel {
@@ -651,6 +815,111 @@ torch::Tensor prolong_add(torch::Tensor x, torch::Tensor xc, double omega) {
   return out;
 }
 
+// liquidctl.deform.integrate on the native transfers: x (N, d) metres through face velocities u[a]
+// (*face_shape(a), metres per unit time) at offsets[a], ``steps`` RK4 steps of dt.
+torch::Tensor integrate_faces(std::vector<torch::Tensor> u, torch::Tensor x, double dx,
+                              std::vector<std::vector<double>> offsets, int64_t steps, double dt) {
+  const int64_t d = static_cast<int64_t>(u.size());
+  TORCH_CHECK(d == 2 || d == 3, "2D or 3D lattices");
+  TORCH_CHECK(static_cast<int64_t>(offsets.size()) == d, "one offset list per face lattice");
+  check(x, d);
+  x = x.contiguous();
+  std::vector<Lattice> L;
+  for (auto& ua : u) {
+    TORCH_CHECK(ua.dim() == d, "one face lattice per axis");
+    ua = ua.to(x.scalar_type()).contiguous();
+    L.emplace_back(ua);
+  }
+  auto out = torch::empty_like(x);
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "integrate_faces", [&] {
+    using T = scalar_t;
+    auto run = [&](auto dim) {
+      constexpr int D = decltype(dim)::value;
+      FaceVelocity<T, D> V;
+      V.inv = 1 / static_cast<T>(dx);
+      for (int a = 0; a < D; ++a) {
+        V.f[a] = u[a].data_ptr<T>();
+        V.L[a] = &L[a];
+        for (int b = 0; b < D; ++b) V.off[a][b] = static_cast<T>(offsets[a][b]);
+      }
+      rk4_kernel<T, D>(V, x.data_ptr<T>(), x.size(0), steps, static_cast<T>(0.5 * dt), static_cast<T>(dt),
+                       static_cast<T>(dt / 6), out.data_ptr<T>());
+    };
+    if (d == 2) run(std::integral_constant<int, 2>{}); else run(std::integral_constant<int, 3>{});
+  });
+  return out;
+}
+
+namespace {
+std::vector<torch::Tensor> same_type(std::vector<torch::Tensor> ts, const torch::Tensor& like) {
+  for (auto& t : ts) t = t.to(like.scalar_type()).contiguous();
+  return ts;
+}
+}  // namespace
+
+// The cells (row-major flat index) of a rectilinear lattice with node coordinates coords[a] (cells of
+// h metres) holding x[rows] (x (N, d) metres; rows empty: every point).
+torch::Tensor lattice_cells(torch::Tensor x, torch::Tensor rows, std::vector<torch::Tensor> coords, double h) {
+  const int64_t d = static_cast<int64_t>(coords.size());
+  TORCH_CHECK(d == 2 || d == 3, "2D or 3D lattices");
+  check(x, d);
+  x = x.contiguous();
+  rows = rows.to(torch::kLong).contiguous();
+  coords = same_type(coords, x);
+  const int64_t P = rows.numel() ? rows.numel() : x.size(0);
+  auto out = torch::empty({P}, rows.options());
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "lattice_cells", [&] {
+    using T = scalar_t;
+    const int64_t* r = rows.numel() ? rows.data_ptr<int64_t>() : nullptr;
+    if (d == 2) lattice_cells_kernel<T, 2>(x.data_ptr<T>(), r, P, Rectilinear<T, 2>(coords), static_cast<T>(h), out.data_ptr<int64_t>());
+    else lattice_cells_kernel<T, 3>(x.data_ptr<T>(), r, P, Rectilinear<T, 3>(coords), static_cast<T>(h), out.data_ptr<int64_t>());
+  });
+  return out;
+}
+
+// map_take_kernel: writes y[rows taken] in place (y (N, d) contiguous) and returns the rows left.
+// worst[a] (*cells) per axis, ok (*cells) bool or empty, disp (d, *nodes) cells.
+torch::Tensor map_take(torch::Tensor x, torch::Tensor y, torch::Tensor rows, std::vector<torch::Tensor> coords, double h,
+                       std::vector<torch::Tensor> worst, torch::Tensor ok, torch::Tensor disp, double tol) {
+  const int64_t d = static_cast<int64_t>(coords.size());
+  TORCH_CHECK(d == 2 || d == 3, "2D or 3D lattices");
+  check(x, d);
+  TORCH_CHECK(y.is_contiguous() && y.sizes() == x.sizes() && y.scalar_type() == x.scalar_type(), "y: x's contiguous twin");
+  x = x.contiguous();
+  rows = rows.to(torch::kLong).contiguous();
+  coords = same_type(coords, x);
+  worst = same_type(worst, x);
+  disp = disp.to(x.scalar_type()).contiguous();
+  TORCH_CHECK(disp.dim() == d + 1 && disp.size(0) == d, "displacements (d, *nodes)");
+  int64_t cells = 1;
+  for (int64_t a = 0; a < d; ++a) {
+    TORCH_CHECK(disp.size(a + 1) == coords[a].size(0), "one node coordinate per displacement sample");
+    cells *= coords[a].size(0) - 1;
+  }
+  for (const auto& w : worst) TORCH_CHECK(w.numel() == cells, "a bound per cell and axis");
+  if (ok.numel()) {
+    ok = ok.to(torch::kBool).contiguous();
+    TORCH_CHECK(ok.numel() == cells, "ok: one flag per cell");
+  }
+  const Lattice L(std::vector<int64_t>(disp.sizes().begin() + 1, disp.sizes().end()));
+  auto left = torch::empty({rows.numel()}, rows.options());
+  int64_t n = 0;
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "map_take", [&] {
+    using T = scalar_t;
+    std::vector<const T*> w;
+    for (const auto& t : worst) w.push_back(t.data_ptr<T>());
+    const bool* okp = ok.numel() ? ok.data_ptr<bool>() : nullptr;
+    auto run = [&](auto dim) {
+      constexpr int D = decltype(dim)::value;
+      n = map_take_kernel<T, D>(x.data_ptr<T>(), y.data_ptr<T>(), rows.data_ptr<int64_t>(), rows.numel(),
+                                Rectilinear<T, D>(coords), static_cast<T>(h), w.data(), okp, disp.data_ptr<T>(), L,
+                                static_cast<T>(tol), left.data_ptr<int64_t>());
+    };
+    if (d == 2) run(std::integral_constant<int, 2>{}); else run(std::integral_constant<int, 3>{});
+  });
+  return left.narrow(0, 0, n);
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("splat", &splat, "multilinear splat of values and weights onto a lattice");
   m.def("sample", &sample, "multilinear interpolation of lattice fields at points");
@@ -659,5 +928,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("poisson_apply", &poisson_apply, "the Poisson operator of one multigrid level applied to a cell field");
   m.def("poisson_smooth", &poisson_smooth, "one red-black Gauss-Seidel half-sweep in place");
   m.def("restrict_sum", &restrict_sum, "sum over blocks of 2^d children: the multigrid's restriction");
+  m.def("integrate_faces", &integrate_faces, "RK4 of points through a MAC velocity's face lattices");
+  m.def("lattice_cells", &lattice_cells, "the cells of a rectilinear lattice holding points");
+  m.def("map_take", &map_take, "points mapped through a node displacement lattice where its error bound allows");
   m.def("prolong_add", &prolong_add, "x + omega * the piecewise-constant prolongation of a coarse field");
 }

@@ -125,3 +125,26 @@ def restrict(r: torch.Tensor) -> torch.Tensor:
 def prolong_add(x: torch.Tensor, xc: torch.Tensor, omega: float) -> torch.Tensor:
     """x + omega · :func:`sim.pressure.prolong` (xc, x.shape) in one pass."""
     return module().prolong_add(x, xc, float(omega))
+
+
+def integrate_faces(u: list[torch.Tensor], x: torch.Tensor, dx: float, offsets, steps: int, dt: float) -> torch.Tensor:
+    """``steps`` RK4 steps of dt for points x (N, d) m through the MAC face velocities u[a] (face lattice
+    ``offsets[a]``): :func:`liquidctl.deform.integrate`, bit for bit, without its per-stage temporaries."""
+    return module().integrate_faces(list(u), x, float(dx), [[float(o) for o in off] for off in offsets],
+                                    int(steps), float(dt))
+
+
+def lattice_cells(x: torch.Tensor, rows: torch.Tensor | None, coords: list[torch.Tensor], h: float) -> torch.Tensor:
+    """The row-major flat cell index (P,) int64 of x[rows] (x (N, d) m; None: all points) in the rectilinear
+    lattice of node coordinates coords[a] (K_a,) in cells of h metres (clamped to the lattice)."""
+    rows = x.new_empty(0, dtype=torch.long) if rows is None else rows
+    return module().lattice_cells(x, rows, list(coords), float(h))
+
+
+def map_take(x: torch.Tensor, y: torch.Tensor, rows: torch.Tensor, coords: list[torch.Tensor], h: float,
+             worst: list[torch.Tensor], ok: torch.Tensor | None, disp: torch.Tensor, tol: float) -> torch.Tensor:
+    """For each point x[rows] of a rectilinear lattice's cells: where Σ_a 4 t_a(1 − t_a) worst[a][cell] ≤ tol
+    (t: its place in the cell; and ``ok[cell]``, when given) y[row] = x[row] + h · the multilinear interpolant
+    of disp (d, *nodes, cells) at it, in place. Returns the rows not taken, in order."""
+    ok = x.new_empty(0, dtype=torch.bool) if ok is None else ok
+    return module().map_take(x, y, rows, list(coords), float(h), list(worst), ok, disp, float(tol))

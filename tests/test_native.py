@@ -289,3 +289,78 @@ def test_the_multigrid_transfers_are_the_eager_ones_bit_for_bit(dtype, shape):
         fine_ref = correct(r, xc, 1.8)
     assert torch.equal(coarse, coarse_ref) and torch.equal(torch.signbit(coarse), torch.signbit(coarse_ref))
     assert torch.equal(fine, fine_ref)
+
+
+def _face_velocity(shape, dtype, seed):
+    grid = Grid(shape, 0.1)
+    g = torch.Generator().manual_seed(seed)
+    return grid, [torch.randn(grid.face_shape(a), generator=g, dtype=dtype) * 0.05 for a in range(len(shape))]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("shape", [(9, 7), (6, 5, 4)])
+def test_rk4_is_the_eager_loop_on_the_same_transfers_bit_for_bit(dtype, shape):
+    from liquidctl.deform import integrate
+    grid, u = _face_velocity(shape, dtype, 5)
+    x = points(3000, shape, dtype, grid.dx, seed=6)
+    y = integrate(u, x, 7, grid, 0.6)
+    dt, ref = 0.6 / 7, x
+    for _ in range(7):                       # liquidctl.deform.integrate's loop, each stage on the compiled g2p
+        k1 = g2p(grid, u, ref)
+        k2 = g2p(grid, u, ref + 0.5 * dt * k1)
+        k3 = g2p(grid, u, ref + 0.5 * dt * k2)
+        k4 = g2p(grid, u, ref + dt * k3)
+        ref = ref + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    assert torch.equal(y, ref)
+    assert float((y - x).abs().max()) > 0.1 * grid.dx            # the points really move
+    with native.disabled():
+        assert close(y, integrate(u, x, 7, grid, 0.6), dtype)   # and grid_sample's transfers agree to rounding
+
+
+def _rectilinear(sizes, dtype, seed):
+    """Increasing node coordinates per axis with uneven, not half-cell, spacings (the lookup table's general case)."""
+    g = torch.Generator().manual_seed(seed)
+    return [torch.cat([torch.zeros(1, dtype=dtype), (0.2 + torch.rand(k - 1, generator=g, dtype=dtype) * 3).cumsum(0)])
+            for k in sizes]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("sizes", [(5, 9), (4, 7, 6), (2, 3, 2)])
+def test_the_map_lookups_are_the_eager_formulas_bit_for_bit(dtype, sizes):
+    """lattice_cells and map_take against liquidctl.deform's torch code for the same lattice: points
+    beyond the nodes, on them, cells with an infinite bound and cells not ok."""
+    from liquidctl.deform import _cell_of, _flat_index, _fractional_index
+    d, h = len(sizes), 0.25
+    cs = _rectilinear(sizes, dtype, 7)
+    g = torch.Generator().manual_seed(8)
+    top = torch.stack([c[-1] for c in cs])
+    x = (-0.5 + torch.rand((4000, d), generator=g, dtype=dtype) * (top + 1)) * h
+    x[:d * 50] = torch.stack([cs[a][torch.randint(0, sizes[a], (d * 50,), generator=g)] for a in range(d)], 1) * h
+    rows = torch.randperm(4000, generator=g)[:2500].sort().values
+    si = torch.stack([_fractional_index(x[rows, a] / h, cs[a]) for a in range(d)], 1)
+    cells = [k - 1 for k in sizes]
+    cell = _cell_of(si, cells)
+    flat = _flat_index(cell, cells)
+    assert torch.equal(native.lattice_cells(x, rows, cs, h), flat)
+    assert torch.equal(native.lattice_cells(x, None, cs, h)[rows], flat)
+
+    worst = [torch.rand(cells, generator=g, dtype=dtype).reshape(-1) * 0.0015 for _ in range(d)]
+    worst[0][1::7] = float("inf")
+    ok = torch.arange(worst[0].numel()) % 3 != 1
+    disp = torch.randn([d, *sizes], generator=g, dtype=dtype)
+    tol = 2e-3
+    for mask in (None, ok):
+        t = si - cell
+        bound = torch.zeros(rows.shape, dtype=dtype)
+        for a in range(d):
+            bound = bound + 4 * t[:, a] * (1 - t[:, a]) * worst[a][flat]
+        take = bound <= tol
+        if mask is not None:
+            take &= mask[flat]
+        ref = x.clone()
+        ref[rows[take]] = x[rows[take]] + interpolate(disp, si[take], 1.0, [0.0] * d).T * h
+        y = x.clone()
+        left = native.map_take(x, y, rows, cs, h, worst, mask, disp, tol)
+        assert 0 < int(take.sum()) < rows.shape[0]
+        assert torch.equal(left, rows[~take])
+        assert torch.equal(y, ref)

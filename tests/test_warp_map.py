@@ -5,6 +5,7 @@ import torch
 import liquidctl.deform as deform
 from liquidctl.basis import BasisField
 from liquidctl.deform import MAP_TOL, integrate, map_warp, warp_velocity
+from sim import native
 from sim.grid import Grid
 from sim.solids import Solids
 
@@ -108,6 +109,24 @@ def test_sheared_flow_matches_rk4_of_every_particle(monkeypatch, strides):
     assert float(err.max()) < 2 * MAP_TOL
     assert float(err.pow(2).mean().sqrt()) < MAP_TOL / 4
     assert int((err == 0).sum()) >= seen[1]                    # those left to RK4 are RK4's, bit for bit
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_compiled_map_is_the_eager_one(dtype):
+    """sim/native.cpp's lookups, map_take and RK4 against the torch code they replace: the same particles
+    mapped, to rounding (the stride-1 indices come from a lookup there, a closed form here, so a bound
+    at the tolerance may fall either side: such a particle is still within it of RK4)."""
+    g = Grid(SHAPE, 1.0 / N)
+    x = _frame(g).to(dtype)
+    u = [ua.to(dtype) for ua in _swirl(g, 5.0)]
+    y = map_warp(u, x, 10, g)
+    with native.disabled():
+        y_eager, ref = map_warp(u, x, 10, g), integrate(u, x, 10, g)
+    for z in (y, y_eager):
+        assert float(((z - ref).norm(dim=1) / g.dx).max()) < 2 * MAP_TOL
+    gap = (y - y_eager).norm(dim=1) / g.dx
+    assert float((gap <= (1e-5 if dtype == torch.float32 else 1e-11)).float().mean()) > 0.98
+    assert float(gap.max()) < 2 * MAP_TOL
 
 
 def test_fraction_scales_the_map(monkeypatch):

@@ -210,7 +210,7 @@ def _fractional_index(q: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
     """Positions q (P,) cells → fractional indices into the increasing coordinates c (K,), in [0, K − 1]."""
     q = q.clamp(float(c[0]), float(c[-1]))
     i = (torch.searchsorted(c, q, right=True) - 1).clamp(0, c.shape[0] - 2)
-    return i + (q - c[i]) / (c[i + 1] - c[i])
+    return i + (q - c[i]) * (1 / (c[1:] - c[:-1]))[i]
 
 
 def _interval_bound(D: torch.Tensor, coords: torch.Tensor, axis: int) -> torch.Tensor:
@@ -268,7 +268,7 @@ def map_warp(u: list[torch.Tensor], x: torch.Tensor, steps: int, grid: Grid, fra
     fine_coords = [_lattice(k, 1, x.dtype, x.device) for k in n]
     fine_cells = [k + 2 for k in n]
     if fast:
-        fine_flat = native.lattice_cells(x, None, fine_coords, h)
+        fine_si, fine_flat = native.lattice_index(x, None, fine_coords, h)
     else:
         fine_si = torch.stack([_fine_position(x[:, a] / h, n[a]) for a in range(d)], 1)   # (N, d)
         fine_flat = _flat_index(_cell_of(fine_si, fine_cells), fine_cells)
@@ -294,7 +294,7 @@ def map_warp(u: list[torch.Tensor], x: torch.Tensor, steps: int, grid: Grid, fra
         cs = [_lattice(k, stride, x.dtype, x.device) for k in n]
         cells = [c.shape[0] - 1 for c in cs]
         if fast:
-            flat = native.lattice_cells(x, left, cs, h)
+            si, flat = (fine_si[left], fine_flat[left]) if stride == 1 else native.lattice_index(x, left, cs, h)
         else:
             si = fine_si[left] if stride == 1 else torch.stack(
                 [_fractional_index(x[left, a] / h, cs[a]) for a in range(d)], 1)
@@ -322,7 +322,7 @@ def map_warp(u: list[torch.Tensor], x: torch.Tensor, steps: int, grid: Grid, fra
         if stride > 1:
             ok = _coarse_flow_ok(V, Dc, fine_coords, cs, ix, cells, stride, tol / max(fraction, 1e-12)).reshape(-1)
         if fast:
-            left = native.map_take(x, y, left, cs, h, worst, ok, Dc, tol)
+            left = native.map_take(x, y, left, si, flat, h, worst, ok, Dc, tol)
             continue
         # linear interpolation at t errs by t(1 − t)/2 · L²|f''|: 4t(1 − t) of the interval's worst
         t = si - cell                                                   # (P, d) position in the cell

@@ -428,6 +428,12 @@ void rk4_kernel(const FaceVelocity<T, D>& V, const T* x, int64_t N, int64_t step
   });
 }
 
+// liquidctl.deform._cell_of along an axis of ``cells`` cells: floor(si), at most cells - 1.
+template <typename T>
+inline int64_t lower_cell(T si, int64_t cells) {
+  return std::min<int64_t>(static_cast<int64_t>(std::floor(si)), cells - 1);
+}
+
 // A rectilinear lattice's node coordinates per axis (increasing, cells), for the flow map's nodes, with
 // a table per axis of the interval holding each bucket's start (buckets of the narrowest interval's width,
 // so at most one node falls inside a bucket): a lookup and at most a step instead of a binary search
@@ -437,6 +443,7 @@ struct Rectilinear {
   const T* c[D];
   int64_t K[D];
   std::vector<int32_t> table[D];
+  std::vector<T> inv_length[D];     // 1 / (c_i+1 - c_i), as liquidctl.deform._fractional_index has them
   T inv_width[D];
 
   explicit Rectilinear(const std::vector<torch::Tensor>& coords) {
@@ -447,6 +454,8 @@ struct Rectilinear {
       T width = c[a][1] - c[a][0];
       for (int64_t i = 1; i + 1 < K[a]; ++i) width = std::min(width, c[a][i + 1] - c[a][i]);
       TORCH_CHECK(width > 0, "node coordinates must increase");
+      inv_length[a].resize(K[a] - 1);
+      for (int64_t i = 0; i + 1 < K[a]; ++i) inv_length[a][i] = T(1) / (c[a][i + 1] - c[a][i]);
       const double span = static_cast<double>(c[a][K[a] - 1] - c[a][0]);
       const int64_t buckets = std::min<int64_t>(static_cast<int64_t>(span / width) + 2, int64_t(1) << 22);
       inv_width[a] = static_cast<T>((buckets - 1) / span);
@@ -461,7 +470,7 @@ struct Rectilinear {
   }
 
   // liquidctl.deform._fractional_index along axis a: q clamped to the coordinates, the interval
-  // [c_i, c_i+1) holding it (the last one for q at the end), and i + (q - c_i) / (c_i+1 - c_i).
+  // [c_i, c_i+1) holding it (the last one for q at the end), and i + (q - c_i) · 1 / (c_i+1 - c_i).
   T index(T q, int a) const {
     const T* ca = c[a];
     const int64_t k = K[a];
@@ -472,56 +481,53 @@ struct Rectilinear {
     int64_t i = table[a][b];
     while (i < k - 2 && ca[i + 1] <= q) ++i;    // the bucket's rounding, either way
     while (i > 0 && ca[i] > q) --i;
-    return static_cast<T>(i) + (q - ca[i]) / (ca[i + 1] - ca[i]);
+    return static_cast<T>(i) + (q - ca[i]) * inv_length[a][i];
   }
 
-  // Point p's fractional indices si[D], cells (floor, at most K - 2) and the cell's row-major flat index.
-  int64_t cell(const T* xp, T h, T* si, int64_t* ci) const {
+  // Point xp's fractional indices si[D]; returns its cell's row-major flat index.
+  int64_t cell(const T* xp, T h, T* si) const {
     int64_t flat = 0;
     for (int a = 0; a < D; ++a) {
       si[a] = index(xp[a] / h, a);
-      ci[a] = std::min<int64_t>(static_cast<int64_t>(std::floor(si[a])), K[a] - 2);
-      flat = flat * (K[a] - 1) + ci[a];
+      flat = flat * (K[a] - 1) + lower_cell(si[a], K[a] - 1);
     }
     return flat;
   }
 };
 
 template <typename T, int D>
-void lattice_cells_kernel(const T* x, const int64_t* rows, int64_t P, const Rectilinear<T, D>& R, T h, int64_t* out) {
+void lattice_index_kernel(const T* x, const int64_t* rows, int64_t P, const Rectilinear<T, D>& R, T h, T* si, int64_t* flat) {
   at::parallel_for(0, P, 4096, [&](int64_t lo, int64_t hi) {
-    T si[D];
-    int64_t ci[D];
-    for (int64_t p = lo; p < hi; ++p) out[p] = R.cell(x + (rows ? rows[p] : p) * D, h, si, ci);
+    for (int64_t p = lo; p < hi; ++p) flat[p] = R.cell(x + (rows ? rows[p] : p) * D, h, si + p * D);
   });
 }
 
-// liquidctl.deform.map_warp's use of one lattice: particle rows[p] takes x + h · D(si) (multilinear in
-// the node displacements D, cells) where its bound Σ_a 4 t_a (1 - t_a) worst_a[cell] is at most tol
-// (and ok[cell], when given); the others are returned in their order.
+// liquidctl.deform.map_warp's use of one lattice: point rows[p], at fractional indices si[p] in cell
+// flat[p], takes x + h · D(si) (multilinear in the node displacements D, cells) where its bound
+// Σ_a 4 t_a (1 - t_a) worst_a[cell] is at most tol (and ok[cell], when given); the others are
+// returned in their order.
 template <typename T, int D>
-int64_t map_take_kernel(const T* x, T* y, const int64_t* rows, int64_t P, const Rectilinear<T, D>& R, T h,
+int64_t map_take_kernel(const T* x, T* y, const int64_t* rows, const T* si, const int64_t* flat, int64_t P, T h,
                         const T* const* worst, const bool* ok, const T* disp, const Lattice& L, T tol, int64_t* left) {
   std::vector<uint8_t> taken(P);
   constexpr int K = 1 << D;
   const T zero[D] = {};
   at::parallel_for(0, P, 4096, [&](int64_t lo, int64_t hi) {
-    T si[D];
-    int64_t ci[D];
     for (int64_t p = lo; p < hi; ++p) {
-      const int64_t r = rows[p];
-      const int64_t flat = R.cell(x + r * D, h, si, ci);
+      const T* sp = si + p * D;
+      const int64_t f = flat[p];
       T bound = 0;
       for (int a = 0; a < D; ++a) {
-        const T t = si[a] - static_cast<T>(ci[a]);
-        bound = bound + T(4) * t * (T(1) - t) * worst[a][flat];
+        const T t = sp[a] - static_cast<T>(lower_cell(sp[a], L.n[a] - 1));
+        bound = bound + T(4) * t * (T(1) - t) * worst[a][f];
       }
-      taken[p] = bound <= tol && (!ok || ok[flat]);     // an inf bound times t = 0 is NaN: not taken
+      taken[p] = bound <= tol && (!ok || ok[f]);     // an inf bound times t = 0 is NaN: not taken
       if (!taken[p]) continue;
-      const Corners<T, D> c = locate<T, D>(si, T(1), zero, L.n.data(), L.stride.data());
+      const Corners<T, D> c = locate<T, D>(sp, T(1), zero, L.n.data(), L.stride.data());
       int64_t at[K];
       T w[K];
       corners<T, D>(c, at, w);
+      const int64_t r = rows[p];
       for (int a = 0; a < D; ++a) {
         const T* fa = disp + a * L.size;
         T acc = 0;
@@ -857,9 +863,9 @@ std::vector<torch::Tensor> same_type(std::vector<torch::Tensor> ts, const torch:
 }
 }  // namespace
 
-// The cells (row-major flat index) of a rectilinear lattice with node coordinates coords[a] (cells of
-// h metres) holding x[rows] (x (N, d) metres; rows empty: every point).
-torch::Tensor lattice_cells(torch::Tensor x, torch::Tensor rows, std::vector<torch::Tensor> coords, double h) {
+// The fractional indices (P, d) and cells (row-major flat index, (P,)) of x[rows] (x (N, d) metres; rows
+// empty: every point) in the rectilinear lattice of node coordinates coords[a] (cells of h metres).
+std::vector<torch::Tensor> lattice_index(torch::Tensor x, torch::Tensor rows, std::vector<torch::Tensor> coords, double h) {
   const int64_t d = static_cast<int64_t>(coords.size());
   TORCH_CHECK(d == 2 || d == 3, "2D or 3D lattices");
   check(x, d);
@@ -867,42 +873,49 @@ torch::Tensor lattice_cells(torch::Tensor x, torch::Tensor rows, std::vector<tor
   rows = rows.to(torch::kLong).contiguous();
   coords = same_type(coords, x);
   const int64_t P = rows.numel() ? rows.numel() : x.size(0);
-  auto out = torch::empty({P}, rows.options());
-  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "lattice_cells", [&] {
+  auto si = torch::empty({P, d}, x.options());
+  auto flat = torch::empty({P}, rows.options());
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "lattice_index", [&] {
     using T = scalar_t;
     const int64_t* r = rows.numel() ? rows.data_ptr<int64_t>() : nullptr;
-    if (d == 2) lattice_cells_kernel<T, 2>(x.data_ptr<T>(), r, P, Rectilinear<T, 2>(coords), static_cast<T>(h), out.data_ptr<int64_t>());
-    else lattice_cells_kernel<T, 3>(x.data_ptr<T>(), r, P, Rectilinear<T, 3>(coords), static_cast<T>(h), out.data_ptr<int64_t>());
+    auto run = [&](auto dim) {
+      constexpr int D = decltype(dim)::value;
+      lattice_index_kernel<T, D>(x.data_ptr<T>(), r, P, Rectilinear<T, D>(coords), static_cast<T>(h), si.data_ptr<T>(),
+                                 flat.data_ptr<int64_t>());
+    };
+    if (d == 2) run(std::integral_constant<int, 2>{}); else run(std::integral_constant<int, 3>{});
   });
-  return out;
+  return {si, flat};
 }
 
 // map_take_kernel: writes y[rows taken] in place (y (N, d) contiguous) and returns the rows left.
-// worst[a] (*cells) per axis, ok (*cells) bool or empty, disp (d, *nodes) cells.
-torch::Tensor map_take(torch::Tensor x, torch::Tensor y, torch::Tensor rows, std::vector<torch::Tensor> coords, double h,
-                       std::vector<torch::Tensor> worst, torch::Tensor ok, torch::Tensor disp, double tol) {
-  const int64_t d = static_cast<int64_t>(coords.size());
+// si (P, d) and flat (P,): lattice_index of x[rows]; worst[a] (*cells) per axis, ok (*cells) bool or
+// empty, disp (d, *nodes) cells.
+torch::Tensor map_take(torch::Tensor x, torch::Tensor y, torch::Tensor rows, torch::Tensor si, torch::Tensor flat,
+                       double h, std::vector<torch::Tensor> worst, torch::Tensor ok, torch::Tensor disp, double tol) {
+  const int64_t d = disp.dim() - 1;
   TORCH_CHECK(d == 2 || d == 3, "2D or 3D lattices");
   check(x, d);
   TORCH_CHECK(y.is_contiguous() && y.sizes() == x.sizes() && y.scalar_type() == x.scalar_type(), "y: x's contiguous twin");
+  TORCH_CHECK(disp.size(0) == d, "displacements (d, *nodes)");
   x = x.contiguous();
   rows = rows.to(torch::kLong).contiguous();
-  coords = same_type(coords, x);
+  const int64_t P = rows.numel();
+  si = si.to(x.scalar_type()).contiguous();
+  flat = flat.to(torch::kLong).contiguous();
+  TORCH_CHECK(si.dim() == 2 && si.size(0) == P && si.size(1) == d && flat.numel() == P, "si (P, d) and flat (P,)");
   worst = same_type(worst, x);
   disp = disp.to(x.scalar_type()).contiguous();
-  TORCH_CHECK(disp.dim() == d + 1 && disp.size(0) == d, "displacements (d, *nodes)");
   int64_t cells = 1;
-  for (int64_t a = 0; a < d; ++a) {
-    TORCH_CHECK(disp.size(a + 1) == coords[a].size(0), "one node coordinate per displacement sample");
-    cells *= coords[a].size(0) - 1;
-  }
+  for (int64_t a = 0; a < d; ++a) cells *= disp.size(a + 1) - 1;
+  TORCH_CHECK(static_cast<int64_t>(worst.size()) == d, "a bound per axis");
   for (const auto& w : worst) TORCH_CHECK(w.numel() == cells, "a bound per cell and axis");
   if (ok.numel()) {
     ok = ok.to(torch::kBool).contiguous();
     TORCH_CHECK(ok.numel() == cells, "ok: one flag per cell");
   }
   const Lattice L(std::vector<int64_t>(disp.sizes().begin() + 1, disp.sizes().end()));
-  auto left = torch::empty({rows.numel()}, rows.options());
+  auto left = torch::empty({P}, rows.options());
   int64_t n = 0;
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "map_take", [&] {
     using T = scalar_t;
@@ -911,8 +924,8 @@ torch::Tensor map_take(torch::Tensor x, torch::Tensor y, torch::Tensor rows, std
     const bool* okp = ok.numel() ? ok.data_ptr<bool>() : nullptr;
     auto run = [&](auto dim) {
       constexpr int D = decltype(dim)::value;
-      n = map_take_kernel<T, D>(x.data_ptr<T>(), y.data_ptr<T>(), rows.data_ptr<int64_t>(), rows.numel(),
-                                Rectilinear<T, D>(coords), static_cast<T>(h), w.data(), okp, disp.data_ptr<T>(), L,
+      n = map_take_kernel<T, D>(x.data_ptr<T>(), y.data_ptr<T>(), rows.data_ptr<int64_t>(), si.data_ptr<T>(),
+                                flat.data_ptr<int64_t>(), P, static_cast<T>(h), w.data(), okp, disp.data_ptr<T>(), L,
                                 static_cast<T>(tol), left.data_ptr<int64_t>());
     };
     if (d == 2) run(std::integral_constant<int, 2>{}); else run(std::integral_constant<int, 3>{});
@@ -929,7 +942,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("poisson_smooth", &poisson_smooth, "one red-black Gauss-Seidel half-sweep in place");
   m.def("restrict_sum", &restrict_sum, "sum over blocks of 2^d children: the multigrid's restriction");
   m.def("integrate_faces", &integrate_faces, "RK4 of points through a MAC velocity's face lattices");
-  m.def("lattice_cells", &lattice_cells, "the cells of a rectilinear lattice holding points");
+  m.def("lattice_index", &lattice_index, "fractional indices and cells of points in a rectilinear lattice");
   m.def("map_take", &map_take, "points mapped through a node displacement lattice where its error bound allows");
   m.def("prolong_add", &prolong_add, "x + omega * the piecewise-constant prolongation of a coarse field");
 }

@@ -134,17 +134,21 @@ def integrate_faces(u: list[torch.Tensor], x: torch.Tensor, dx: float, offsets, 
                                     int(steps), float(dt))
 
 
-def lattice_cells(x: torch.Tensor, rows: torch.Tensor | None, coords: list[torch.Tensor], h: float) -> torch.Tensor:
-    """The row-major flat cell index (P,) int64 of x[rows] (x (N, d) m; None: all points) in the rectilinear
-    lattice of node coordinates coords[a] (K_a,) in cells of h metres (clamped to the lattice)."""
+def lattice_index(x: torch.Tensor, rows: torch.Tensor | None, coords: list[torch.Tensor],
+                  h: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """x[rows] (x (N, d) m; None: all points) in the rectilinear lattice of node coordinates coords[a] (K_a,)
+    in cells of h metres: fractional indices (P, d) (:func:`liquidctl.deform._fractional_index`, clamped to
+    the lattice) and their cells' row-major flat indices (P,) int64."""
     rows = x.new_empty(0, dtype=torch.long) if rows is None else rows
-    return module().lattice_cells(x, rows, list(coords), float(h))
+    si, flat = module().lattice_index(x, rows, list(coords), float(h))
+    return si, flat
 
 
-def map_take(x: torch.Tensor, y: torch.Tensor, rows: torch.Tensor, coords: list[torch.Tensor], h: float,
+def map_take(x: torch.Tensor, y: torch.Tensor, rows: torch.Tensor, si: torch.Tensor, flat: torch.Tensor, h: float,
              worst: list[torch.Tensor], ok: torch.Tensor | None, disp: torch.Tensor, tol: float) -> torch.Tensor:
-    """For each point x[rows] of a rectilinear lattice's cells: where Σ_a 4 t_a(1 − t_a) worst[a][cell] ≤ tol
-    (t: its place in the cell; and ``ok[cell]``, when given) y[row] = x[row] + h · the multilinear interpolant
-    of disp (d, *nodes, cells) at it, in place. Returns the rows not taken, in order."""
+    """For each point x[rows] at lattice indices si in cell flat (:func:`lattice_index`): where
+    Σ_a 4 t_a(1 − t_a) worst[a][cell] ≤ tol (t: its place in the cell; and ``ok[cell]``, when given)
+    y[row] = x[row] + h · the multilinear interpolant of disp (d, *nodes, cells) at si, in place.
+    Returns the rows not taken, in order."""
     ok = x.new_empty(0, dtype=torch.bool) if ok is None else ok
-    return module().map_take(x, y, rows, list(coords), float(h), list(worst), ok, disp, float(tol))
+    return module().map_take(x, y, rows, si, flat, float(h), list(worst), ok, disp, float(tol))

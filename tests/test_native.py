@@ -327,7 +327,7 @@ def _rectilinear(sizes, dtype, seed):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("sizes", [(5, 9), (4, 7, 6), (2, 3, 2)])
 def test_the_map_lookups_are_the_eager_formulas_bit_for_bit(dtype, sizes):
-    """lattice_cells and map_take against liquidctl.deform's torch code for the same lattice: points
+    """lattice_index and map_take against liquidctl.deform's torch code for the same lattice: points
     beyond the nodes, on them, cells with an infinite bound and cells not ok."""
     from liquidctl.deform import _cell_of, _flat_index, _fractional_index
     d, h = len(sizes), 0.25
@@ -341,8 +341,10 @@ def test_the_map_lookups_are_the_eager_formulas_bit_for_bit(dtype, sizes):
     cells = [k - 1 for k in sizes]
     cell = _cell_of(si, cells)
     flat = _flat_index(cell, cells)
-    assert torch.equal(native.lattice_cells(x, rows, cs, h), flat)
-    assert torch.equal(native.lattice_cells(x, None, cs, h)[rows], flat)
+    si_n, flat_n = native.lattice_index(x, rows, cs, h)
+    assert torch.equal(si_n, si) and torch.equal(flat_n, flat)
+    si_all, flat_all = native.lattice_index(x, None, cs, h)
+    assert torch.equal(si_all[rows], si) and torch.equal(flat_all[rows], flat)
 
     worst = [torch.rand(cells, generator=g, dtype=dtype).reshape(-1) * 0.0015 for _ in range(d)]
     worst[0][1::7] = float("inf")
@@ -360,7 +362,7 @@ def test_the_map_lookups_are_the_eager_formulas_bit_for_bit(dtype, sizes):
         ref = x.clone()
         ref[rows[take]] = x[rows[take]] + interpolate(disp, si[take], 1.0, [0.0] * d).T * h
         y = x.clone()
-        left = native.map_take(x, y, rows, cs, h, worst, mask, disp, tol)
+        left = native.map_take(x, y, rows, si, flat, h, worst, mask, disp, tol)
         assert 0 < int(take.sum()) < rows.shape[0]
         assert torch.equal(left, rows[~take])
         assert torch.equal(y, ref)

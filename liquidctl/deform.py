@@ -257,7 +257,10 @@ def map_warp(u: list[torch.Tensor], x: torch.Tensor, steps: int, grid: Grid, fra
     between them); those of cells above ``tol`` at stride 1 are integrated
     directly. Frames with fewer particles
     than three times the stride-1 node count are all integrated directly (the
-    map would cost more than it saves).
+    map would cost more than it saves). On CPU tensors the per-particle steps
+    (cells and places in a lattice, bound, take, interpolation) and RK4 run in
+    the compiled kernels (:mod:`sim.native`); the torch code below is their
+    reference and the CUDA path.
     """
     d, h = grid.dim, grid.dx
     n = list(grid.shape)

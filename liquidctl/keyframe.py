@@ -99,12 +99,15 @@ def mean_spacing(x: torch.Tensor, max_queries: int = 200_000) -> float:
 
     Above ``max_queries`` particles the mean is taken over an evenly strided subset of them (each
     still against all particles): on a 1.3M-particle frame that is 0.8 s instead of 2.4 s, and the
-    estimate agrees to three digits (measured)."""
+    estimate agrees to three digits (measured). The tree is built unbalanced (median splits cost
+    twice the build on a frame's particles; the distances are exact either way) and queried on
+    torch's threads: the report's spacing figure was over half of a whole-frame edit's time.
+    """
     from scipy.spatial import cKDTree
 
     pts = x.detach().cpu().double().numpy()
     stride = max(1, -(-len(pts) // max_queries))
-    d, _ = cKDTree(pts).query(pts[::stride], k=2)
+    d, _ = cKDTree(pts, balanced_tree=False).query(pts[::stride], k=2, workers=torch.get_num_threads())
     return float(np.mean(d[:, 1]))
 
 

@@ -398,7 +398,7 @@ struct FaceVelocity {
 // in the eager code's order of operations (y + (dt/2)·k1, ..., y + (dt/6)·(((k1 + 2k2) + 2k3) + k4)),
 // without its ten (N, d) temporaries per step. Blocks of points go through each stage one face
 // lattice at a time, as the separate transfers did: a point at a time, alternating the d lattices,
-// was 10 % slower than them.
+// was slower than them.
 template <typename T, int D>
 void rk4_kernel(const FaceVelocity<T, D>& V, const T* x, int64_t N, int64_t steps, T half, T full, T sixth, T* out) {
   constexpr int B = 64;
@@ -437,7 +437,7 @@ inline int64_t lower_cell(T si, int64_t cells) {
 // A rectilinear lattice's node coordinates per axis (increasing, cells), for the flow map's nodes, with
 // a table per axis of the interval holding each bucket's start (buckets of the narrowest interval's width,
 // so at most one node falls inside a bucket): a lookup and at most a step instead of a binary search
-// (7 unpredictable branches per axis were half the map's own time).
+// (its unpredictable branches were the largest part of the map's own time in a profile).
 template <typename T, int D>
 struct Rectilinear {
   const T* c[D];
@@ -863,21 +863,23 @@ std::vector<torch::Tensor> same_type(std::vector<torch::Tensor> ts, const torch:
 }
 }  // namespace
 
-// The fractional indices (P, d) and cells (row-major flat index, (P,)) of x[rows] (x (N, d) metres; rows
-// empty: every point) in the rectilinear lattice of node coordinates coords[a] (cells of h metres).
-std::vector<torch::Tensor> lattice_index(torch::Tensor x, torch::Tensor rows, std::vector<torch::Tensor> coords, double h) {
+// The fractional indices (P, d) and cells (row-major flat index, (P,)) of x[rows] (x (N, d) metres; no
+// rows: every point) in the rectilinear lattice of node coordinates coords[a] (cells of h metres).
+std::vector<torch::Tensor> lattice_index(torch::Tensor x, c10::optional<torch::Tensor> rows_, std::vector<torch::Tensor> coords,
+                                         double h) {
   const int64_t d = static_cast<int64_t>(coords.size());
   TORCH_CHECK(d == 2 || d == 3, "2D or 3D lattices");
   check(x, d);
   x = x.contiguous();
-  rows = rows.to(torch::kLong).contiguous();
+  torch::Tensor rows;
+  if (rows_.has_value()) rows = rows_->to(torch::kLong).contiguous();
   coords = same_type(coords, x);
-  const int64_t P = rows.numel() ? rows.numel() : x.size(0);
+  const int64_t P = rows.defined() ? rows.numel() : x.size(0);
   auto si = torch::empty({P, d}, x.options());
-  auto flat = torch::empty({P}, rows.options());
+  auto flat = torch::empty({P}, x.options().dtype(torch::kLong));
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "lattice_index", [&] {
     using T = scalar_t;
-    const int64_t* r = rows.numel() ? rows.data_ptr<int64_t>() : nullptr;
+    const int64_t* r = rows.defined() ? rows.data_ptr<int64_t>() : nullptr;
     auto run = [&](auto dim) {
       constexpr int D = decltype(dim)::value;
       lattice_index_kernel<T, D>(x.data_ptr<T>(), r, P, Rectilinear<T, D>(coords), static_cast<T>(h), si.data_ptr<T>(),
@@ -890,9 +892,10 @@ std::vector<torch::Tensor> lattice_index(torch::Tensor x, torch::Tensor rows, st
 
 // map_take_kernel: writes y[rows taken] in place (y (N, d) contiguous) and returns the rows left.
 // si (P, d) and flat (P,): lattice_index of x[rows]; worst[a] (*cells) per axis, ok (*cells) bool or
-// empty, disp (d, *nodes) cells.
+// none, disp (d, *nodes) cells.
 torch::Tensor map_take(torch::Tensor x, torch::Tensor y, torch::Tensor rows, torch::Tensor si, torch::Tensor flat,
-                       double h, std::vector<torch::Tensor> worst, torch::Tensor ok, torch::Tensor disp, double tol) {
+                       double h, std::vector<torch::Tensor> worst, c10::optional<torch::Tensor> ok_, torch::Tensor disp,
+                       double tol) {
   const int64_t d = disp.dim() - 1;
   TORCH_CHECK(d == 2 || d == 3, "2D or 3D lattices");
   check(x, d);
@@ -910,8 +913,9 @@ torch::Tensor map_take(torch::Tensor x, torch::Tensor y, torch::Tensor rows, tor
   for (int64_t a = 0; a < d; ++a) cells *= disp.size(a + 1) - 1;
   TORCH_CHECK(static_cast<int64_t>(worst.size()) == d, "a bound per axis");
   for (const auto& w : worst) TORCH_CHECK(w.numel() == cells, "a bound per cell and axis");
-  if (ok.numel()) {
-    ok = ok.to(torch::kBool).contiguous();
+  torch::Tensor ok;
+  if (ok_.has_value()) {
+    ok = ok_->to(torch::kBool).contiguous();
     TORCH_CHECK(ok.numel() == cells, "ok: one flag per cell");
   }
   const Lattice L(std::vector<int64_t>(disp.sizes().begin() + 1, disp.sizes().end()));
@@ -921,7 +925,7 @@ torch::Tensor map_take(torch::Tensor x, torch::Tensor y, torch::Tensor rows, tor
     using T = scalar_t;
     std::vector<const T*> w;
     for (const auto& t : worst) w.push_back(t.data_ptr<T>());
-    const bool* okp = ok.numel() ? ok.data_ptr<bool>() : nullptr;
+    const bool* okp = ok.defined() ? ok.data_ptr<bool>() : nullptr;
     auto run = [&](auto dim) {
       constexpr int D = decltype(dim)::value;
       n = map_take_kernel<T, D>(x.data_ptr<T>(), y.data_ptr<T>(), rows.data_ptr<int64_t>(), si.data_ptr<T>(),

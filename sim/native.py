@@ -139,7 +139,6 @@ def lattice_index(x: torch.Tensor, rows: torch.Tensor | None, coords: list[torch
     """x[rows] (x (N, d) m; None: all points) in the rectilinear lattice of node coordinates coords[a] (K_a,)
     in cells of h metres: fractional indices (P, d) (:func:`liquidctl.deform._fractional_index`, clamped to
     the lattice) and their cells' row-major flat indices (P,) int64."""
-    rows = x.new_empty(0, dtype=torch.long) if rows is None else rows
     si, flat = module().lattice_index(x, rows, list(coords), float(h))
     return si, flat
 
@@ -150,5 +149,4 @@ def map_take(x: torch.Tensor, y: torch.Tensor, rows: torch.Tensor, si: torch.Ten
     Σ_a 4 t_a(1 − t_a) worst[a][cell] ≤ tol (t: its place in the cell; and ``ok[cell]``, when given)
     y[row] = x[row] + h · the multilinear interpolant of disp (d, *nodes, cells) at si, in place.
     Returns the rows not taken, in order."""
-    ok = x.new_empty(0, dtype=torch.bool) if ok is None else ok
     return module().map_take(x, y, rows, si, flat, float(h), list(worst), ok, disp, float(tol))

@@ -366,3 +366,12 @@ def test_the_map_lookups_are_the_eager_formulas_bit_for_bit(dtype, sizes):
         assert 0 < int(take.sum()) < rows.shape[0]
         assert torch.equal(left, rows[~take])
         assert torch.equal(y, ref)
+
+
+def test_an_empty_row_set_is_no_points_not_all_of_them():
+    from liquidctl.deform import _lattice
+    x = torch.rand((50, 3), dtype=torch.float64)
+    cs = [_lattice(4, 1, torch.float64, "cpu")] * 3
+    si, flat = native.lattice_index(x, torch.zeros(0, dtype=torch.long), cs, 0.25)
+    assert si.shape == (0, 3) and flat.shape == (0,)
+    assert native.lattice_index(x, None, cs, 0.25)[0].shape == (50, 3)

@@ -114,6 +114,7 @@ class Editor(Loop, Display, CameraControl, Frames, Input, Commands, Playback, Fi
         self._layer_names: dict = {}                  # scene layer → geometry names
         self._lod_names: dict = {}                    # geometry name → True: coarse surface, False: full one
         self._coarse = False
+        self._deferred: dict = {}                     # geometry name → (geometry, material): a full surface not added while coarse
         self._moving_until = 0.0
         self._static_for = None
         self._mats = None

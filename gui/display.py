@@ -50,6 +50,7 @@ class Display:
             return False
         sc = self.scene.scene
         for name in self._layer_names.get(layer, []):
+            self._deferred.pop(name, None)
             if sc.has_geometry(name):
                 sc.remove_geometry(name)
         names = []
@@ -58,11 +59,18 @@ class Display:
             lod = any(mat == "water_lod" for _, mat in items)
             for i, (geom, mat) in enumerate(items):
                 name = f"{layer}:{i}"
-                sc.add_geometry(name, geom, self._mats[mat])
                 names.append(name)
                 if lod and mat in ("water", "water_lod"):       # one of the two is shown (see _set_detail)
                     self._lod_names[name] = mat == "water_lod"
+                    if mat == "water" and self._coarse:
+                        # not handed to Filament until it is shown: while it plays, each frame's full
+                        # surface took tens of milliseconds of the UI thread only to stay hidden
+                        self._deferred[name] = (geom, mat)
+                        continue
+                    sc.add_geometry(name, geom, self._mats[mat])
                     sc.show_geometry(name, (mat == "water_lod") == self._coarse)
+                else:
+                    sc.add_geometry(name, geom, self._mats[mat])
         for name in self._layer_names.get(layer, []):
             if name not in names:
                 self._lod_names.pop(name, None)
@@ -84,6 +92,10 @@ class Display:
             return
         self.touch()
         sc = self.scene.scene
+        if not coarse:
+            for name, (geom, mat) in self._deferred.items():
+                sc.add_geometry(name, geom, self._mats[mat])
+            self._deferred.clear()
         for name, is_lod in self._lod_names.items():
             if sc.has_geometry(name):
                 sc.show_geometry(name, is_lod == coarse)

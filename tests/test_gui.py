@@ -415,6 +415,55 @@ def test_lod_surface_is_coarse_and_close():
     assert [mat for _, mat in sv.frame_geometry(small, 3, (1.0, 1.0, 1.0), True, False)] == ["water"]
 
 
+class _FakeScene:
+    """Open3D's scene calls that gui.display makes, recorded: name → [geometry, shown]."""
+
+    def __init__(self):
+        self.geoms, self.added = {}, []
+
+    def has_geometry(self, name):
+        return name in self.geoms
+
+    def add_geometry(self, name, geom, mat):
+        self.geoms[name] = [geom, True]
+        self.added.append(name)
+
+    def remove_geometry(self, name):
+        del self.geoms[name]
+
+    def show_geometry(self, name, on):
+        self.geoms[name][1] = on
+
+
+def test_a_full_surface_is_handed_to_the_scene_only_once_it_is_shown():
+    """While the coarse surface is shown (playing, moving, a job), the full one of each new frame is kept
+    back: adding it cost the UI thread tens of milliseconds a frame only to stay hidden. It is added when
+    the view turns to full detail; a layer replaced before that drops it."""
+    from types import SimpleNamespace
+
+    from gui.display import Display
+
+    d = Display()
+    sc = _FakeScene()
+    d.scene = SimpleNamespace(scene=sc, force_redraw=lambda: None)
+    d.state = SimpleNamespace(busy=None, edit=None, simulating=None, playing=True)
+    d.solver = SimpleNamespace(running=None)
+    d.shown, d._layer_names, d._lod_names, d._deferred = {}, {}, {}, {}
+    d._mats = {"water": "W", "water_lod": "L"}
+    d._coarse, d._moving_until = True, 0.0
+    d.touch = d.trace = lambda *a, **k: None
+    d._set_layer("liquid", 1, lambda: [("full1", "water"), ("lod1", "water_lod")])
+    assert sc.added == ["liquid:1"] and sc.geoms["liquid:1"] == ["lod1", True]
+    d._set_layer("liquid", 2, lambda: [("full2", "water"), ("lod2", "water_lod")])    # the next frame
+    assert sc.added == ["liquid:1", "liquid:1"] and set(d._deferred) == {"liquid:0"}
+    assert d._deferred["liquid:0"][0] == "full2"
+    d.state.playing = False
+    d._set_detail(1.0)
+    assert sc.geoms == {"liquid:0": ["full2", True], "liquid:1": ["lod2", False]} and not d._deferred
+    d._set_layer("liquid", 3, lambda: [("full3", "water"), ("lod3", "water_lod")])    # still: both, full shown
+    assert sc.geoms == {"liquid:0": ["full3", True], "liquid:1": ["lod3", False]}
+
+
 def editor_parts() -> dict[str, dict[str, set[str]]]:
     """The classes gui.app.Editor is assembled from, read with ``ast`` (no Open3D imported): class name →
     {"methods": names it defines, "calls": names it calls on self, "sets": names it assigns on self}."""

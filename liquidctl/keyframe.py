@@ -98,10 +98,10 @@ def mean_spacing(x: torch.Tensor, max_queries: int = 200_000) -> float:
     """Mean nearest-neighbour distance of a particle set (m).
 
     Above ``max_queries`` particles the mean is taken over an evenly strided subset of them (each
-    still against all particles): on a 1.3M-particle frame that is 0.8 s instead of 2.4 s, and the
-    estimate agrees to three digits (measured). The tree is built unbalanced (median splits cost
-    twice the build on a frame's particles; the distances are exact either way) and queried on
-    torch's threads: the report's spacing figure was over half of a whole-frame edit's time.
+    still against all particles), which agrees with all of them to three digits. The tree is built
+    without median splits (they doubled the build on a frame's particles; the distances are exact
+    either way) and queried on torch's threads: the spacing figure had been over half of a
+    whole-frame edit's time.
     """
     from scipy.spatial import cKDTree
 

@@ -821,6 +821,19 @@ torch::Tensor prolong_add(torch::Tensor x, torch::Tensor xc, double omega) {
   return out;
 }
 
+namespace {
+// f(std::integral_constant<int, D>) for d = D = 2 or 3: the dimension of the RK4 and map kernels as a template argument.
+template <typename F>
+void with_dim(int64_t d, F&& f) {
+  if (d == 2) f(std::integral_constant<int, 2>{}); else f(std::integral_constant<int, 3>{});
+}
+
+std::vector<torch::Tensor> same_type(std::vector<torch::Tensor> ts, const torch::Tensor& like) {
+  for (auto& t : ts) t = t.to(like.scalar_type()).contiguous();
+  return ts;
+}
+}  // namespace
+
 // liquidctl.deform.integrate on the native transfers: x (N, d) metres through face velocities u[a]
 // (*face_shape(a), metres per unit time) at offsets[a], ``steps`` RK4 steps of dt.
 torch::Tensor integrate_faces(std::vector<torch::Tensor> u, torch::Tensor x, double dx,
@@ -839,7 +852,7 @@ torch::Tensor integrate_faces(std::vector<torch::Tensor> u, torch::Tensor x, dou
   auto out = torch::empty_like(x);
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "integrate_faces", [&] {
     using T = scalar_t;
-    auto run = [&](auto dim) {
+    with_dim(d, [&](auto dim) {
       constexpr int D = decltype(dim)::value;
       FaceVelocity<T, D> V;
       V.inv = 1 / static_cast<T>(dx);
@@ -850,18 +863,11 @@ torch::Tensor integrate_faces(std::vector<torch::Tensor> u, torch::Tensor x, dou
       }
       rk4_kernel<T, D>(V, x.data_ptr<T>(), x.size(0), steps, static_cast<T>(0.5 * dt), static_cast<T>(dt),
                        static_cast<T>(dt / 6), out.data_ptr<T>());
-    };
-    if (d == 2) run(std::integral_constant<int, 2>{}); else run(std::integral_constant<int, 3>{});
+    });
   });
   return out;
 }
 
-namespace {
-std::vector<torch::Tensor> same_type(std::vector<torch::Tensor> ts, const torch::Tensor& like) {
-  for (auto& t : ts) t = t.to(like.scalar_type()).contiguous();
-  return ts;
-}
-}  // namespace
 
 // The fractional indices (P, d) and cells (row-major flat index, (P,)) of x[rows] (x (N, d) metres; no
 // rows: every point) in the rectilinear lattice of node coordinates coords[a] (cells of h metres).
@@ -880,12 +886,11 @@ std::vector<torch::Tensor> lattice_index(torch::Tensor x, c10::optional<torch::T
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "lattice_index", [&] {
     using T = scalar_t;
     const int64_t* r = rows.defined() ? rows.data_ptr<int64_t>() : nullptr;
-    auto run = [&](auto dim) {
+    with_dim(d, [&](auto dim) {
       constexpr int D = decltype(dim)::value;
       lattice_index_kernel<T, D>(x.data_ptr<T>(), r, P, Rectilinear<T, D>(coords), static_cast<T>(h), si.data_ptr<T>(),
                                  flat.data_ptr<int64_t>());
-    };
-    if (d == 2) run(std::integral_constant<int, 2>{}); else run(std::integral_constant<int, 3>{});
+    });
   });
   return {si, flat};
 }
@@ -926,13 +931,12 @@ torch::Tensor map_take(torch::Tensor x, torch::Tensor y, torch::Tensor rows, tor
     std::vector<const T*> w;
     for (const auto& t : worst) w.push_back(t.data_ptr<T>());
     const bool* okp = ok.defined() ? ok.data_ptr<bool>() : nullptr;
-    auto run = [&](auto dim) {
+    with_dim(d, [&](auto dim) {
       constexpr int D = decltype(dim)::value;
       n = map_take_kernel<T, D>(x.data_ptr<T>(), y.data_ptr<T>(), rows.data_ptr<int64_t>(), si.data_ptr<T>(),
                                 flat.data_ptr<int64_t>(), P, static_cast<T>(h), w.data(), okp, disp.data_ptr<T>(), L,
                                 static_cast<T>(tol), left.data_ptr<int64_t>());
-    };
-    if (d == 2) run(std::integral_constant<int, 2>{}); else run(std::integral_constant<int, 3>{});
+    });
   });
   return left.narrow(0, 0, n);
 }

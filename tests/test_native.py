@@ -299,11 +299,15 @@ def _face_velocity(shape, dtype, seed):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("shape", [(9, 7), (6, 5, 4)])
-def test_rk4_is_the_eager_loop_on_the_same_transfers_bit_for_bit(dtype, shape):
+def test_rk4_is_the_eager_loop_on_the_same_transfers_bit_for_bit(dtype, shape, monkeypatch):
     from liquidctl.deform import integrate
     grid, u = _face_velocity(shape, dtype, 5)
     x = points(3000, shape, dtype, grid.dx, seed=6)
+    calls = []
+    kernel = native.integrate_faces
+    monkeypatch.setattr(native, "integrate_faces", lambda *a: calls.append(1) or kernel(*a))
     y = integrate(u, x, 7, grid, 0.6)
+    assert calls == [1]                      # the compiled RK4 is what is compared below
     dt, ref = 0.6 / 7, x
     for _ in range(7):                       # liquidctl.deform.integrate's loop, each stage on the compiled g2p
         k1 = g2p(grid, u, ref)

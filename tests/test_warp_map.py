@@ -112,14 +112,18 @@ def test_sheared_flow_matches_rk4_of_every_particle(monkeypatch, strides):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_the_compiled_map_is_the_eager_one(dtype):
+def test_the_compiled_map_is_the_eager_one(dtype, monkeypatch):
     """sim/native.cpp's lookups, map_take and RK4 against the torch code they replace: the same particles
     mapped, to rounding (the stride-1 indices come from a lookup there, a closed form here, so a bound
     at the tolerance may fall either side: such a particle is still within it of RK4)."""
     g = Grid(SHAPE, 1.0 / N)
     x = _frame(g).to(dtype)
     u = [ua.to(dtype) for ua in _swirl(g, 5.0)]
+    calls = []
+    kernel = native.map_take
+    monkeypatch.setattr(native, "map_take", lambda *a: calls.append(1) or kernel(*a))
     y = map_warp(u, x, 10, g)
+    assert len(calls) == len(deform.MAP_STRIDES)           # every stride took the compiled path
     with native.disabled():
         y_eager, ref = map_warp(u, x, 10, g), integrate(u, x, 10, g)
     for z in (y, y_eager):

@@ -321,10 +321,10 @@ def parse_scene(raw: dict, source: str) -> Scene:
     if substeps > MAX_SUBSTEPS:
         raise SceneError(src, "fps", f"with cfl {cfl:g} and gravity {gravity} a frame needs ~{substeps:.3g} "
                          f"sub-steps (at most {MAX_SUBSTEPS})")
-    problem = memory_problem(memory_estimate(dim, shape, ppc), f"a {'x'.join(map(str, shape))} grid with "
-                             f"{ppc} particles per cell")
+    # the grid alone first: counting the liquid's cells below allocates grid-sized tensors
+    problem = memory_problem(grid_memory(shape), f"a {'x'.join(map(str, shape))} grid")
     if problem:
-        raise SceneError(src, "particles_per_cell" if ppc > (4 if dim == 2 else 8) else grid_key, problem)
+        raise SceneError(src, grid_key, problem)
     seed = _num(src, "seed", raw.get("seed", 0), integer=True)
     if not 0 <= seed < 2 ** 63:
         raise SceneError(src, "seed", f"must be in [0, 2^63), got {seed}")
@@ -358,14 +358,23 @@ def parse_scene(raw: dict, source: str) -> Scene:
                   fps=fps, frames=frames, params=params, particles_per_cell=ppc, liquids=liquids,
                   solids=solids, alpha=alpha, seed=seed,
                   raw=dict(raw), motions=motions, sources=sources, sinks=sinks)
+    grid = scene.grid
+    centres = grid.cell_centers(dtype=torch.float64).reshape(-1, dim)
+    free = (scene.solid_geometry().sdf(centres) > 0).view(shape)
+    liquid = torch.zeros(shape, dtype=torch.bool)
     for i, liq in enumerate(liquids):
-        if _count_inside(scene, liq) == 0:
+        inside = (liq.sdf(centres, alpha) < 0).view(shape) & free
+        if not bool(inside.any()):
             raise SceneError(src, f"liquid[{i}]", "lies outside the domain or inside solids (no liquid cell)")
+        liquid |= inside
+    regions = []
     for i, so in enumerate(sources):
-        if _count_inside(scene, so.shape, so.start) == 0:
+        regions.append((so.sdf(centres) < 0).view(shape))
+        posed = free if so.start == 0 or not any(motions) else (scene.solid_geometry(so.start).sdf(centres) > 0).view(shape)
+        if not bool((regions[-1] & posed).any()):
             raise SceneError(src, f"source[{i}]", "has no cell in the domain outside the solids (it lies outside "
                              "the domain, inside a solid, or between cell centres)")
-    grid = scene.grid
+    del centres
     drained = torch.zeros(shape, dtype=torch.bool)
     for i, sk in enumerate(sinks):
         near = cell_mask(grid, lambda x: sk.sdf(x) - 0.5 * dx, dtype=torch.float64)
@@ -375,6 +384,11 @@ def parse_scene(raw: dict, source: str) -> Scene:
     if sinks and bool(drained.all()):
         raise SceneError(src, "sink" if len(sinks) > 1 else "sink[0]", "covers the whole domain (every particle "
                          "would be removed)")
+    most = ppc * liquid_cells_bound(scene, liquid, regions)
+    problem = memory_problem(memory_estimate(shape, most), f"a {'x'.join(map(str, shape))} grid with {ppc} "
+                             f"particles per cell (up to ~{most:.3g} particles)")
+    if problem:
+        raise SceneError(src, "particles_per_cell" if ppc > (4 if dim == 2 else 8) else grid_key, problem)
     return scene
 
 
@@ -386,23 +400,43 @@ def substeps_per_frame(size, dx: float, fps: float, cfl: float, gravity, boundar
     return max(1.0, speed / (fps * cfl * dx))
 
 
-def memory_estimate(dim: int, shape, ppc: int) -> float:
-    """Bytes a scene needs at its peak: seeding draws ppc candidates in every cell (float64, with the
-    shape tests' temporaries), a step holds the particles' stencils and the grid's fields."""
-    cells = math.prod(shape)
-    seed = cells * ppc * dim * 8 * 10
-    step = cells * ppc * 200 * dim + cells * 400
-    return float(max(seed, step))
+#: peak bytes of a run, calibrated on `liquidctl reproduce washer --full` (2.8 GB at 1.77M particles on
+#: 1.2M cells, its edit pass included; a plain simulate of 1.29M particles peaks at 0.8 GB): the
+#: interpreter and torch, each particle (its state, a step's temporaries, the edit's copies of a frame),
+#: each cell (the grid's fields, the multigrid, the scene's own cell masks while it is parsed)
+BASE_BYTES, PARTICLE_BYTES, CELL_BYTES = 0.5 * 1024 ** 3, 1024, 400
+#: bytes of candidate samples (float64, with the shape tests' temporaries) seeded at once
+SEED_CHUNK_BYTES = 128 * 1024 ** 2
 
 
-def _count_inside(scene: Scene, shape: Shape, t: float = 0.0) -> int:
-    grid = scene.grid
-    c = grid.cell_centers().reshape(-1, scene.dim)
-    solids = scene.solid_geometry(t)
-    return int(((shape.sdf(c, scene.alpha) < 0) & (solids.sdf(c) > 0)).sum())
+def grid_memory(shape) -> float:
+    """Bytes the grid of ``shape`` cells needs before any particle (checked before anything is allocated)."""
+    return BASE_BYTES + CELL_BYTES * math.prod(shape)
 
 
-def seed_particles(scene: Scene, device="cpu", dtype=torch.float32) -> State:
+def memory_estimate(shape, particles: float) -> float:
+    """Bytes a run needs at its peak with at most ``particles`` particles on a grid of ``shape`` cells
+    (seeding goes in chunks of :data:`SEED_CHUNK_BYTES`, so it adds no more than that)."""
+    return grid_memory(shape) + PARTICLE_BYTES * particles + SEED_CHUNK_BYTES
+
+
+def liquid_cells_bound(scene: Scene, liquid: torch.Tensor, regions) -> int:
+    """At most how many cells the scene's liquid fills during its shot: the initial liquid's cells
+    (``liquid``, grid-shaped bool), plus each source's cells (``regions``, one mask per source) and what
+    flows out of it while it is active (|v_i| · t / dx times its cells seen along axis i, summed over
+    the axes: the flux exactly for a box, more than it for any convex region), capped at the whole grid.
+    Sinks are not subtracted (a bound, not a forecast)."""
+    total = float(liquid.sum())
+    duration = scene.frames / scene.fps
+    for so, region in zip(scene.sources, regions):
+        active = max(0.0, min(so.end, duration) - so.start)
+        total += float(region.sum())
+        for axis, v in enumerate(so.velocity):
+            total += abs(v) * active / scene.dx * float(region.any(dim=axis).sum())
+    return int(min(math.prod(scene.shape), math.ceil(total)))
+
+
+def seed_particles(scene: Scene, device="cpu", dtype=torch.float32, chunk_bytes: int | None = None) -> State:
     """Jittered samples in the liquid regions, outside solids; deterministic for ``scene.seed``.
 
     With ``particles_per_cell`` = 2^d the samples are stratified (one per
@@ -411,25 +445,32 @@ def seed_particles(scene: Scene, device="cpu", dtype=torch.float32) -> State:
 
     A scene with sources or sinks gets particle ids 0..N−1, sources active at t = 0 are filled
     (:func:`sim.sources.emit`), so frame 0 shows them full, and nothing is seeded inside a sink.
+    ``chunk_bytes`` bounds the candidate samples held at once (default :data:`SEED_CHUNK_BYTES`).
     """
     grid = scene.grid
     d, ppc = scene.dim, scene.particles_per_cell
     gen = torch.Generator().manual_seed(scene.seed)
-    cells = grid.cell_centers(dtype=torch.float64).reshape(-1, d) - 0.5 * grid.dx
+    corners = grid.cell_centers(dtype=torch.float64).reshape(-1, d) - 0.5 * grid.dx
     sub = round(ppc ** (1 / d))
-    if sub ** d == ppc:
-        offs = torch.tensor(list(itertools.product(range(sub), repeat=d)), dtype=torch.float64)
-        jitter = torch.rand((cells.shape[0], ppc, d), generator=gen, dtype=torch.float64)
-        local = (offs[None] + jitter) / sub
-    else:
-        local = torch.rand((cells.shape[0], ppc, d), generator=gen, dtype=torch.float64)
-    pts = (cells[:, None, :] + local * grid.dx).reshape(-1, d)
-    inside = torch.zeros(pts.shape[0], dtype=torch.bool)
-    for liq in scene.liquids:
-        inside |= liq.sdf(pts, scene.alpha) < 0
+    offs = torch.tensor(list(itertools.product(range(sub), repeat=d)), dtype=torch.float64) \
+        if sub ** d == ppc else None
     solids = scene.solid_geometry()
-    inside &= solids.sdf(pts) > 0.05 * grid.dx
-    x = pts[inside].to(device=device, dtype=dtype)
+    # a chunk of cells at a time (the draws follow one another in the generator's stream, so the samples
+    # are the same bit for bit whatever the chunk)
+    chunk = max(1, int(chunk_bytes or SEED_CHUNK_BYTES) // (ppc * d * 8 * 10))
+    kept = []
+    for c0 in range(0, corners.shape[0], chunk):
+        cells = corners[c0:c0 + chunk]
+        local = torch.rand((cells.shape[0], ppc, d), generator=gen, dtype=torch.float64)
+        if offs is not None:
+            local = (offs[None] + local) / sub
+        pts = (cells[:, None, :] + local * grid.dx).reshape(-1, d)
+        inside = torch.zeros(pts.shape[0], dtype=torch.bool)
+        for liq in scene.liquids:
+            inside |= liq.sdf(pts, scene.alpha) < 0
+        inside &= solids.sdf(pts) > 0.05 * grid.dx
+        kept.append(pts[inside].to(dtype=dtype))
+    x = torch.cat(kept).to(device=device)
     if not scene.has_ids:
         return State(x, torch.zeros_like(x), 0.0)
     state = State(x, torch.zeros_like(x), 0.0, torch.arange(x.shape[0], dtype=torch.int64, device=x.device),

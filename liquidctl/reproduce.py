@@ -179,7 +179,36 @@ def load(rep: Reproduction, full: bool, resolution: int | None, frames: int | No
         raise InputError(f"--frames: {rep.name}'s session edits frame {last}; it needs at least {last + 1} frames")
     # checked against the scene's solids at each edit's pose (frame / fps)
     session = load_session(rep.session, scene.model(), scene.frames, float(scene.fps))
-    return scene, session
+    return scene, at_grid(session, max(1.0, max(scene.size) / rep.preview / scene.dx))
+
+
+#: an edit's parameters that are lengths in cells (f0, a rate per cell, goes the other way); the solid
+#: ramp (epsilon) and the tolerances stay in cells: they are about the grid, not the edit's reach
+CELL_LENGTHS = ("width", "open_cells", "radius")
+
+
+def at_grid(session, scale: float):
+    """The session (authored on the preview grid) for a grid whose cells are ``1/scale`` the preview's:
+    its lengths in cells times ``scale`` and f0 over it, so each edit reaches as far in metres on a finer
+    grid (at the paper's grid the washer's stroke, 8 preview cells wide, would otherwise be a quarter as
+    wide and its bases fade four times as fast: at twice the preview's cells its designed keyframe was
+    a thin jet, scaled a wave as high as the partition). :func:`load` does not scale down: on a grid
+    coarser than the preview the same metres are fewer cells than the bases and the opening resolve
+    (the lighthouse's stroke at the tests' 28 cells then no longer raises its wave)."""
+    from dataclasses import replace
+
+    from .session import Session
+
+    if scale == 1:
+        return session
+    edits = []
+    for e in session.edits:
+        p = e.params
+        changed = {k: getattr(p, k) * scale for k in CELL_LENGTHS} | {"f0": p.f0 / scale}
+        raw = dict(e.raw, params={**e.raw.get("params", {}), **{k: v for k, v in changed.items()
+                                                                  if k in e.raw.get("params", {})}})
+        edits.append(replace(e, params=replace(p, **changed), raw=raw))
+    return Session(edits, session.source)
 
 
 # ----------------------------------------------------------------------------- running

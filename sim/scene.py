@@ -370,7 +370,8 @@ def parse_scene(raw: dict, source: str) -> Scene:
     regions = []
     for i, so in enumerate(sources):
         regions.append((so.sdf(centres) < 0).view(shape))
-        posed = free if so.start == 0 or not any(motions) else (scene.solid_geometry(so.start).sdf(centres) > 0).view(shape)
+        posed = free if so.start == 0 or not any(motions) else \
+            (scene.solid_geometry(so.start).sdf(centres) > 0).view(shape)
         if not bool((regions[-1] & posed).any()):
             raise SceneError(src, f"source[{i}]", "has no cell in the domain outside the solids (it lies outside "
                              "the domain, inside a solid, or between cell centres)")

@@ -148,3 +148,22 @@ def test_unwritable_out_is_exit_2(tmp_path, capsys):
     assert main(["reproduce", "washer", "--out", str(tmp_path / "o"), "--gallery", str(f / "g")]) == 2
     err = capsys.readouterr().err
     assert "--gallery" in err and err.count("\n") == 1 and not (tmp_path / "o").exists()
+
+
+def test_sessions_keep_their_reach_in_metres_at_other_grids():
+    """At twice the preview's cells per axis an edit's lengths in cells double and f0 halves; the
+    preview itself runs the session as written."""
+    washer = rp.SCENES["washer"]
+    _, preview = rp.load(washer, False, None, None)
+    _, fine = rp.load(washer, False, 2 * washer.preview, None)
+    (a,), (b,) = preview.edits, fine.edits
+    written = json.loads(washer.session.read_text())["edits"][0]["params"]
+    assert a.params.width == written["width"] and a.params.f0 == written["f0"]
+    assert b.params.width == pytest.approx(2 * a.params.width)
+    assert b.params.open_cells == pytest.approx(2 * a.params.open_cells)
+    assert b.params.radius == pytest.approx(2 * a.params.radius)
+    assert b.params.f0 == pytest.approx(a.params.f0 / 2)
+    assert (b.params.epsilon, b.params.window, b.params.restore_tol) == \
+        (a.params.epsilon, a.params.window, a.params.restore_tol)
+    # what the pass's saved session records is what ran
+    assert b.raw["params"]["width"] == pytest.approx(2 * written["width"]) and "radius" not in b.raw["params"]

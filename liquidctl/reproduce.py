@@ -182,9 +182,11 @@ def load(rep: Reproduction, full: bool, resolution: int | None, frames: int | No
     return scene, at_grid(session, max(1.0, max(scene.size) / rep.preview / scene.dx))
 
 
-#: an edit's parameters that are lengths in cells (f0, a rate per cell, goes the other way); the solid
-#: ramp (epsilon) and the tolerances stay in cells: they are about the grid, not the edit's reach
-CELL_LENGTHS = ("width", "open_cells", "radius")
+#: an edit's parameters that are lengths in cells (f0, a rate per cell, goes the other way). The opening
+#: of §4 (open_cells: the paper's is 3 cells at every grid), the solid ramp (epsilon) and the tolerances
+#: stay in cells: they are about what the grid resolves, not the edit's reach (with open_cells scaled
+#: too, the washer's stroke at the paper's grid found no liquid left by the opening near it)
+CELL_LENGTHS = ("width", "radius")
 
 
 def at_grid(session, scale: float):

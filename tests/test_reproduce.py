@@ -160,10 +160,9 @@ def test_sessions_keep_their_reach_in_metres_at_other_grids():
     written = json.loads(washer.session.read_text())["edits"][0]["params"]
     assert a.params.width == written["width"] and a.params.f0 == written["f0"]
     assert b.params.width == pytest.approx(2 * a.params.width)
-    assert b.params.open_cells == pytest.approx(2 * a.params.open_cells)
     assert b.params.radius == pytest.approx(2 * a.params.radius)
     assert b.params.f0 == pytest.approx(a.params.f0 / 2)
-    assert (b.params.epsilon, b.params.window, b.params.restore_tol) == \
-        (a.params.epsilon, a.params.window, a.params.restore_tol)
+    assert (b.params.open_cells, b.params.epsilon, b.params.window, b.params.restore_tol) == \
+        (a.params.open_cells, a.params.epsilon, a.params.window, a.params.restore_tol)
     # what the pass's saved session records is what ran
     assert b.raw["params"]["width"] == pytest.approx(2 * written["width"]) and "radius" not in b.raw["params"]

@@ -194,7 +194,7 @@ def at_grid(session, scale: float):
     its lengths in cells times ``scale`` and f0 over it, so each edit reaches as far in metres on a finer
     grid (at the paper's grid the washer's stroke, 8 preview cells wide, would otherwise be a quarter as
     wide and its bases fade four times as fast: at twice the preview's cells its designed keyframe was
-    a thin jet, scaled a wave as high as the partition). :func:`load` does not scale down: on a grid
+    a thin jet, scaled a splash over the partition). :func:`load` does not scale down: on a grid
     coarser than the preview the same metres are fewer cells than the bases and the opening resolve
     (the lighthouse's stroke at the tests' 28 cells then no longer raises its wave)."""
     from dataclasses import replace

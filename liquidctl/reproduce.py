@@ -195,7 +195,7 @@ def at_grid(session, scale: float):
     grid (at the paper's grid the washer's stroke, 8 preview cells wide, would otherwise be a quarter as
     wide and its bases fade four times as fast: at twice the preview's cells its designed keyframe was
     a thin jet, scaled a splash over the partition). :func:`load` does not scale down: on a grid
-    coarser than the preview the same metres are fewer cells than the bases and the opening resolve
+    coarser than the preview the same metres are fewer cells than the stroke patch and the bases resolve
     (the lighthouse's stroke at the tests' 28 cells then no longer raises its wave)."""
     from dataclasses import replace
 

@@ -170,7 +170,7 @@ def load(rep: Reproduction, full: bool, resolution: int | None, frames: int | No
     """(scene, session) of a reproduction, validated; the session against the scene's model."""
     from sim.scene import load_scene
 
-    from .session import load_session
+    from .session import RANGES, load_session
 
     res = None if full else (resolution or rep.preview)
     scene = load_scene(rep.name, res, frames)
@@ -179,7 +179,15 @@ def load(rep: Reproduction, full: bool, resolution: int | None, frames: int | No
         raise InputError(f"--frames: {rep.name}'s session edits frame {last}; it needs at least {last + 1} frames")
     # checked against the scene's solids at each edit's pose (frame / fps)
     session = load_session(rep.session, scene.model(), scene.frames, float(scene.fps))
-    return scene, at_grid(session, max(1.0, max(scene.size) / rep.preview / scene.dx))
+    session = at_grid(session, max(1.0, max(scene.size) / rep.preview / scene.dx))
+    # the passes save and reload the scaled session: a length past its range would fail after the run
+    for e in session.edits:
+        for k in CELL_LENGTHS:
+            hi = RANGES[k][1]
+            if getattr(e.params, k) > hi:
+                raise InputError(f"--resolution: {rep.name}'s session {k} scales to {getattr(e.params, k):.3g} "
+                                 f"cells at this grid (at most {hi:g}); use a coarser grid")
+    return scene, session
 
 
 #: an edit's parameters that are lengths in cells (f0, a rate per cell, goes the other way). The opening

@@ -166,3 +166,17 @@ def test_sessions_keep_their_reach_in_metres_at_other_grids():
         (a.params.open_cells, a.params.epsilon, a.params.window, a.params.restore_tol)
     # what the pass's saved session records is what ran
     assert b.raw["params"]["width"] == pytest.approx(2 * written["width"]) and "radius" not in b.raw["params"]
+
+
+def test_a_grid_too_fine_for_the_session_is_exit_2(tmp_path, capsys, monkeypatch):
+    """The lighthouse's 12-cell stroke width at 6× its preview cells would be 72 cells (at most 64):
+    refused in one line before anything runs, not after the pass when its saved session is reloaded
+    (on a machine with the memory for that grid)."""
+    from sim import limits
+    monkeypatch.setattr(limits, "machine_memory", lambda: 1024 * limits.GB)
+    out = tmp_path / "out"
+    assert main(["reproduce", "lighthouse", "--resolution", str(6 * rp.SCENES["lighthouse"].preview),
+                 "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--resolution" in err[0] and "width scales to 72" in err[0], err
+    assert not (out / "lighthouse" / "parent").exists()

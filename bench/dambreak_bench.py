@@ -34,8 +34,8 @@ Two front rules, both recorded:
 With ``--phiflow`` PhiFlow's own FLIP recipe (bench/phiflow_baseline.py) runs
 the same column and is measured by the same rules.
 
-Usage: python bench/dambreak_bench.py [--cells 16 32 64] [--phiflow] [--out bench/results/dambreak.json]
-                                      [--set key=value ...]
+Usage: python bench/dambreak_bench.py [--cells 16 32 64] [--phiflow [--phiflow-cfl C]]
+                                      [--out bench/results/dambreak.json] [--set key=value ...]
 ``--set`` overrides a :class:`sim.flip.Params` field (e.g. ``--set flip_ratio=0.9``) to measure a hypothesis.
 """
 from __future__ import annotations
@@ -234,15 +234,16 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--set", action="append", help="Params field=value")
     ap.add_argument("--phiflow", action="store_true", help="also run PhiFlow's FLIP recipe (pip install .[bench])")
+    ap.add_argument("--phiflow-cfl", type=float, default=1.0, help="PhiFlow's sub-step in cells (ours: --set cfl=...)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     params = _parse_sets(args.set)
     result = {"reference": "Martin & Moyce 1952, Table 2 (n^2 = 2, a = 2.25 in)", "fig3_vs_table2_max_dZ": cross_check(),
-              "params": params, "runs": {}}
+              "params": params, "phiflow_cfl": args.phiflow_cfl, "runs": {}}
     jobs = [("ours", c) for c in args.cells] + ([("phiflow", c) for c in args.cells] if args.phiflow else [])
     for who, c in jobs:
-        r = run(c, args.t_max, **params) if who == "ours" else run_phiflow(c, args.t_max)
+        r = run(c, args.t_max, **params) if who == "ours" else run_phiflow(c, args.t_max, args.phiflow_cfl)
         for rule in ("particles", "levelset"):
             r[f"error_{rule}"] = errors(r["T"], r[f"Z_{rule}"])
             r[f"error_{rule}_fig3"] = errors(r["T"], r[f"Z_{rule}"], FIG3_T, FIG3_Z)

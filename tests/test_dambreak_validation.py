@@ -12,8 +12,10 @@ Measured (2026-12-15; bench/dambreak_bench.py): our front is ahead of Table
 +6.6 % at 64; seeds and 4–16 particles per cell move it by ≤ 0.15 %, CFL 1 →
 0.25 by −0.6 %, PIC instead of FLIP by −1.1 %, the volume correction,
 pressure tolerance, extrapolation depth, ghost-fluid θ and the pressure level
-set's radius by ≤ 0.3 %. The lead is the converged answer of the inviscid,
-free-slip, instantly released model, not a discretisation error; issue 10's
+set's radius by ≤ 0.3 %; pure FLIP at CFL 0.05 gives +6.3 % (32) and +5.8 % (16),
+while PhiFlow's recipe drops from +3.0 to +1.2 % at 16 cells from CFL 1 to 0.125
+(session 17): the gap between the two is no time-step effect. The lead is the
+answer of the inviscid, free-slip, instantly released model, not a discretisation error; issue 10's
 3 % aim is not met (README, "Dam-break validation"). The bounds below hold
 that figure: gravity 10 % off either way (±5 % in the signed error) fails
 them, as does any change that moves the converged front by ~2 %.

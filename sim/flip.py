@@ -126,16 +126,22 @@ class Model:
         out = []
         for a in range(self.grid.dim):
             n = self.grid.shape[a]
+            # the solids are evaluated on the closed faces inside the domain only (a sixth of the washer's
+            # faces): on all of them this took 1.5-1.9 s of each pose at its full grid, 41 % of a sub-step
+            inner = self.closed_faces[a].clone()
+            inner.narrow(a, 0, 1).zero_()
+            inner.narrow(a, n, 1).zero_()
+            at = inner.view(-1).nonzero().squeeze(1)
             fc = self.grid.face_centers(a, self.device, self.dtype).reshape(-1, self.grid.dim)
-            ua = self.solids.velocity(fc)[:, a].reshape(self.grid.face_shape(a))
+            ua = torch.zeros(self.grid.face_shape(a), dtype=self.dtype, device=self.device)
+            if at.numel():
+                ua.view(-1)[at] = self.solids.velocity(fc[at])[:, a]
             for s, cells in sources:
                 touch = torch.zeros_like(self.closed_faces[a])
                 touch.narrow(a, 0, n).logical_or_(cells)
                 touch.narrow(a, 1, n).logical_or_(cells)
                 ua = torch.where(touch, torch.full_like(ua, s.velocity[a]), ua)
-            ua = torch.where(self.closed_faces[a], ua, torch.zeros_like(ua))
-            ua.narrow(a, 0, 1).zero_()
-            ua.narrow(a, n, 1).zero_()
+            ua = torch.where(inner, ua, torch.zeros_like(ua))
             out.append(ua)
         return out
 

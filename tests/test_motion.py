@@ -114,6 +114,25 @@ def test_static_model_is_its_own_pose_and_moving_faces_carry_the_solid_velocity(
     assert posed.boundary_speed == pytest.approx(0.5)
 
 
+def test_closed_faces_carry_the_velocity_of_the_nearest_solid_exactly():
+    """The washer's static tub and turning drum: each closed face inside the domain has the velocity of
+    the solid it lies deepest in at its centre, bit for bit as the solids give it (the model evaluates
+    them on those faces only), and every other face none."""
+    from sim.scene import load_scene
+
+    model = load_scene("washer", resolution=30).model().at(0.37)
+    moving = 0
+    for a, (fv, closed) in enumerate(zip(model.face_velocity, model.closed_faces)):
+        inner = closed.clone()
+        inner.narrow(a, 0, 1).zero_()
+        inner.narrow(a, closed.shape[a] - 1, 1).zero_()
+        centres = model.grid.face_centers(a, dtype=model.dtype)[inner]
+        assert torch.equal(fv[inner], model.solids.velocity(centres)[:, a])
+        assert (fv[~inner] == 0).all()
+        moving += int((fv[inner] != 0).sum())
+    assert moving > 0
+
+
 def angular_momentum(x, v, c):
     rel = x - torch.tensor(c)
     return float((rel[:, 0] * v[:, 1] - rel[:, 1] * v[:, 0]).sum())

@@ -34,7 +34,8 @@ from the parent:
   body (opening of §4, no forces on splashes), the boundary data are
   −2·C_shape·(φ̃ − φ)·w along n = ∇φ̃/|∇φ̃|: the target's distance measured
   from the simulated surface rather than from the cell centre, so the term
-  vanishes when the shapes agree. The magnitude is extended into the body by
+  vanishes when the shapes agree; the gap is clamped to the BAND cells where
+  both level sets are distances (past it the pull is the band edge's). The magnitude is extended into the body by
   one Laplace solve (the paper extends a potential; the direction is the
   target's normal field, smooth over the few cells of the support), on the
   support's bounding box only, with zero data on the body outside the
@@ -75,8 +76,13 @@ from sim.pressure import harmonic_extension
 from sim.transfer import p2g
 
 
+#: cells from the surface within which the guidance's level sets are true distances (each redistance
+#: sweep reaches one cell further; past the band they read ±FAR cells, "no information")
+BAND = 8
+
+
 def levelset(model: Model, x: torch.Tensor) -> torch.Tensor:
-    return redistance(particle_levelset(model.grid, x), model.grid.dx, 8)
+    return redistance(particle_levelset(model.grid, x), model.grid.dx, BAND)
 
 
 def central_gradient(phi: torch.Tensor, dx: float) -> torch.Tensor:
@@ -193,7 +199,7 @@ class GhostForce:
         lo = torch.tensor([b.start - 2 for b in box], dtype=state.x.dtype, device=state.x.device) * h
         hi = torch.tensor([b.stop + 2 for b in box], dtype=state.x.dtype, device=state.x.device) * h
         near = ((state.x >= lo) & (state.x <= hi)).all(1)
-        phi = redistance(particle_levelset(grid, state.x[near])[box], h, 8)
+        phi = redistance(particle_levelset(grid, state.x[near])[box], h, BAND)
         if self.body is None:       # main body (no forces on splashes), once per frame: it moves < a cell
             self.body = (opening(phi, h, self.open_cells) if self.open_cells > 0 else phi) < 0
         phi_t = self.target_phi(s, box)
@@ -210,7 +216,12 @@ class GhostForce:
         # reaches Dirichlet data and the solve stays local and non-singular). The magnitude is
         # extended, along the target's normal field (smooth within the few cells of the support):
         # one solve instead of one per component.
-        mag, _ = harmonic_extension(-k * (phi_t - phi) * w, surface | (fluid & (w == 0)), fluid, solid, tol=self.tol)
+        # the gap is known within the band only: a simulated surface more than BAND cells from the target's
+        # reads φ̃ = ±FAR cells there, which pulled with ±1000 cells at the washer's full grid (4 cm of
+        # band, 18 cm of designed splash: the keyframe's liquid came out at up to 74 m/s); past the band
+        # the spring pulls as at its edge
+        gap = (phi_t - phi).clamp(-BAND * h, BAND * h)
+        mag, _ = harmonic_extension(-k * gap * w, surface | (fluid & (w == 0)), fluid, solid, tol=self.tol)
         out = torch.zeros(*grid.shape, grid.dim, dtype=mag.dtype, device=mag.device)
         out[box] = (mag * w)[..., None] * n
         return out

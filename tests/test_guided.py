@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from liquidctl.edit import edit_sequence, sequence_model
-from liquidctl.guided import levelset, resimulate_window, support_weight
+from liquidctl.guided import BAND, GhostForce, levelset, make_target, resimulate_window, support_weight
 from liquidctl.locality import far_displacement, realised_change
 from liquidctl.session import parse_session
 from liquidctl.simulate import simulate
@@ -33,6 +33,26 @@ def test_support_weight_is_one_near_the_points_and_fades_to_zero():
     assert 0 < w[11, 8] < w[10, 8] and 0 < w[12, 8] < w[11, 8]                      # fading
     assert w[13, 8] == 0 and w[3, 8] == 0 and float(w.sum()) < 9 * 9                # nothing past margin + fade
     assert float(support_weight(model, torch.zeros(0, 2)).abs().sum()) == 0
+
+
+def test_shape_force_is_bounded_where_the_target_lies_past_the_band():
+    """A target surface 20 cells above the simulated one (a block of the tank lifted): past the band the
+    level sets read ±FAR cells, so the gap is clamped to the band and the pull stays what it is at its
+    edge, 2·C_shape·BAND cells at most (unclamped: 125 times that here)."""
+    scene, model = sequence_model_for("tank2d", 128)          # 51 cells of water
+    from sim.scene import seed_particles
+    st = seed_particles(scene)
+    h = model.grid.dx
+    lifted = st.x.clone()
+    block = (lifted[:, 0] > 0.3) & (lifted[:, 0] < 0.7)
+    lifted[block, 1] += 20 * h
+    target, _ = make_target(model, st.x, st.v, lifted, torch.zeros_like(st.x), 30.0)
+    force = GhostForce(target, target, 0.0, 1 / 30)
+    f = force.shape_force(st, model, 1.0, 1e-3)
+    bound = 2 * force.c_shape * BAND * h
+    assert torch.isfinite(f).all()
+    assert float(f.norm(dim=-1).max()) <= bound * (1 + 1e-6)
+    assert float(f[..., 1].max()) > 0.5 * bound                  # and it does pull, up toward the block
 
 
 def sequence_model_for(name, resolution):

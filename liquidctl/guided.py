@@ -75,10 +75,7 @@ from sim.levelset import opening, particle_levelset, redistance
 from sim.pressure import harmonic_extension
 from sim.transfer import p2g
 
-
-#: cells from the surface within which the guidance's level sets are true distances (each redistance
-#: sweep reaches one cell further; past the band they read ±FAR cells, "no information")
-BAND = 8
+from .locality import BAND, _local_mean, interface_cells
 
 
 def levelset(model: Model, x: torch.Tensor) -> torch.Tensor:
@@ -333,16 +330,12 @@ def surface_offset(phi_a: torch.Tensor, phi_b: torch.Tensor, h: float) -> torch.
     takes out most of the ±0.15-cell noise between level sets of different particle sets. Both level
     sets are clipped to a band of ±3 cells first: past it a particle level set holds no distance (its
     far value), and a surface farther than that from the other is simply far."""
-    from .locality import _local_mean
-
     band = 3 * h
     return _local_mean(phi_a.clamp(-band, band) - phi_b.clamp(-band, band)).abs()
 
 
 def near_surfaces(phi_a: torch.Tensor, phi_b: torch.Tensor, h: float) -> torch.Tensor:
     """Cells within half a cell diagonal of either zero level set (grid.shape, bool)."""
-    from .locality import interface_cells
-
     return interface_cells(phi_a, h) | interface_cells(phi_b, h)
 
 

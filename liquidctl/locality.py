@@ -14,14 +14,21 @@ def interface_cells(phi: torch.Tensor, h: float) -> torch.Tensor:
     return phi.abs() < 0.5 * h * phi.dim() ** 0.5
 
 
+#: cells from the surface within which the particle level sets the guidance and these measures use are
+#: distances (``liquidctl.guided.levelset`` redistances that far; past it they read ±FAR cells, "no
+#: information"): the measures count a surface farther than that from the other as BAND cells away
+BAND = 8
+
+
 def surface_distance(phi_a: torch.Tensor, phi_b: torch.Tensor, h: float, mask: torch.Tensor | None = None) -> float:
-    """Mean distance (cells) between two liquid surfaces: |φ_b| on A's interface cells and vice versa."""
+    """Mean distance (cells) between two liquid surfaces: |φ_b| on A's interface cells and vice versa, each
+    at most :data:`BAND` cells."""
 
     def one_way(pa, pb):
         at = interface_cells(pa, h)
         if mask is not None:
             at = at & mask
-        return pb[at].abs().mean() / h if bool(at.any()) else torch.tensor(0.0)
+        return pb[at].abs().clamp_max(BAND * h).mean() / h if bool(at.any()) else torch.tensor(0.0)
 
     return float((one_way(phi_a, phi_b) + one_way(phi_b, phi_a)) / 2)
 
@@ -47,8 +54,11 @@ def realised_change(phi_parent: torch.Tensor, phi_design: torch.Tensor, phi_out:
     re-simulated output does not); the offset that matters for an edit that
     moves the surface by cells is the one at the scale of a few cells.
     Returns the mean offsets in cells, the cell count and the fraction (None
-    when the design moved no surface by more than a cell).
+    when the design moved no surface by more than a cell). The level sets are
+    clipped to ±:data:`BAND` cells first (past it they hold no distance).
     """
+    band = BAND * h
+    phi_parent, phi_design, phi_out = (f.clamp(-band, band) for f in (phi_parent, phi_design, phi_out))
     off_parent = _local_mean(phi_parent - phi_design).abs()
     moved = interface_cells(phi_design, h) & (off_parent > h)
     n = int(moved.sum())

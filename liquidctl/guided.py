@@ -35,11 +35,12 @@ from the parent:
   −2·C_shape·(φ̃ − φ)·w along n = ∇φ̃/|∇φ̃|: the target's distance measured
   from the simulated surface rather than from the cell centre, so the term
   vanishes when the shapes agree; the gap is clamped to the BAND cells where
-  both level sets are distances (past it the pull is the band edge's). The magnitude is extended into the body by
-  one Laplace solve (the paper extends a potential; the direction is the
-  target's normal field, smooth over the few cells of the support), on the
-  support's bounding box only, with zero data on the body outside the
-  support. Frames whose support is empty skip it.
+  both level sets are distances (past it the pull is the band edge's). The
+  magnitude is extended into the body by one Laplace solve (the paper
+  extends a potential; the direction is the target's normal field, smooth
+  over the few cells of the support), on the support's bounding box only,
+  with zero data on the body outside the support. Frames whose support is
+  empty skip it.
 
 Time. Force hooks see the grid velocity transferred from the particles at a
 sub-step's start (``sim.flip.step``), so the targets are taken at that time:

@@ -11,7 +11,7 @@ from liquidctl.guided import BAND, GhostForce, levelset, make_target, resimulate
 from liquidctl.locality import far_displacement, realised_change
 from liquidctl.session import parse_session
 from liquidctl.simulate import simulate
-from sim.scene import load_scene
+from sim.scene import load_scene, seed_particles
 from sim.sequence import Sequence
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
@@ -40,7 +40,6 @@ def test_shape_force_is_bounded_where_the_target_lies_past_the_band():
     level sets read ±FAR cells, so the gap is clamped to the band and the pull stays what it is at its
     edge, 2·C_shape·BAND cells at most (unclamped: 125 times that here)."""
     scene, model = sequence_model_for("tank2d", 128)          # 51 cells of water
-    from sim.scene import seed_particles
     st = seed_particles(scene)
     h = model.grid.dx
     lifted = st.x.clone()

@@ -8,7 +8,7 @@ import torch
 
 from sim.flip import advance_to
 from sim.motion import Motion
-from sim.scene import parse_scene, seed_particles
+from sim.scene import load_scene, parse_scene, seed_particles
 from sim.solids import Shape, Solids
 
 
@@ -118,8 +118,6 @@ def test_closed_faces_carry_the_velocity_of_the_nearest_solid_exactly():
     """The washer's static tub and turning drum: each closed face inside the domain has the velocity of
     the solid it lies deepest in at its centre, bit for bit as the solids give it (the model evaluates
     them on those faces only), and every other face none."""
-    from sim.scene import load_scene
-
     model = load_scene("washer", resolution=30).model().at(0.37)
     moving = 0
     for a, (fv, closed) in enumerate(zip(model.face_velocity, model.closed_faces)):

@@ -34,7 +34,7 @@ Two front rules, both recorded:
 With ``--phiflow`` PhiFlow's own FLIP recipe (bench/phiflow_baseline.py) runs
 the same column and is measured by the same rules.
 
-Usage: python bench/dambreak_bench.py [--cells 16 32 64] [--phiflow [--phiflow-cfl C]]
+Usage: python bench/dambreak_bench.py [--cells 16 32 64] [--phiflow [--phiflow-cfl C]] [--nearest-scatter]
                                       [--out bench/results/dambreak.json] [--set key=value ...]
 ``--set`` overrides a :class:`sim.flip.Params` field (e.g. ``--set flip_ratio=0.9``) to measure a hypothesis.
 """
@@ -56,6 +56,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sim.flip import Params, advance_to  # noqa: E402
 from sim.levelset import particle_levelset  # noqa: E402
 from sim.scene import parse_scene, seed_particles  # noqa: E402
+from sim.transfer import face_offset  # noqa: E402
 
 G = 9.81
 #: Martin & Moyce (1952) Table 2, n² = 2, a = 2¼ in: T = t·sqrt(2g/a), Z = z/a (source in the module docstring).
@@ -101,6 +102,25 @@ def front_levelset(grid, x: torch.Tensor) -> float:
 def front_particles(x: torch.Tensor, spacing: float, q: float = 0.995) -> float:
     """The q-quantile of the particles' x, plus half a particle spacing (a particle stands for its share)."""
     return float(torch.quantile(x[:, 0].double(), q)) + 0.5 * spacing
+
+
+def nearest_face_p2g(grid, x: torch.Tensor, v: torch.Tensor, stencils=None):
+    """PhiFlow's transfer as a hypothesis for ``--nearest-scatter``: each face the mean velocity of the
+    particles nearest to it (``sim.transfer.p2g``'s signature and outputs; no stencils)."""
+    us, ws = [], []
+    for a in range(grid.dim):
+        shape = grid.face_shape(a)
+        idx = torch.round(x / grid.dx - torch.tensor(face_offset(grid.dim, a), dtype=x.dtype)).long()
+        idx = torch.minimum(idx.clamp_min(0), torch.tensor(shape) - 1)
+        flat = idx[:, 0]
+        for d in range(1, grid.dim):
+            flat = flat * shape[d] + idx[:, d]
+        n = math.prod(shape)
+        num = torch.zeros(n, dtype=x.dtype).index_add_(0, flat, v[:, a])
+        den = torch.zeros(n, dtype=x.dtype).index_add_(0, flat, torch.ones_like(v[:, a]))
+        us.append(torch.where(den > 0, num / den.clamp_min(1e-12), torch.zeros_like(num)).view(shape))
+        ws.append(den.view(shape))
+    return us, ws
 
 
 def run(cells: int, t_max: float = 3.4, samples: int = 35, **params) -> dict:
@@ -235,12 +255,20 @@ def main(argv=None):
     ap.add_argument("--set", action="append", help="Params field=value")
     ap.add_argument("--phiflow", action="store_true", help="also run PhiFlow's FLIP recipe (pip install .[bench])")
     ap.add_argument("--phiflow-cfl", type=float, default=1.0, help="PhiFlow's sub-step in cells (ours: --set cfl=...)")
+    ap.add_argument("--nearest-scatter", action="store_true",
+                    help="ours with PhiFlow's nearest-face transfer to the grid (a hypothesis)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
+    if args.phiflow_cfl <= 0:
+        ap.error("--phiflow-cfl: must be > 0")
     torch.set_num_threads(args.threads)
+    if args.nearest_scatter:
+        import sim.flip
+        sim.flip.p2g = nearest_face_p2g
     params = _parse_sets(args.set)
     result = {"reference": "Martin & Moyce 1952, Table 2 (n^2 = 2, a = 2.25 in)", "fig3_vs_table2_max_dZ": cross_check(),
-              "params": params, "phiflow_cfl": args.phiflow_cfl, "runs": {}}
+              "params": params, "phiflow_cfl": args.phiflow_cfl, "nearest_scatter": args.nearest_scatter,
+              "runs": {}}
     jobs = [("ours", c) for c in args.cells] + ([("phiflow", c) for c in args.cells] if args.phiflow else [])
     for who, c in jobs:
         r = run(c, args.t_max, **params) if who == "ours" else run_phiflow(c, args.t_max, args.phiflow_cfl)

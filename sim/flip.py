@@ -64,6 +64,14 @@ class Params:
         return float(self.particles_per_cell or 2 ** len(self.gravity))
 
 
+def inner_faces(closed: torch.Tensor, axis: int) -> torch.Tensor:
+    """The faces of ``closed`` (one axis' face shape, bool) that are not domain walls."""
+    inner = closed.clone()
+    inner.narrow(axis, 0, 1).zero_()
+    inner.narrow(axis, closed.shape[axis] - 1, 1).zero_()
+    return inner
+
+
 @dataclass
 class Model:
     """Simulation model: grid, solid geometry, parameters, sources and sinks, posed at time ``t`` (s).
@@ -127,15 +135,14 @@ class Model:
         for a in range(self.grid.dim):
             n = self.grid.shape[a]
             # the solids are evaluated on the closed faces inside the domain only (a sixth of the washer's
-            # faces): on all of them this took 1.5-1.9 s of each pose at its full grid, 41 % of a sub-step
-            inner = self.closed_faces[a].clone()
-            inner.narrow(a, 0, 1).zero_()
-            inner.narrow(a, n, 1).zero_()
-            at = inner.view(-1).nonzero().squeeze(1)
-            fc = self.grid.face_centers(a, self.device, self.dtype).reshape(-1, self.grid.dim)
+            # faces; bench/pose_bench.py times it against all of them)
+            inner = inner_faces(self.closed_faces[a], a)
+            at = inner.nonzero()
             ua = torch.zeros(self.grid.face_shape(a), dtype=self.dtype, device=self.device)
             if at.numel():
-                ua.view(-1)[at] = self.solids.velocity(fc[at])[:, a]
+                off = torch.tensor([0.0 if b == a else 0.5 for b in range(self.grid.dim)], dtype=self.dtype,
+                                   device=self.device)
+                ua[inner] = self.solids.velocity((at.to(self.dtype) + off) * self.grid.dx)[:, a]
             for s, cells in sources:
                 touch = torch.zeros_like(self.closed_faces[a])
                 touch.narrow(a, 0, n).logical_or_(cells)

@@ -28,10 +28,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from dambreak_bench import (FIG3_T, FIG3_Z, G, TABLE2_T, TABLE2_Z, cross_check, dam_scene,  # noqa: E402
-                            delayed_errors, errors, run)
+                            delayed_errors, errors, main, nearest_face_p2g, run)
 
 from sim.flip import apply_boundaries, gravity_force  # noqa: E402
 from sim.levelset import fill_enclosed_air, particle_levelset  # noqa: E402
@@ -132,3 +133,19 @@ def test_third_party_clock_delay_protocol(fronts):
     d = delayed_errors(r["T"], r["Z_levelset"], 0.25)
     assert d["mean_abs"] <= 0.03, d
     assert math.isfinite(d["mean"])
+
+
+def test_nearest_face_scatter_averages_the_particles_nearest_each_face(capsys):
+    """The bench's ``--nearest-scatter`` hypothesis (PhiFlow's transfer): 2D, 2×2 cells of 1 m; two particles
+    nearest the x-face (1, 0) average there, a face no particle is nearest holds 0 with weight 0."""
+    from sim.grid import Grid
+
+    x = torch.tensor([[0.9, 0.4], [1.2, 0.6], [0.1, 1.7]])
+    v = torch.tensor([[1.0, 0.0], [3.0, 0.0], [-2.0, 5.0]])
+    (ux, uy), (wx, wy) = nearest_face_p2g(Grid((2, 2), 1.0), x, v)
+    assert ux.shape == (3, 2) and uy.shape == (2, 3)
+    assert ux[1, 0] == 2.0 and wx[1, 0] == 2 and ux[0, 1] == -2.0 and wx[2, 1] == 0 and ux[2, 1] == 0
+    assert uy[0, 2] == 5.0 and wy.sum() == 3
+    with pytest.raises(SystemExit) as e:
+        main(["--phiflow-cfl", "0"])
+    assert e.value.code == 2 and "--phiflow-cfl" in capsys.readouterr().err.strip().splitlines()[-1]

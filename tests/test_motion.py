@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from sim.flip import advance_to
+from sim.flip import advance_to, inner_faces
 from sim.motion import Motion
 from sim.scene import load_scene, parse_scene, seed_particles
 from sim.solids import Shape, Solids
@@ -106,9 +106,7 @@ def test_static_model_is_its_own_pose_and_moving_faces_carry_the_solid_velocity(
     h = model.grid.dx
     assert not posed.solid_cells[int(0.45 / h), int(0.6 / h)] and posed.solid_cells[int(0.65 / h), int(0.6 / h)]
     for a, (fv, closed) in enumerate(zip(posed.face_velocity, posed.closed_faces)):
-        inner = closed.clone()
-        inner.narrow(a, 0, 1).zero_()
-        inner.narrow(a, closed.shape[a] - 1, 1).zero_()
+        inner = inner_faces(closed, a)
         assert torch.allclose(fv[inner], torch.full_like(fv[inner], [0.5, -0.25][a]))   # u·n = u_s·n
         assert (fv[~inner] == 0).all()                                                    # walls, open faces
     assert posed.boundary_speed == pytest.approx(0.5)
@@ -121,9 +119,7 @@ def test_closed_faces_carry_the_velocity_of_the_nearest_solid_exactly():
     model = load_scene("washer", resolution=30).model().at(0.37)
     moving = 0
     for a, (fv, closed) in enumerate(zip(model.face_velocity, model.closed_faces)):
-        inner = closed.clone()
-        inner.narrow(a, 0, 1).zero_()
-        inner.narrow(a, closed.shape[a] - 1, 1).zero_()
+        inner = inner_faces(closed, a)
         centres = model.grid.face_centers(a, dtype=model.dtype)[inner]
         assert torch.equal(fv[inner], model.solids.velocity(centres)[:, a])
         assert (fv[~inner] == 0).all()

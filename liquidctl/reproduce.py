@@ -139,7 +139,9 @@ def measure(effect: dict, model, x: np.ndarray) -> float:
         from sim.transfer import sample_cells
 
         grid = model.grid
-        phi = redistance(particle_levelset(grid, torch.from_numpy(x)), grid.dx, 8)
+        # redistanced over the whole grid: a band (8 cells: 10 cm at spirits' --resolution 120) leaves
+        # points past it at the far value (FAR cells), which the mean turned into 1.59 m for the face
+        phi = redistance(particle_levelset(grid, torch.from_numpy(x)), grid.dx)
         pts = torch.tensor(effect["points"], dtype=phi.dtype)
         return float(sample_cells(grid, phi, pts).abs().mean())
     raise ValueError(f"unknown effect {kind!r}")

@@ -180,3 +180,19 @@ def test_a_grid_too_fine_for_the_session_is_exit_2(tmp_path, capsys, monkeypatch
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--resolution" in err[0] and "width scales to 72" in err[0], err
     assert not (out / "lighthouse" / "parent").exists()
+
+
+def test_patch_distance_is_exact_far_from_the_liquid():
+    """The spirits' measure: patch points 2 … 20 cells above a flat pool read their height over it
+    (the level set redistanced over the grid: with an 8-cell band the farther points read 1000 cells)."""
+    scene = load_scene("spirits", 40)
+    model = scene.model()
+    h, (nx, ny, nz) = model.grid.dx, model.grid.shape
+    top = 10 * h
+    axes = [np.arange(0.25, n, 0.5) * h for n in (nx, 20, nz)]
+    x = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    x = x[x[:, 1] < top]
+    k = np.arange(2, 21)
+    points = np.stack([np.full(len(k), 0.5 * nx * h), top + k * h, np.full(len(k), 0.5 * nz * h)], -1)
+    got = rp.measure({"kind": "patch_distance", "points": points.tolist()}, model, x)
+    assert got == pytest.approx(k.mean() * h, abs=0.6 * h)

@@ -13,7 +13,8 @@ window's own trace (LIQUIDCTL_GUI_TRACE):
   preprocessing, accept) runs, against the longest gap while nothing runs;
 - offscreen, at the view's size: the frame's surface drawn with the lit shader
   and tone mapping (``liquidctl render``'s look) against the window's baked
-  unlit shading, and an empty scene.
+  unlit shading (no post-processing, shadow or ambient-occlusion pass), and an
+  empty scene.
 
 Baseline timed in the same run: the same edit (same camera and pixels)
 solved without a window (``gui.actions.solve``, preprocessing done first),
@@ -111,6 +112,8 @@ def render_costs(seq: Path, frame: int, width: int, height: int, repeats: int = 
     for name, (pp, mesh, mat) in cases.items():
         r.scene.clear_geometry()
         r.scene.view.set_post_processing(pp)
+        r.scene.view.set_shadowing(pp)               # the window's 3D view has neither pass (gui.display)
+        r.scene.view.set_ambient_occlusion(pp)
         if mesh is not None:
             r.scene.add_geometry("liquid", mesh, mat)
         r.setup_camera(cam.fov_deg, np.asarray(cam.target, np.float32), np.asarray(cam.eye, np.float32),

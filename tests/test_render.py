@@ -429,3 +429,34 @@ def test_render_draws_moving_solids_at_each_frames_pose(tmp_path):
         centre.append(np.argwhere(inner)[:, 1].mean())
     px_per_m = u1 - u0
     assert abs((centre[1] - centre[0]) / px_per_m - 0.3 * 6 / 30) < 0.5 / 32
+
+
+def test_window_3d_materials_draw_the_same_without_shadow_and_ao_passes():
+    """The editor's 3D view turns off Filament's shadow and ambient-occlusion passes (gui.display: they
+    cost a third of an empty frame on lavapipe): each of its 3D materials draws the same image with and
+    without them."""
+    import subprocess
+
+    code = (
+        "import numpy as np, open3d as o3d\n"
+        "from open3d.visualization import rendering\n"
+        "from gui import scene_view as sv\n"
+        "r = rendering.OffscreenRenderer(160, 120)\n"
+        "r.scene.set_background(sv.background())\n"
+        "r.scene.set_lighting(rendering.Open3DScene.LightingProfile.NO_SHADOWS, np.array([-0.35, -1, -0.55], np.float32))\n"
+        "m = o3d.geometry.TriangleMesh.create_sphere(0.3, 40); m.compute_vertex_normals()\n"
+        "v = r.scene.view; v.set_post_processing(False)\n"
+        "def draw(on):\n"
+        "    v.set_shadowing(on); v.set_ambient_occlusion(on); r.render_to_image()\n"
+        "    return np.asarray(r.render_to_image()).astype(int)\n"
+        "for name, mat in sv.materials(3).items():\n"
+        "    r.scene.clear_geometry(); r.scene.add_geometry('m', m, mat)\n"
+        "    r.setup_camera(30, np.zeros(3, np.float32), np.array([0, 0, 2], np.float32), np.array([0, 1, 0], np.float32))\n"
+        "    a, b = draw(True), draw(False)\n"
+        "    bg = (np.abs(a - a[0, 0]).sum(-1) > 30).mean()\n"
+        "    assert bg > 0.05 and np.abs(a - b).max() <= 2, (name, bg, np.abs(a - b).max())\n"
+        "print('same')\n"
+    )
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    run = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0 and "same" in run.stdout, run.stderr[-2000:]

@@ -167,6 +167,7 @@ class GhostForce:
     pad: int = 2
     open_cells: float = 3.0           # the edit's opening radius (§4): the main body the shape term acts on
     body: torch.Tensor | None = None
+    support: tuple | None = None      # (the interval's weight (grid.shape), its box), at the first sub-step
 
     def _blend(self, a: torch.Tensor, b: torch.Tensor, s: float) -> torch.Tensor:
         return a + s * (b - a)
@@ -186,18 +187,20 @@ class GhostForce:
     def shape_force(self, state: State, model: Model, s: float, dt: float) -> torch.Tensor:
         """Cell-centred shape force (grid.shape + (d,), m/s²), zero outside the support (eq. 11).
 
-        Everything past the particle level set runs on the support's bounding box (plus ``pad``
+        Everything, the particle level set included, runs on the support's bounding box (plus ``pad``
         cells of zero data around it): the support is a few cells across, the grid is not.
         """
         grid = model.grid
         h = grid.dx
-        w_full = torch.maximum(self.prev.weight, self.next.weight)
-        box = support_box(w_full, self.pad)
+        if self.support is None:        # the same at every sub-step of the interval
+            w_full = torch.maximum(self.prev.weight, self.next.weight)
+            self.support = (w_full, support_box(w_full, self.pad))
+        w_full, box = self.support
         # only particles within the level set kernel's reach (1.5 cells) of the box shape it there
         lo = torch.tensor([b.start - 2 for b in box], dtype=state.x.dtype, device=state.x.device) * h
         hi = torch.tensor([b.stop + 2 for b in box], dtype=state.x.dtype, device=state.x.device) * h
         near = ((state.x >= lo) & (state.x <= hi)).all(1)
-        phi = redistance(particle_levelset(grid, state.x[near])[box], h, BAND)
+        phi = redistance(particle_levelset(grid, state.x[near], box=box), h, BAND)
         if self.body is None:       # main body (no forces on splashes), once per frame: it moves < a cell
             self.body = (opening(phi, h, self.open_cells) if self.open_cells > 0 else phi) < 0
         phi_t = self.target_phi(s, box)

@@ -13,7 +13,8 @@ from .transfer import cell_stencil, quadratic_stencil, splat
 FAR = 1e3  # "no information" distance, in cells
 
 
-def particle_levelset(grid: Grid, x: torch.Tensor, kernel: str = "quadratic", return_weights: bool = False):
+def particle_levelset(grid: Grid, x: torch.Tensor, kernel: str = "quadratic", return_weights: bool = False,
+                      box: tuple[slice, ...] | None = None):
     """Zhu & Bridson (2005) particle level set.
 
     φ(c) = |c − x̄(c)| − r, x̄ the kernel-weighted mean of the particles near
@@ -31,19 +32,28 @@ def particle_levelset(grid: Grid, x: torch.Tensor, kernel: str = "quadratic", re
     to the interface are meaningful; call :func:`redistance` for a distance field.
     ``return_weights``: also return the kernel weight sums per cell (*shape),
     the particle density the volume correction reads (sim/density.py).
+
+    ``box`` (quadratic kernel only): the cells ``grid.shape[box]`` alone, (*box's shape), equal to
+    ``particle_levelset(grid, x)[box]`` up to rounding at the cost of the box's cells, not the grid's
+    (the guided re-simulation's shape term, every sub-step; particles off the box are skipped by the
+    kernel, whose samples off the lattice weigh 0).
     """
     if kernel not in ("quadratic", "linear"):
         raise ValueError(f"unknown kernel {kernel!r}")
+    if box is not None and kernel != "quadratic":
+        raise ValueError("particle_levelset: a box needs the quadratic kernel")
     radius = 0.5 if kernel == "quadratic" else 0.38
+    start = [0 if box is None else b.indices(n)[0] for b, n in zip(box or [slice(None)] * grid.dim, grid.shape)]
+    shape = grid.shape if box is None else tuple(len(range(*b.indices(n))) for b, n in zip(box, grid.shape))
+    offset = [0.5 + s0 for s0 in start]           # the first cell centre (of the box), in cells
     if native.usable(x) and x.shape[1] in (2, 3):
-        sums = native.splat(x, x, grid.dx, [0.5] * grid.dim, grid.shape, quadratic=kernel == "quadratic")
+        sums = native.splat(x, x, grid.dx, offset, shape, quadratic=kernel == "quadratic")
         wsum, mean = sums[-1], torch.movedim(sums[:-1], 0, -1)
     else:
-        st = quadratic_stencil(x, grid.dx, grid.shape, [0.5] * grid.dim) if kernel == "quadratic" \
-            else cell_stencil(grid, x)
+        st = quadratic_stencil(x, grid.dx, shape, offset) if kernel == "quadratic" else cell_stencil(grid, x)
         wsum = splat(st, None)
         mean = torch.stack([splat(st, x[:, a]) for a in range(grid.dim)], dim=-1)
-    centers = grid.cell_centers(x.device, x.dtype)
+    centers = grid.cell_centers(x.device, x.dtype) if box is None else grid._lattice(shape, offset, x.device, x.dtype)
     has = wsum > 0
     mean = mean / wsum.clamp_min(1e-12)[..., None]
     phi = (centers - mean).norm(dim=-1) - radius * grid.dx

@@ -1,9 +1,10 @@
 import math
 
+import pytest
 import torch
 
 from sim.grid import Grid
-from sim.levelset import dilate, erode, fill_enclosed_air, opening, particle_levelset, redistance, volume
+from sim.levelset import FAR, dilate, erode, fill_enclosed_air, opening, particle_levelset, redistance, volume
 
 
 def test_redistance_restores_plane_distance_exactly():
@@ -106,3 +107,24 @@ def test_fill_enclosed_air_makes_a_full_cell_liquid_even_next_to_air():
     out = fill_enclosed_air(phi, w, solid, full=8.0)
     assert out[0, 0] == -0.3 and out[0, 1] == 0.3 and out[4, 0] == 0.2
     assert int((out != phi).sum()) == 1
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_particle_levelset_on_a_box_is_the_grid_s_on_that_box(compiled, monkeypatch):
+    """The box's cells alone (the guided re-simulation's shape term): the whole grid's values there,
+    bit for bit with the compiled splat and to rounding with the eager one, particles off the box
+    included (the kernel gives them no weight there), also where the box touches the domain's walls."""
+    from sim import native
+
+    if not compiled:
+        monkeypatch.setattr(native, "usable", lambda t: False)
+    grid = Grid((30, 24, 20), 0.01)
+    x = torch.rand(20000, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0)) \
+        * torch.tensor([0.3, 0.12, 0.2], dtype=torch.float64)
+    for box in [(slice(5, 17), slice(3, 14), slice(0, 20)), (slice(0, 30), slice(8, 16), slice(19, 20))]:
+        got, want = particle_levelset(grid, x, box=box), particle_levelset(grid, x)[box]
+        assert got.shape == want.shape
+        assert torch.equal(got, want) if compiled and native.usable(x) else torch.allclose(got, want, atol=1e-12)
+        assert (want < 0).any() and (want >= FAR * grid.dx).any()        # liquid, and cells no particle reaches
+    with pytest.raises(ValueError, match="quadratic"):
+        particle_levelset(grid, x, kernel="linear", box=box)

@@ -237,11 +237,20 @@ def test_shared_renderer_rebuilds_scene(blob3d):
     assert np.ptp(px) < 30 and not is_blue(px[None, None])[0, 0]
 
 
+def _own_process(code: str, done: str):
+    """Run ``code`` in a fresh interpreter at the repository's root (Open3D renderers of another size, or
+    one outside the module's pool, must not share this process); it must exit 0 having printed ``done``."""
+    import subprocess
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    run = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0 and done in run.stdout, run.stderr[-2000:]
+    return run
+
+
 def test_two_image_sizes_in_one_process_exit_cleanly():
     """A process that renders at two sizes, and goes back to the first, exits 0 (it died with SIGABRT
     at exit when two Open3D renderers existed) and draws the first size's frame as before."""
-    import subprocess
-
     code = (
         "import numpy as np, sys\n"
         "from liquidctl import render as R\n"
@@ -257,9 +266,7 @@ def test_two_image_sizes_in_one_process_exit_cleanly():
         "assert (first.max(-1) > 100).sum() > 20\n"
         "print('drawn')\n"
     )
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    run = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=300)
-    assert run.returncode == 0 and "drawn" in run.stdout, run.stderr[-2000:]
+    run = _own_process(code, "drawn")
     assert "Precondition" not in run.stderr
 
 
@@ -435,8 +442,6 @@ def test_window_3d_materials_draw_the_same_without_shadow_and_ao_passes():
     """The editor's 3D view turns off Filament's shadow and ambient-occlusion passes (gui.display: they
     cost a third of an empty frame on lavapipe): each of its 3D materials draws the same image with and
     without them."""
-    import subprocess
-
     code = (
         "import numpy as np, open3d as o3d\n"
         "from open3d.visualization import rendering\n"
@@ -457,6 +462,4 @@ def test_window_3d_materials_draw_the_same_without_shadow_and_ao_passes():
         "    assert bg > 0.05 and np.abs(a - b).max() <= 2, (name, bg, np.abs(a - b).max())\n"
         "print('same')\n"
     )
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    run = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=300)
-    assert run.returncode == 0 and "same" in run.stdout, run.stderr[-2000:]
+    _own_process(code, "same")

@@ -43,9 +43,11 @@ def particle_levelset(grid: Grid, x: torch.Tensor, kernel: str = "quadratic", re
     if box is not None and kernel != "quadratic":
         raise ValueError("particle_levelset: a box needs the quadratic kernel")
     radius = 0.5 if kernel == "quadratic" else 0.38
-    start = [0 if box is None else b.indices(n)[0] for b, n in zip(box or [slice(None)] * grid.dim, grid.shape)]
-    shape = grid.shape if box is None else tuple(len(range(*b.indices(n))) for b, n in zip(box, grid.shape))
-    offset = [0.5 + s0 for s0 in start]           # the first cell centre (of the box), in cells
+    if box is None:
+        shape, offset = grid.shape, [0.5] * grid.dim
+    else:                                          # the box's first cell centre, in cells
+        ranges = [range(*b.indices(n)) for b, n in zip(box, grid.shape)]
+        shape, offset = tuple(len(r) for r in ranges), [0.5 + r.start for r in ranges]
     if native.usable(x) and x.shape[1] in (2, 3):
         sums = native.splat(x, x, grid.dx, offset, shape, quadratic=kernel == "quadratic")
         wsum, mean = sums[-1], torch.movedim(sums[:-1], 0, -1)
@@ -53,7 +55,7 @@ def particle_levelset(grid: Grid, x: torch.Tensor, kernel: str = "quadratic", re
         st = quadratic_stencil(x, grid.dx, shape, offset) if kernel == "quadratic" else cell_stencil(grid, x)
         wsum = splat(st, None)
         mean = torch.stack([splat(st, x[:, a]) for a in range(grid.dim)], dim=-1)
-    centers = grid.cell_centers(x.device, x.dtype) if box is None else grid._lattice(shape, offset, x.device, x.dtype)
+    centers = grid._lattice(shape, offset, x.device, x.dtype)      # grid.cell_centers() without a box
     has = wsum > 0
     mean = mean / wsum.clamp_min(1e-12)[..., None]
     phi = (centers - mean).norm(dim=-1) - radius * grid.dx

@@ -33,7 +33,7 @@ from .grid import Grid
 from .levelset import fill_enclosed_air, particle_levelset
 from .limits import MAX_SUBSTEPS
 from .pressure import PoissonSystem, Projection, project
-from .solids import Solids
+from .solids import Solids, r_union
 from .sources import Sink, Source, carry, drain, emit
 from .transfer import g2p, p2g
 
@@ -95,7 +95,9 @@ class Model:
         self._poses: dict[float, Model] = {}
         self.solids = self.solids.at(self.t)
         centers = self.grid.cell_centers(self.device, self.dtype).reshape(-1, self.grid.dim)
-        self.solid_cells = (self.solids.obstacles_sdf(centers) < 0).view(self.grid.shape)
+        self._cell_obstacles = self.solids.obstacles_sdf(centers)           # (cells,) m, for near_solids
+        self._cell_solids = None
+        self.solid_cells = (self._cell_obstacles < 0).view(self.grid.shape)
         active = [(s, (s.sdf(centers) < 0).view(self.grid.shape)) for s in self.sources if s.active(self.t)]
         for _, cells in active:
             self.solid_cells = self.solid_cells | cells
@@ -162,6 +164,25 @@ class Model:
             closed.narrow(a, 1, n - 1).copy_(inner)
             out.append(closed)
         return out
+
+    def near_solids(self, x: torch.Tensor, reach: float) -> torch.Tensor:
+        """(N,) bool: the particles x (N, d) m (inside the domain) that may lie within ``reach`` m of the
+        solids, walls included (``Solids.sdf`` < reach); every other one provably does not: the solids'
+        field at the centre of its cell exceeds ``reach`` by more than the field's Lipschitz bound
+        (``Solids.lipschitz_outside``) times the cell's half diagonal. One gather instead of the CSG
+        at every particle (a sixth of a paper-grid washer sub-step)."""
+        g = self.grid
+        if self._cell_solids is None:
+            centers = g.cell_centers(self.device, self.dtype).reshape(-1, g.dim)
+            self._cell_solids = r_union(self._cell_obstacles, self.solids.walls_sdf(centers), self.solids.alpha)
+        hi = torch.tensor(g.shape, device=x.device) - 1
+        cell = (x / g.dx).floor().long().clamp_(min=0).minimum(hi)
+        flat = cell[:, 0]
+        for a in range(1, g.dim):
+            flat = flat * g.shape[a] + cell[:, a]
+        # plus 1e-3 cells for the rounding of the cells' field
+        bound = reach + (self.solids.lipschitz_outside() * 0.5 * math.sqrt(g.dim) + 1e-3) * g.dx
+        return self._cell_solids[flat] < bound
 
     @property
     def margin(self) -> float:
@@ -235,7 +256,8 @@ def advect(model: Model, u: list[torch.Tensor], x: torch.Tensor, v: torch.Tensor
     x_new.clamp_(min=model.margin)
     if not model.solids.shapes:        # the walls alone: the clamp keeps every particle a margin inside them
         return x_new, v
-    return model.solids.push_out(x_new, v, x, model.margin, 0.5 * grid.dx)
+    return model.solids.push_out(x_new, v, x, model.margin, 0.5 * grid.dx,
+                                 candidates=model.near_solids(x_new, model.margin))
 
 
 def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) -> tuple[State, StepInfo]:

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import math
+
 import torch
 
 
@@ -123,6 +125,21 @@ class Shape:
             return out
         return node
 
+    def lipschitz(self, alpha: float = 0.6, outside: bool = True) -> float:
+        """A bound on |∇sdf| (dimensionless): where sdf ≥ 0 (``outside``) or anywhere.
+
+        The primitives are exact distances (1). Each R-function combine (of §6) of a and b has
+        ∂R/∂a, ∂R/∂b ≥ 0 with ∂R/∂a + ∂R/∂b = (2 ∓ (a + b)(1 − α)/√(a² + b² − 2αab))/(1 + α), so it
+        multiplies its operands' bound by at most C = (2 + √(2 − 2α))/(1 + α) (1.81 at α = 0.6); a
+        union, which lies below both operands, is outside only where both are, and there the sum is
+        at most 1: a union's outside bound is its children's outside bounds' largest."""
+        if self.kind in PRIMITIVES:
+            return 1.0
+        if self.kind == "union" and outside:
+            return max(ch.lipschitz(alpha, True) for ch in self.children)
+        c = (2 + math.sqrt(2 - 2 * alpha)) / (1 + alpha)
+        return c ** (len(self.children) - 1) * max(ch.lipschitz(alpha, False) for ch in self.children)
+
     def sdf_fn(self, dtype, device, alpha: float):
         """The compiled :meth:`sdf` of this node for one dtype, device and alpha."""
         key = (dtype, device, alpha)
@@ -230,7 +247,13 @@ class Solids:
         g = ((vals[off:off + d] - vals[off + d:]) / (2 * h)).T
         return (vals[0] if with_centre else None), g / g.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 
-    def push_out(self, x: torch.Tensor, v: torch.Tensor, x_safe: torch.Tensor, margin: float, h: float):
+    def lipschitz_outside(self) -> float:
+        """A bound on |∇sdf| where :meth:`sdf` ≥ 0 (the obstacles' union with the walls, each outside
+        there: :meth:`Shape.lipschitz`); the walls' distance and rigid motions are 1-Lipschitz."""
+        return max([1.0] + [s.lipschitz(self.alpha, True) for s in self.shapes])
+
+    def push_out(self, x: torch.Tensor, v: torch.Tensor, x_safe: torch.Tensor, margin: float, h: float,
+                 candidates: torch.Tensor | None = None):
         """Move particles that ended inside a solid back out; remove their inward velocity.
 
         Newton steps on the solid field take each offending particle to
@@ -243,8 +266,16 @@ class Solids:
         moves), more Newton steps are taken (a particle swept over by a moving
         face may start deeper inside), and ``x_safe`` is used only where it is
         outside the solids at their current pose.
+
+        ``candidates`` (N,) bool: the particles that may be within ``margin`` (the others are known
+        to be farther, :meth:`sim.flip.Model.near_solids`); only they are evaluated.
         """
-        inside = self.sdf(x) < margin
+        if candidates is None:
+            inside = self.sdf(x) < margin
+        else:
+            inside = torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
+            at = candidates.nonzero().squeeze(1)
+            inside[at] = self.sdf(x[at]) < margin
         if not bool(inside.any()):
             return x, v
         x = x.clone()

@@ -186,3 +186,25 @@ def test_3d_rotating_paddle_about_z_carries_the_liquid():
         s, _ = advance_to(s, model, i / sc.fps)
         assert float(model.at(s.t).solids.obstacles_sdf(s.x).min()) > 0
     assert angular_momentum(s.x[:, :2], s.v[:, :2], [0.5, 0.5]) > 0
+
+
+@pytest.mark.parametrize("name", ["washer", "lighthouse", "waterfall", "tank3d"])
+def test_push_out_of_the_near_particles_only_is_bit_for_bit_the_full_test(name):
+    """Model.near_solids keeps every particle that may be within the margin (the cells' field and its
+    Lipschitz bound): particles thrown anywhere in the domain, the solids at several poses, are pushed
+    out exactly as when every particle's distance is evaluated (the washer's solids, 1-Lipschitz outside,
+    leave most of them unevaluated)."""
+    model = load_scene(name, 80).model()
+    g = torch.Generator().manual_seed(2)
+    lo, hi = model.margin, torch.tensor(model.grid.size, dtype=torch.float32) - model.margin
+    x = lo + torch.rand(60_000, 3, generator=g) * (hi - lo)
+    v = torch.randn(60_000, 3, generator=g)
+    for t in (0.0, 0.37, 1.1):
+        m = model.at(t)
+        near = m.near_solids(x, m.margin)
+        assert bool(near[m.solids.sdf(x) < m.margin].all())
+        assert float(near.float().mean()) < (0.5 if name == "washer" else 1.0)
+        x_safe = x.clone()
+        a = m.solids.push_out(x, v, x_safe, m.margin, 0.5 * m.grid.dx)
+        b = m.solids.push_out(x, v, x_safe, m.margin, 0.5 * m.grid.dx, candidates=near)
+        assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])

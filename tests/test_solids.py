@@ -82,3 +82,38 @@ def test_a_queried_tree_still_pickles():
     want = tree.sdf(x)
     copy = pickle.loads(pickle.dumps(tree))
     assert copy == tree and torch.equal(copy.sdf(x), want)
+
+
+def _trees():
+    """Nested CSG trees of every operator and primitive (2D): a notched bar, a ring with a spoke, a lens."""
+    box = lambda lo, hi: Shape("box", {"min": lo, "max": hi})
+    ball = lambda c, r: Shape("sphere", {"center": c, "radius": r})
+    ring = Shape("difference", {}, [ball([0.5, 0.5], 0.3), ball([0.5, 0.5], 0.2), box([0.45, 0.0], [0.55, 0.5])])
+    spoke = Shape("union", {}, [ring, box([0.45, 0.2], [0.55, 0.8])])
+    notch = Shape("difference", {}, [box([0.1, 0.1], [0.9, 0.3]),
+                                     Shape("intersection", {}, [ball([0.5, 0.3], 0.15), box([0.3, 0.2], [0.7, 0.35])])])
+    lens = Shape("intersection", {}, [ball([0.4, 0.5], 0.3), ball([0.6, 0.5], 0.3),
+                                      Shape("halfspace", {"normal": [0.0, -1.0], "point": [0.0, 0.7]})])
+    return [spoke, notch, lens, Shape("union", {}, [spoke, notch, lens])]
+
+
+def test_the_lipschitz_bound_holds_outside_and_anywhere():
+    """|sdf(x) − sdf(y)| ≤ L |x − y| on close pairs: with the outside bound where both ends are outside (what
+    Model.near_solids relies on), with the anywhere bound everywhere. A union of exact distances is
+    1-Lipschitz outside, and the bound says exactly that."""
+    g = torch.Generator().manual_seed(5)
+    x = torch.rand(200_000, 2, dtype=torch.float64, generator=g)
+    y = x + (torch.rand(x.shape, dtype=torch.float64, generator=g) - 0.5) * 2e-3
+    for alpha in (0.6, 0.2):
+        for tree in _trees():
+            a, b = tree.sdf(x, alpha), tree.sdf(y, alpha)
+            slope = (a - b).abs() / (x - y).norm(dim=1)
+            out = (a >= 0) & (b >= 0)
+            L_out, L_any = tree.lipschitz(alpha, True), tree.lipschitz(alpha, False)
+            assert float(slope[out].max()) <= L_out * (1 + 1e-6) and float(slope.max()) <= L_any * (1 + 1e-6)
+            assert L_out <= L_any
+    bars = Shape("union", {}, [Shape("box", {"min": [0.1, 0.1], "max": [0.4, 0.3]}),
+                               Shape("sphere", {"center": [0.6, 0.6], "radius": 0.2})])
+    a, b = bars.sdf(x), bars.sdf(y)
+    out = (a >= 0) & (b >= 0)
+    assert bars.lipschitz() == 1.0 and 0.99 < float(((a - b).abs() / (x - y).norm(dim=1))[out].max()) <= 1 + 1e-6

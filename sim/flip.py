@@ -166,11 +166,11 @@ class Model:
         return out
 
     def near_solids(self, x: torch.Tensor, reach: float) -> torch.Tensor:
-        """(N,) bool: the particles x (N, d) m (inside the domain) that may lie within ``reach`` m of the
-        solids, walls included (``Solids.sdf`` < reach); every other one provably does not: the solids'
-        field at the centre of its cell exceeds ``reach`` by more than the field's Lipschitz bound
-        (``Solids.lipschitz_outside``) times the cell's half diagonal. One gather instead of the CSG
-        at every particle (a sixth of a paper-grid washer sub-step)."""
+        """(N,) bool: the particles x (N, d) m (inside the domain) that may lie within ``reach`` ≥ 0 m of
+        the solids, walls included (``Solids.sdf`` < reach); every other one provably does not: the
+        solids' field at the centre of its cell exceeds ``reach`` by more than the field's Lipschitz
+        bound where it is ≥ 0 (``Solids.lipschitz_outside``) times the cell's half diagonal. One gather
+        instead of the CSG at every particle (a sixth of a paper-grid washer sub-step)."""
         g = self.grid
         if self._cell_solids is None:
             centers = g.cell_centers(self.device, self.dtype).reshape(-1, g.dim)

@@ -9,9 +9,8 @@ exact distance outside a union of convex primitives).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import math
+from dataclasses import dataclass, field
 
 import torch
 

@@ -12,7 +12,7 @@ from collections import OrderedDict
 import torch
 
 from sim import native
-from sim.grid import Grid, curl_to_faces
+from sim.grid import Grid, curl_to_faces, flat_index
 from sim.solids import Solids
 from sim.transfer import face_offset, g2p, interpolate
 
@@ -274,7 +274,7 @@ def map_warp(u: list[torch.Tensor], x: torch.Tensor, steps: int, grid: Grid, fra
         fine_si, fine_flat = native.lattice_index(x, None, fine_coords, h)
     else:
         fine_si = torch.stack([_fine_position(x[:, a] / h, n[a]) for a in range(d)], 1)   # (N, d)
-        fine_flat = _flat_index(_cell_of(fine_si, fine_cells), fine_cells)
+        fine_flat = flat_index(_cell_of(fine_si, fine_cells), fine_cells)
     # the nodes around the occupied cells are at least as many as those cells (each cell's lowest
     # corner is its own), so counting the cells first settles a small set (a preview) without the
     # node set's max-pools over the whole lattice; the decision is the same
@@ -302,7 +302,7 @@ def map_warp(u: list[torch.Tensor], x: torch.Tensor, steps: int, grid: Grid, fra
             si = fine_si[left] if stride == 1 else torch.stack(
                 [_fractional_index(x[left, a] / h, cs[a]) for a in range(d)], 1)
             cell = _cell_of(si, cells)
-            flat = _flat_index(cell, cells)
+            flat = flat_index(cell, cells)
         ix = tuple(_fine_position(cs[a], n[a]).round().long().view([-1 if b == a else 1 for b in range(d)])
                    for a in range(d))
         new = _ring(_occupied(flat, cells)) & ~have[ix]
@@ -361,19 +361,11 @@ def _coarse_flow_ok(V: torch.Tensor, Dc: torch.Tensor, fine_coords: list, cs: li
     at = torch.stack(torch.meshgrid(*[_fractional_index(fine_coords[a], cs[a]) for a in range(d)],
                                     indexing="ij"), -1)            # the fine nodes in coarse indices
     miss = (V - interpolate(Vc, at.reshape(-1, d), 1.0, [0.0] * d).reshape(V.shape)).abs().amax(0)
-    flat = _flat_index(_cell_of(at.reshape(-1, d), cells), cells)
+    flat = flat_index(_cell_of(at.reshape(-1, d), cells), cells)
     worst = torch.zeros(cells, dtype=V.dtype, device=V.device).reshape(-1)
     worst = worst.scatter_reduce(0, flat, miss.reshape(-1), "amax").reshape(cells)
     far = _pool(Dc.norm(dim=0), 2, 0) > stride                      # corners moved past the neighbours
     return (_pool(worst, 3, 1) <= vtol) & ~far
-
-
-def _flat_index(cell: torch.Tensor, shape) -> torch.Tensor:
-    """Integer cells (P, d) → their row-major flat indices in a grid of ``shape`` cells."""
-    flat = cell[:, 0]
-    for a in range(1, cell.shape[1]):
-        flat = flat * shape[a] + cell[:, a]
-    return flat
 
 
 def _occupied(flat: torch.Tensor, shape: list[int]) -> torch.Tensor:

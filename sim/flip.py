@@ -175,14 +175,9 @@ class Model:
         if self._cell_solids is None:
             centers = g.cell_centers(self.device, self.dtype).reshape(-1, g.dim)
             self._cell_solids = r_union(self._cell_obstacles, self.solids.walls_sdf(centers), self.solids.alpha)
-        hi = torch.tensor(g.shape, device=x.device) - 1
-        cell = (x / g.dx).floor().long().clamp_(min=0).minimum(hi)
-        flat = cell[:, 0]
-        for a in range(1, g.dim):
-            flat = flat * g.shape[a] + cell[:, a]
         # plus 1e-3 cells for the rounding of the cells' field
         bound = reach + (self.solids.lipschitz_outside() * 0.5 * math.sqrt(g.dim) + 1e-3) * g.dx
-        return self._cell_solids[flat] < bound
+        return self._cell_solids[g.cell_of(x)] < bound
 
     @property
     def margin(self) -> float:

@@ -45,6 +45,11 @@ class Grid:
         s[axis] += 1
         return tuple(s)
 
+    def cell_of(self, x: torch.Tensor) -> torch.Tensor:
+        """Row-major flat index (N,) int64 of the cell holding each point x (N, d) m (clamped to the grid)."""
+        hi = torch.tensor(self.shape, device=x.device) - 1
+        return flat_index((x / self.dx).floor().long().clamp_(min=0).minimum(hi), self.shape)
+
     def cell_centers(self, device=None, dtype=torch.float32) -> torch.Tensor:
         """(*shape, d) metres."""
         return self._lattice(self.shape, [0.5] * self.dim, device, dtype)
@@ -61,6 +66,14 @@ class Grid:
 
     def zeros_faces(self, device=None, dtype=torch.float32) -> list[torch.Tensor]:
         return [torch.zeros(self.face_shape(a), device=device, dtype=dtype) for a in range(self.dim)]
+
+
+def flat_index(cell: torch.Tensor, shape) -> torch.Tensor:
+    """Integer cells (P, d) → their row-major flat indices in a grid of ``shape`` cells."""
+    flat = cell[:, 0]
+    for a in range(1, cell.shape[1]):
+        flat = flat * shape[a] + cell[:, a]
+    return flat
 
 
 def shifted(t: torch.Tensor, axis: int, k: int, fill: float = 0) -> torch.Tensor:

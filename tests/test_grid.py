@@ -1,6 +1,6 @@
 import torch
 
-from sim.grid import Grid, curl_to_faces, divergence, gradient, shifted
+from sim.grid import Grid, curl_to_faces, divergence, flat_index, gradient, shifted
 
 
 def test_shifted_fills_outside():
@@ -43,3 +43,11 @@ def test_curl_of_linear_stream_function_is_uniform_flow():
     nodes = torch.stack(torch.meshgrid(torch.arange(4.0), torch.arange(4.0), indexing="ij"), -1) * g.dx
     u, v = curl_to_faces(2.0 * nodes[..., 1] - 5.0 * nodes[..., 0], g.dx)   # ψ = 2y − 5x → (2, 5)
     assert torch.allclose(u, torch.full_like(u, 2.0)) and torch.allclose(v, torch.full_like(v, 5.0))
+
+
+def test_cell_of_is_the_row_major_index_of_the_holding_cell_clamped_to_the_grid():
+    g = Grid((4, 3, 2), 0.5)
+    x = torch.tensor([[0.0, 0.0, 0.0], [0.49, 0.5, 0.51], [1.99, 1.49, 0.99], [2.0, 1.5, 1.0], [-0.1, 0.2, 0.7]])
+    cells = torch.tensor([[0, 0, 0], [0, 1, 1], [3, 2, 1], [3, 2, 1], [0, 0, 1]])
+    want = (cells[:, 0] * 3 + cells[:, 1]) * 2 + cells[:, 2]
+    assert torch.equal(g.cell_of(x), want) and torch.equal(flat_index(cells, g.shape), want)

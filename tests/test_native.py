@@ -333,7 +333,8 @@ def _rectilinear(sizes, dtype, seed):
 def test_the_map_lookups_are_the_eager_formulas_bit_for_bit(dtype, sizes):
     """lattice_index and map_take against liquidctl.deform's torch code for the same lattice: points
     beyond the nodes, on them, cells with an infinite bound and cells not ok."""
-    from liquidctl.deform import _cell_of, _flat_index, _fractional_index
+    from liquidctl.deform import _cell_of, _fractional_index
+    from sim.grid import flat_index
     d, h = len(sizes), 0.25
     cs = _rectilinear(sizes, dtype, 7)
     g = torch.Generator().manual_seed(8)
@@ -344,7 +345,7 @@ def test_the_map_lookups_are_the_eager_formulas_bit_for_bit(dtype, sizes):
     si = torch.stack([_fractional_index(x[rows, a] / h, cs[a]) for a in range(d)], 1)
     cells = [k - 1 for k in sizes]
     cell = _cell_of(si, cells)
-    flat = _flat_index(cell, cells)
+    flat = flat_index(cell, cells)
     si_n, flat_n = native.lattice_index(x, rows, cs, h)
     assert torch.equal(si_n, si) and torch.equal(flat_n, flat)
     si_all, flat_all = native.lattice_index(x, None, cs, h)

@@ -6,7 +6,7 @@ import liquidctl.deform as deform
 from liquidctl.basis import BasisField
 from liquidctl.deform import MAP_TOL, integrate, map_warp, warp_velocity
 from sim import native
-from sim.grid import Grid
+from sim.grid import Grid, flat_index
 from sim.solids import Solids
 
 N = 16
@@ -158,7 +158,7 @@ def test_occupied_cells_bound_the_map_nodes_from_below():
     for n in (1, 5, 60, 400, 504):
         cells = torch.stack([torch.randint(0, k, (n,), generator=g) for k in shape], 1)
         distinct = torch.unique(cells, dim=0).shape[0]
-        occupied = deform._occupied(deform._flat_index(cells, shape), shape)
+        occupied = deform._occupied(flat_index(cells, shape), shape)
         assert int(occupied.sum()) == distinct             # the scatter counts each occupied cell once
         assert int(deform._ring(occupied).sum()) >= distinct
 

@@ -14,7 +14,7 @@ window's own trace (LIQUIDCTL_GUI_TRACE):
 - offscreen, at the view's size: the frame's surface drawn with the lit shader
   and tone mapping (``liquidctl render``'s look) against the window's baked
   unlit shading (no post-processing, shadow or ambient-occlusion pass), and an
-  empty scene.
+  empty scene, also with Open3D's shadow and ambient-occlusion passes on.
 
 Baseline timed in the same run: the same edit (same camera and pixels)
 solved without a window (``gui.actions.solve``, preprocessing done first),
@@ -107,13 +107,15 @@ def render_costs(seq: Path, frame: int, width: int, height: int, repeats: int = 
     cases = {"lit_tone_mapped": (True, sv.surface(view.mesh, 3, p.size, "ghost"), lit),  # "ghost": unshaded mesh
              "baked_unlit": (False, sv.surface(view.mesh, 3, p.size), sv.materials(3)["water"]),
              "baked_unlit_lod": (False, sv.surface(sv.lod_mesh(view.mesh), 3, p.size), sv.materials(3)["water"]),
-             "empty": (False, None, None)}
+             "empty": (False, None, None),
+             "empty_shadow_ao": (False, None, None)}   # the passes the window dropped (session 18) left on
     out = {}
     for name, (pp, mesh, mat) in cases.items():
         r.scene.clear_geometry()
         r.scene.view.set_post_processing(pp)
-        r.scene.view.set_shadowing(pp)               # the window's 3D view has neither pass (gui.display)
-        r.scene.view.set_ambient_occlusion(pp)
+        passes = pp or name == "empty_shadow_ao"      # the window's 3D view has neither pass (gui.display)
+        r.scene.view.set_shadowing(passes)
+        r.scene.view.set_ambient_occlusion(passes)
         if mesh is not None:
             r.scene.add_geometry("liquid", mesh, mat)
         r.setup_camera(cam.fov_deg, np.asarray(cam.target, np.float32), np.asarray(cam.eye, np.float32),

@@ -8,7 +8,11 @@ the solid cells, the closed faces and the prescribed normal velocity of each clo
 - ``face_velocity``: its face velocities alone (the solids evaluated on the closed faces inside the
   domain);
 - ``baseline``: the same face velocities with the solids evaluated on every face centre and then
-  masked (what the model did before session 17), checked bit for bit against ``face_velocity``.
+  masked (what the model did before session 17), checked bit for bit against ``face_velocity``;
+- ``push_out``: the push-out after advection (``Solids.push_out``) of the scene's seeded particles
+  at the pose one sub-step (``SUBSTEP``) after their seeding, testing only the particles ``Model.near_solids`` keeps
+  (``push_out_near``, with the time of that test) against testing every particle with the CSG
+  (``push_out_all``, what the advection did before session 18), checked bit for bit.
 
 Writes bench/results/pose.json. Usage: python bench/pose_bench.py [--scene washer] [--resolution R]
 [--repeat 3] [--threads 2]; no ``--resolution``: the scene's own (the paper's) grid.
@@ -39,6 +43,18 @@ def all_faces(model) -> list[torch.Tensor]:
         ua = model.solids.velocity(fc)[:, a].reshape(model.grid.face_shape(a))
         out.append(torch.where(inner_faces(model.closed_faces[a], a), ua, torch.zeros_like(ua)))
     return out
+
+
+SUBSTEP = 1 / 300        # s: a paper-grid washer sub-step (CFL)
+
+
+def push_out_particles(scene, posed) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """The scene's particles as seeded at time 0 (N, d) m (the solids at ``posed``, a sub-step later, hold a
+    few of them, as after a sub-step's advection), zero velocities, and the fraction ``near_solids`` keeps."""
+    from sim.scene import seed_particles
+
+    x = seed_particles(scene).x
+    return x, torch.zeros_like(x), float(posed.near_solids(x, posed.margin).float().mean())
 
 
 def _ms(f) -> tuple[float, object]:
@@ -73,12 +89,29 @@ def main(argv=None) -> dict:
         times["baseline"].append(ms)
         if not all(torch.equal(x, y) for x, y in zip(new, old)):
             raise SystemExit("face velocities differ from the baseline's")
+    posed = model.at(SUBSTEP)
+    x, v, candidates = push_out_particles(scene, posed)
+    times.update(near_solids=[], push_out_near=[], push_out_all=[])
+    for _ in range(args.repeat):
+        ms, near = _ms(lambda: posed.near_solids(x, posed.margin))
+        times["near_solids"].append(ms)
+        ms, a = _ms(lambda: posed.solids.push_out(x, v, x, posed.margin, 0.5 * posed.grid.dx, candidates=near))
+        times["push_out_near"].append(ms + times["near_solids"][-1])
+        ms, b = _ms(lambda: posed.solids.push_out(x, v, x, posed.margin, 0.5 * posed.grid.dx))
+        times["push_out_all"].append(ms)
+        if not (torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])):
+            raise SystemExit("the push-out of the near particles differs from testing them all")
     med = {k: statistics.median(v) for k, v in times.items()}
     result = {"scene": args.scene, "grid": list(scene.shape), "threads": args.threads, "repeat": args.repeat,
-              "ms": times, "median_ms": med, "baseline_over_face_velocity": med["baseline"] / med["face_velocity"]}
+              "particles": len(x), "near_fraction": candidates, "ms": times, "median_ms": med,
+              "baseline_over_face_velocity": med["baseline"] / med["face_velocity"],
+              "push_out_all_over_near": med["push_out_all"] / med["push_out_near"]}
     print(f"{args.scene} {'x'.join(map(str, scene.shape))}: pose {med['pose']:.0f} ms, of which face velocities "
           f"{med['face_velocity']:.0f} ms; on every face {med['baseline']:.0f} ms "
           f"({result['baseline_over_face_velocity']:.1f}x), bit for bit the same")
+    print(f"push-out of {len(x)} particles: near solids only {med['push_out_near']:.0f} ms (the test "
+          f"{med['near_solids']:.0f} ms, {100 * candidates:.0f} % kept), every particle {med['push_out_all']:.0f} ms "
+          f"({result['push_out_all_over_near']:.1f}x), bit for bit the same")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out, result)

@@ -122,8 +122,8 @@ class Display:
             # 2D keeps them: its colours are tuned through the tone curve and its frames are cheap
             self.scene.scene.view.set_post_processing(dim == 2)
             # 3D: nor the shadow and ambient-occlusion passes, which run even without post-processing: the
-            # unlit surfaces draw the same bit for bit without them, and an empty 928×696 frame in 46 ms
-            # instead of 63 on lavapipe (2D keeps Open3D's defaults, both on)
+            # unlit surfaces draw the same bit for bit without them, and lavapipe's empty frame is cheaper
+            # (bench/gui_bench.py: empty_ms against empty_shadow_ao_ms) (2D keeps Open3D's defaults, both on)
             self.scene.scene.view.set_shadowing(dim == 2)
             self.scene.scene.view.set_ambient_occlusion(dim == 2)
             for layer in list(self.shown):

@@ -1,4 +1,4 @@
-"""bench/pose_bench.py on a small grid: its baseline agrees bit for bit and it writes its JSON; bad flags
+"""bench/pose_bench.py on a small grid: its baselines (face velocities, push-out) agree bit for bit and it writes its JSON; bad flags
 are argparse's exit 2."""
 import json
 import sys
@@ -15,6 +15,7 @@ def test_pose_bench_runs_on_a_small_washer(tmp_path):
     r = pose_bench.main(["--resolution", "30", "--repeat", "2", "--threads", "1", "--out", str(out)])
     assert json.loads(out.read_text())["grid"] == r["grid"] == [30, 20, 4]
     assert len(r["ms"]["pose"]) == 2 and r["baseline_over_face_velocity"] > 0
+    assert r["particles"] > 0 and 0 < r["near_fraction"] < 1 and len(r["ms"]["push_out_all"]) == 2
 
 
 @pytest.mark.parametrize("argv", [["--repeat", "0"], ["--scene", "dam3d", "--resolution", "16"]])

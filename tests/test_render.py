@@ -440,7 +440,7 @@ def test_render_draws_moving_solids_at_each_frames_pose(tmp_path):
 
 def test_window_3d_materials_draw_the_same_without_shadow_and_ao_passes():
     """The editor's 3D view turns off Filament's shadow and ambient-occlusion passes (gui.display: they
-    cost a third of an empty frame on lavapipe): each of its 3D materials draws the same image with and
+    cost lavapipe frame time for nothing): each of its 3D materials draws the same image with and
     without them."""
     code = (
         "import numpy as np, open3d as o3d\n"

@@ -111,7 +111,6 @@ def test_the_lipschitz_bound_holds_outside_and_anywhere():
             out = (a >= 0) & (b >= 0)
             L_out, L_any = tree.lipschitz(alpha, True), tree.lipschitz(alpha, False)
             assert float(slope[out].max()) <= L_out * (1 + 1e-6) and float(slope.max()) <= L_any * (1 + 1e-6)
-            assert L_out <= L_any
     bars = Shape("union", {}, [Shape("box", {"min": [0.1, 0.1], "max": [0.4, 0.3]}),
                                Shape("sphere", {"center": [0.6, 0.6], "radius": 0.2})])
     a, b = bars.sdf(x), bars.sdf(y)

@@ -283,10 +283,15 @@ def check_edit(obj: dict, model, n_frames: int, source: str = "edit", fps: float
     from liquidctl.session import SessionError, parse_session
 
     try:
-        return parse_session({"version": 1, "edits": [obj]}, source, model, n_frames, fps).edits[0]
+        edit = parse_session({"version": 1, "edits": [obj]}, source, model, n_frames, fps).edits[0]
     except SessionError as err:
         where = err.where.replace("edits[0].", "").replace("edits[0]", "edit")
         raise GuiInputError(f"{where}: {err.message}") from None
+    if edit.params.design_resolution:
+        # the window preprocesses, lifts and previews on the sequence's grid (gui.actions.prepare)
+        raise GuiInputError(f"params.design_resolution: the editor designs on the sequence's grid; solve this "
+                            f"edit with `liquidctl edit` (or set design_resolution to 0)")
+    return edit
 
 
 def lift_module():

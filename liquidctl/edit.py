@@ -24,7 +24,7 @@ from sim.sequence import Sequence, SequenceError, atomic_write_json, frame_name
 from . import controls as ctl
 from .guided import RESTORE_TOL, RESTORE_VELOCITY_TOL, levelset, restore_window, resimulate_window
 from .locality import realised_change, surface_distance
-from .keyframe import edit_keyframe
+from .keyframe import design_frame, edit_keyframe
 from .simulate import id_arrays, state_from_frame
 from .propagate import blend_window, window_start
 from .preprocess import preprocess
@@ -75,15 +75,16 @@ DRAG_REACH = 2.0
 def apply_edit(model, x: torch.Tensor, edit: Edit, index: int = 0, source: str = "<session>"):
     """One edit on frame particles x (N, d) m → (new x, report dict, solution dict or None).
 
-    A solved edit replays from its θ: no preprocessing, lifting or solve.
+    The edit is designed on its params' design grid (:func:`liquidctl.keyframe.design_model`) and the
+    whole frame warped there. A solved edit replays from its θ: no preprocessing, lifting or solve.
     """
     if edit.solution is not None:
         theta = torch.tensor(edit.solution["theta"], dtype=torch.float64)
         res = edit_keyframe(model, x, [], edit.params, theta=theta)
     else:
         t0 = time.perf_counter()
-        frame = preprocess(model, x, edit.params.open_cells)
-        controls = controls_for(edit, model, frame, index, source)
+        design, frame = design_frame(model, x, edit.params)
+        controls = controls_for(edit, design, frame, index, source)
         lift_ms = (time.perf_counter() - t0) * 1e3
         res = edit_keyframe(model, x, controls, edit.params, frame=frame)
         res.report["preprocess_ms"] = lift_ms          # preprocessing + lifting / patch loading

@@ -3,12 +3,13 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 import torch
 
 from sim.flip import Model
+from sim.grid import Grid
 from sim.levelset import particle_levelset, redistance, volume
 
 from .basis import BasisField, n_params
@@ -16,7 +17,7 @@ from .controls import Control, basis_centres
 from .deform import jacobian_volume_change, post_warp, warp_velocity
 from .lm import levenberg_marquardt
 from .objective import make_residual
-from .preprocess import Frame, preprocess
+from .preprocess import Frame, downsample, preprocess
 
 
 @dataclass
@@ -42,6 +43,7 @@ class EditParams:
     restore: int = 0            # frames after K pulled back to the parent (issue 13; 0: none, today's behaviour)
     restore_tol: float = 0.5    # cells: how close the restored surface must come to the parent's to splice back
     radius: float = 3.0         # velocity edits: cells around the brushed region the target reaches (issue 13 §3)
+    design_resolution: int = 0  # cells along the longest axis of the grid the keyframe is designed on (0: the simulation's)
 
     @classmethod
     def from_dict(cls, d: dict) -> "EditParams":
@@ -56,6 +58,40 @@ class EditParams:
 SCALING = "max"
 #: the plateau rule of the reference path (``solve_controls(reference=True)``), the default before session 9
 REFERENCE_PLATEAU = 2e-3
+
+
+def design_model(model: Model, params: EditParams) -> Model:
+    """The model on the grid the keyframe is designed on: ``params.design_resolution`` cells along the
+    domain's longest axis, the simulation's own grid when 0.
+
+    The paper designs on a grid a quarter of the simulation's per axis (Table 1's caption; §6's
+    downsampled data): the bases, the opening of §4, the solid ramp and every other length in cells
+    are then in that grid's cells, so a session authored on a coarse simulation reaches as far, and
+    resolves as much, at a finer one. Same solids, pose and domain; θ is in the design grid's cells."""
+    R = params.design_resolution
+    if not R:
+        return model
+    dx = max(model.grid.size) / R
+    return replace(model, grid=Grid(tuple(max(2, round(s / dx)) for s in model.grid.size), dx))
+
+
+def design_set(model: Model, design: Model, x: torch.Tensor) -> torch.Tensor:
+    """The particles (M, d) m the keyframe is designed with: the frame's own on the simulation's grid,
+    else the §6 downsampling of them to the simulation's particle density on the design grid (its
+    ``rest_particles_per_cell`` per design cell: 1/64 of the particles at a quarter of the cells per
+    axis and 8 a cell, Table 1's reduction)."""
+    if design is model:
+        return x
+    g = model.grid
+    factor = design.grid.dx / g.dx / model.params.rest_particles_per_cell() ** (1 / g.dim)
+    phi = redistance(particle_levelset(g, x), g.dx, 8)
+    return downsample(model, x, phi, factor=max(1.0, factor)).to(x.dtype)
+
+
+def design_frame(model: Model, x: torch.Tensor, params: EditParams) -> tuple[Model, Frame]:
+    """The keyframe x (N, d) m preprocessed (§4) for its design: (design model, its :class:`Frame`)."""
+    design = design_model(model, params)
+    return design, preprocess(design, design_set(model, design, x), params.open_cells)
 
 
 def initial_theta(centres: torch.Tensor, dim: int) -> torch.Tensor:
@@ -75,13 +111,17 @@ class KeyframeResult:
 
 def solve_controls(model: Model, frame: Frame, controls: list[Control], params: EditParams, on_step=None,
                    reference: bool = False):
-    """Optimise the bases for ``controls`` on a preprocessed frame: (θ, LMReport).
+    """Optimise the bases for ``controls`` on a frame preprocessed on the design grid (:func:`design_frame`;
+    ``model`` is the simulation's, controls in design cells): (θ, LMReport).
 
     ``on_step(iteration, θ, E)`` sees every accepted LM step (:func:`liquidctl.lm.levenberg_marquardt`).
     ``reference`` solves as before issue 12 (the reference Jacobian path, LM's per-iteration
     diagonal scaling and the 0.2 % plateau rule, whatever ``params.plateau``), what
     ``bench/edit_bench.py`` times the solver against."""
     dt = torch.float32     # the residual and Jacobian; LM solves its normal equations in float64
+    model = design_model(model, params)
+    if tuple(frame.phi.shape) != model.grid.shape:
+        raise ValueError(f"the frame was preprocessed on a {tuple(frame.phi.shape)} grid, the design grid is {model.grid.shape}")
     field = BasisField(model.solids, model.grid.dx, model.grid.dim, params.f0, params.epsilon)
     controls = [Control(c.kind, c.points.to(dt), c.target, None if c.source is None else c.source.to(dt),
                         None if c.laplacian is None else c.laplacian.to(dt),
@@ -113,20 +153,23 @@ def mean_spacing(x: torch.Tensor, max_queries: int = 200_000) -> float:
 
 def warp(model: Model, params: EditParams, theta: torch.Tensor, x: torch.Tensor, fraction: float = 1.0,
          exact: bool = True, steps: int | None = None) -> torch.Tensor:
-    """D(x) of the bases θ for particles x (N, d) m (:func:`liquidctl.deform.post_warp`), in
-    ``steps`` RK4 steps (default ``params.warp_steps``)."""
-    field = BasisField(model.solids, model.grid.dx, model.grid.dim, params.f0, params.epsilon)
-    return post_warp(field, theta, x, params.warp_steps if steps is None else steps, model.grid, model.solids, fraction, exact=exact)
+    """D(x) of the bases θ for particles x (N, d) m (:func:`liquidctl.deform.post_warp`) on the design
+    grid (``model`` is the simulation's), in ``steps`` RK4 steps (default ``params.warp_steps``)."""
+    design = design_model(model, params)
+    field = BasisField(design.solids, design.grid.dx, design.grid.dim, params.f0, params.epsilon)
+    return post_warp(field, theta, x, params.warp_steps if steps is None else steps, design.grid, design.solids,
+                     fraction, exact=exact)
 
 
 def edit_keyframe(model: Model, x: torch.Tensor, controls: list[Control], params: EditParams,
                   theta: torch.Tensor | None = None, frame: Frame | None = None) -> KeyframeResult:
-    """Algorithm 1 on frame particles x (N, d) m. With ``theta`` given the solve is skipped (replay)."""
+    """Algorithm 1 on frame particles x (N, d) m of the simulation's ``model``; ``frame`` and the controls
+    are on the design grid (:func:`design_frame`). With ``theta`` given the solve is skipped (replay)."""
     if theta is None:
         preprocess_ms = None
         if frame is None:                 # callers that preprocess (and lift) themselves report that time
             t0 = time.perf_counter()
-            frame = preprocess(model, x, params.open_cells)
+            frame = design_frame(model, x, params)[1]
             preprocess_ms = (time.perf_counter() - t0) * 1e3
         theta, rep = solve_controls(model, frame, controls, params)
         solve = rep.as_dict()
@@ -134,16 +177,16 @@ def edit_keyframe(model: Model, x: torch.Tensor, controls: list[Control], params
             solve["preprocess_ms"] = preprocess_ms
     else:
         solve = {"status": "replayed"}
-    grid = model.grid
+    grid, design = model.grid, design_model(model, params)
     t2 = time.perf_counter()
-    field = BasisField(model.solids, grid.dx, grid.dim, params.f0, params.epsilon)
-    u = warp_velocity(field, theta, grid, x.dtype)          # the warp's V, also the volume check's
-    x_new = post_warp(field, theta, x, params.warp_steps, grid, model.solids, u=u)
+    field = BasisField(design.solids, design.grid.dx, grid.dim, params.f0, params.epsilon)
+    u = warp_velocity(field, theta, design.grid, x.dtype)          # the warp's V, also the volume check's
+    x_new = post_warp(field, theta, x, params.warp_steps, design.grid, design.solids, u=u)
     warp_ms = (time.perf_counter() - t2) * 1e3
     v0 = volume(redistance(particle_levelset(grid, x), grid.dx, 8), grid.dx)
     v1 = volume(redistance(particle_levelset(grid, x_new), grid.dx, 8), grid.dx)
     s0, s1 = mean_spacing(x), mean_spacing(x_new)
-    dv = jacobian_volume_change(u, x, params.warp_steps, grid)
+    dv = jacobian_volume_change(u, x, params.warp_steps, design.grid)
     report = dict(solve, warp_ms=warp_ms, volume_change=dv,
                   levelset_volume_change=(v1 - v0) / v0, spacing_change=(s1 - s0) / s0,
                   max_displacement=float((x_new - x).norm(dim=1).max()) if x.shape[0] else 0.0)

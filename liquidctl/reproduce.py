@@ -13,8 +13,9 @@ result of the first pass) and its "after" the deformed keyframe. The sequences g
 ``DIR/NAME/parent``, ``DIR/NAME/pass1`` …; the last pass is the edited animation.
 
 Table 1's columns: ``grid`` (cells, x×y×z with y up), ``particles`` (in the keyframe the edit applies
-to), ``downsampled`` (the §6 preview set of that keyframe: one particle per 2×2×2 cells of liquid,
-:func:`liquidctl.preprocess.downsample`), ``iterations`` (Levenberg–Marquardt), ``opt_ms`` (the solve)
+to), ``downsampled`` (the particles the edit was designed with on a coarser design grid,
+:func:`liquidctl.keyframe.design_set`, else the §6 preview set of that keyframe: one particle per
+2×2×2 cells of liquid, :func:`liquidctl.preprocess.downsample`), ``iterations`` (Levenberg–Marquardt), ``opt_ms`` (the solve)
 and ``warp_ms`` (the post-warp of the keyframe's particles), the last three from the edit's report.
 """
 from __future__ import annotations
@@ -181,7 +182,7 @@ def load(rep: Reproduction, full: bool, resolution: int | None, frames: int | No
         raise InputError(f"--frames: {rep.name}'s session edits frame {last}; it needs at least {last + 1} frames")
     # checked against the scene's solids at each edit's pose (frame / fps)
     session = load_session(rep.session, scene.model(), scene.frames, float(scene.fps))
-    session = at_grid(session, max(1.0, max(scene.size) / rep.preview / scene.dx))
+    session = at_grid(session, max(1.0, max(scene.size) / rep.preview / scene.dx), rep.preview)
     # the passes save and reload the scaled session: a length past its range would fail after the run
     for e in session.edits:
         for k in CELL_LENGTHS:
@@ -192,21 +193,26 @@ def load(rep: Reproduction, full: bool, resolution: int | None, frames: int | No
     return scene, session
 
 
-#: an edit's parameters that are lengths in cells (f0, a rate per cell, goes the other way). The opening
-#: of §4 (open_cells: the paper's is 3 cells at every grid), the solid ramp (epsilon) and the tolerances
-#: stay in cells: they are about what the grid resolves, not the edit's reach (with open_cells scaled
-#: too, the washer's stroke at the paper's grid found no liquid left by the opening near it)
-CELL_LENGTHS = ("width", "radius")
+#: the parameters of an edit designed on the simulation's own grid that are lengths in cells and scale with
+#: it (a velocity edit's reach; f0, a rate per cell, goes the other way). The opening of §4 (the paper's is
+#: 3 cells at every grid), the solid ramp and the tolerances stay in cells: they are about what the grid
+#: resolves, not the edit's reach
+CELL_LENGTHS = ("radius",)
 
 
-def at_grid(session, scale: float):
-    """The session (authored on the preview grid) for a grid whose cells are ``1/scale`` the preview's:
-    its lengths in cells times ``scale`` and f0 over it, so each edit reaches as far in metres on a finer
-    grid (at the paper's grid the washer's stroke, 8 preview cells wide, would otherwise be a quarter as
-    wide and its bases fade four times as fast: at twice the preview's cells its designed keyframe was
-    a thin jet, scaled a splash over the partition). :func:`load` does not scale down: on a grid
-    coarser than the preview the same metres are fewer cells than the stroke patch and the bases resolve
-    (the lighthouse's stroke at the tests' 28 cells then no longer raises its wave)."""
+def at_grid(session, scale: float, preview: int):
+    """The session (authored on the preview grid, ``preview`` cells along the longest axis) for a grid
+    whose cells are ``1/scale`` the preview's.
+
+    Strokes and drags are designed on the preview's grid (``design_resolution``, the paper's design on
+    a quarter of the simulation's cells per axis: Table 1), so they run as authored: with their lengths
+    scaled instead, at the paper's grid the washer's splash stopped short of the partition's top.
+    Patches carry detail the finer grid resolves (Table 1 has no downsampled set for the spirits, whose
+    patches the paper designs on the full grid): they are designed on the grid itself with f0 over
+    ``scale``, so their bases reach as far in metres. A velocity edit's ``radius`` (cells) times ``scale``.
+    :func:`load` does not scale down: on a grid coarser than the preview the same metres are fewer
+    cells than the stroke patch and the bases resolve (the lighthouse's stroke at the tests' 28 cells
+    then no longer raises its wave)."""
     from dataclasses import replace
 
     from .session import Session
@@ -216,9 +222,14 @@ def at_grid(session, scale: float):
     edits = []
     for e in session.edits:
         p = e.params
-        changed = {k: getattr(p, k) * scale for k in CELL_LENGTHS} | {"f0": p.f0 / scale}
-        raw = dict(e.raw, params={**e.raw.get("params", {}), **{k: v for k, v in changed.items()
-                                                                  if k in e.raw.get("params", {})}})
+        if e.kind in ("stroke", "drag"):
+            changed = {"design_resolution": preview}
+        elif e.kind == "patch":
+            changed = {"f0": p.f0 / scale}
+        else:
+            changed = {k: getattr(p, k) * scale for k in CELL_LENGTHS}
+        # the pass's saved session records what ran, so its replay (from θ) warps the same way
+        raw = dict(e.raw, params={**e.raw.get("params", {}), **changed})
         edits.append(replace(e, params=replace(p, **changed), raw=raw))
     return Session(edits, session.source)
 
@@ -253,7 +264,7 @@ def reproduce(name: str, out: Path, full: bool = False, resolution: int | None =
         sub = Session([e for _, e in ps.edits], session.source)
         x_in = seq.read_frame(ps.frame)["x"]
         posed = model.at(ps.frame / fps)                 # the solids at the keyframe's pose
-        down = _downsampled(posed, x_in, ps.edits[0][1].params.open_cells)
+        down = _downsampled(posed, x_in, ps.edits[0][1].params)
         t1 = time.perf_counter()
         report = edit_sequence(seq, sub, dest, "full", None, require_success=True)
         times[f"pass{p_i}_s"] = time.perf_counter() - t1
@@ -347,11 +358,15 @@ def _drop_stale_parent(path: Path, root: Path, scene) -> None:
         _remove_own(path, root)
 
 
-def _downsampled(model, x: np.ndarray, open_cells: float) -> int:
+def _downsampled(model, x: np.ndarray, params) -> int:
+    """Table 1's downsampled particles: the design set on a coarser design grid, else the §6 preview set."""
+    from .keyframe import design_model, design_set
     from .preprocess import downsample, preprocess
 
     xt = torch.from_numpy(np.ascontiguousarray(x))
-    frame = preprocess(model, xt, open_cells)
+    if params.design_resolution:
+        return int(design_set(model, design_model(model, params), xt).shape[0])
+    frame = preprocess(model, xt, params.open_cells)
     return int(downsample(model, xt, frame.phi, factor=2).shape[0])
 
 

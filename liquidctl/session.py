@@ -14,9 +14,10 @@ from pathlib import Path
 import torch
 
 from sim.flip import Model
+from sim.scene import MIN_CELLS
 
 from .errors import SessionError
-from .keyframe import EditParams
+from .keyframe import EditParams, design_model
 
 TARGETS = ("free_surface", "boundary", "medial")
 KINDS = ("stroke", "drag", "patch", "velocity")
@@ -24,7 +25,7 @@ SOLVED = ("stroke", "drag", "patch")         # the kinds designed by the keyfram
 VELOCITY_PARAMS = ("radius", "restore", "restore_tol", "open_cells")    # the params a velocity edit reads (the rest are the solve's)
 MAX_REGION = 10_000            # points of a velocity edit's region (its distance is a loop over the segments)
 SCREEN_ONLY = ("width", "depth_alpha")       # the extrusion of a lifted 3D stroke (§4, Fig. 15)
-INTEGERS = ("n_a", "n_bases", "window", "warp_steps", "max_iter", "restore")
+INTEGERS = ("n_a", "n_bases", "window", "warp_steps", "max_iter", "restore", "design_resolution")
 # (low, high, low is allowed) of every parameter; docs/formats.md lists them. The upper bounds keep the work
 # of one edit bounded (n_a, warp_steps, max_iter are loops; width scales the lifted patch).
 RANGES = {"f0": (0.0, 100.0, False), "width": (0.0, 64.0, False), "depth_alpha": (0.0, 100.0, False),
@@ -32,7 +33,8 @@ RANGES = {"f0": (0.0, 100.0, False), "width": (0.0, 64.0, False), "depth_alpha":
           "w_r": (0.0, 1e6, True), "w_l": (0.0, 1e6, True), "w_a": (0.0, 1e6, True), "ramp_slope": (0.0, 3.0, True),
           "n_a": (1, 1000, True), "n_bases": (1, 1000, True), "window": (1, 100_000, True),
           "warp_steps": (1, 1000, True), "max_iter": (1, 10_000, True), "restore": (0, 100_000, True),
-          "restore_tol": (0.0, 32.0, False), "open_cells": (0.0, 32.0, True), "plateau": (0.0, 1.0, True), "radius": (0.0, 64.0, False)}
+          "restore_tol": (0.0, 32.0, False), "open_cells": (0.0, 32.0, True), "plateau": (0.0, 1.0, True), "radius": (0.0, 64.0, False),
+          "design_resolution": (0, 100_000, True)}
 EDIT_KEYS = {"stroke": {"target", "points", "pixels", "camera"}, "drag": {"from", "to", "camera"},
              "patch": {"mesh", "transform", "target"}, "velocity": {"region", "velocity", "camera"}}
 COMMON_KEYS = {"frame", "kind", "params"}
@@ -178,6 +180,18 @@ def parse_params(src, where, raw) -> EditParams:
     return EditParams(**values)
 
 
+def _design_grid(src, where, params: EditParams, model: Model) -> None:
+    """A design grid coarser than the simulation's, with the cells every grid needs on each axis."""
+    n = max(model.grid.shape)
+    if params.design_resolution >= n:
+        raise SessionError(src, where, f"must be below the sequence's {n} cells along its longest axis "
+                           f"(0: design on the sequence's grid), got {params.design_resolution}")
+    shape = design_model(model, params).grid.shape
+    if min(shape) < MIN_CELLS:
+        raise SessionError(src, where, f"gives a {'x'.join(map(str, shape))} design grid; every axis needs at "
+                           f"least {MIN_CELLS} cells")
+
+
 def parse_session(obj, source: str = "<session>", model: Model | None = None, n_frames: int | None = None,
                   fps: float | None = None) -> Session:
     """Validate a parsed session. With ``model``/``n_frames``, positions and frames are checked too.
@@ -222,6 +236,8 @@ def parse_session(obj, source: str = "<session>", model: Model | None = None, n_
                                        f"solve); its params: {', '.join(VELOCITY_PARAMS)}")
                 if kind != "velocity" and k == "radius":
                     raise SessionError(src, f"{w}.params.{k}", "applies to velocity edits only")
+        if model is not None and params.design_resolution:
+            _design_grid(src, f"{w}.params.design_resolution", params, model)
         if isinstance(e.get("params"), dict) and "window" in e["params"] and params.window > frame:
             raise SessionError(src, f"{w}.params.window", f"{params.window} reaches before the sequence start "
                                f"(frame {frame} has {frame} frames before it)")

@@ -1,5 +1,6 @@
 """``liquidctl reproduce``: the paper's four scenes (§7, Table 1) simulated, edited by their shipped
 sessions and rendered, at a tiny resolution; the built-ins and bad input."""
+import dataclasses
 import json
 
 import numpy as np
@@ -151,35 +152,41 @@ def test_unwritable_out_is_exit_2(tmp_path, capsys):
 
 
 def test_sessions_keep_their_reach_in_metres_at_other_grids():
-    """At twice the preview's cells per axis an edit's lengths in cells double and f0 halves; the
-    preview itself runs the session as written."""
-    washer = rp.SCENES["washer"]
+    """At twice the preview's cells per axis a stroke is designed on the preview's grid, as written; a
+    patch on the grid itself with f0 halved; the preview runs the session as written."""
+    washer, spirits = rp.SCENES["washer"], rp.SCENES["spirits"]
     _, preview = rp.load(washer, False, None, None)
     _, fine = rp.load(washer, False, 2 * washer.preview, None)
     (a,), (b,) = preview.edits, fine.edits
     written = json.loads(washer.session.read_text())["edits"][0]["params"]
-    assert a.params.width == written["width"] and a.params.f0 == written["f0"]
-    assert b.params.width == pytest.approx(2 * a.params.width)
-    assert b.params.radius == pytest.approx(2 * a.params.radius)
-    assert b.params.f0 == pytest.approx(a.params.f0 / 2)
-    assert (b.params.open_cells, b.params.epsilon, b.params.window, b.params.restore_tol) == \
-        (a.params.open_cells, a.params.epsilon, a.params.window, a.params.restore_tol)
+    assert a.params.width == written["width"] and a.params.f0 == written["f0"] and a.params.design_resolution == 0
+    assert b.params == dataclasses.replace(a.params, design_resolution=washer.preview)
     # what the pass's saved session records is what ran
-    assert b.raw["params"]["width"] == pytest.approx(2 * written["width"]) and "radius" not in b.raw["params"]
+    assert b.raw["params"] == {**written, "design_resolution": washer.preview}
+    _, p1 = rp.load(spirits, False, None, None)
+    _, p2 = rp.load(spirits, False, 2 * spirits.preview, None)
+    for a, b in zip(p1.edits, p2.edits):
+        assert a.kind == "patch" and b.params == dataclasses.replace(a.params, f0=a.params.f0 / 2)
+        assert b.raw["params"]["f0"] == pytest.approx(a.params.f0 / 2)
 
 
 def test_a_grid_too_fine_for_the_session_is_exit_2(tmp_path, capsys, monkeypatch):
-    """The lighthouse's 12-cell stroke width at 6× its preview cells would be 72 cells (at most 64):
+    """A velocity edit's 40-cell radius at twice its preview's cells would be 80 cells (at most 64):
     refused in one line before anything runs, not after the pass when its saved session is reloaded
     (on a machine with the memory for that grid)."""
     from sim import limits
     monkeypatch.setattr(limits, "machine_memory", lambda: 1024 * limits.GB)
+    session = json.loads(rp.SCENES["washer"].session.read_text())
+    session["edits"].append({"frame": 30, "kind": "velocity", "region": [[0.3, 0.25, 0.08]],
+                             "velocity": [0.5, 0.0, 0.0], "params": {"radius": 40}})
+    monkeypatch.setattr(rp, "SESSIONS", tmp_path)
+    (tmp_path / "washer_session.json").write_text(json.dumps(session))
     out = tmp_path / "out"
-    assert main(["reproduce", "lighthouse", "--resolution", str(6 * rp.SCENES["lighthouse"].preview),
+    assert main(["reproduce", "washer", "--resolution", str(2 * rp.SCENES["washer"].preview),
                  "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--resolution" in err[0] and "width scales to 72" in err[0], err
-    assert not (out / "lighthouse" / "parent").exists()
+    assert len(err) == 1 and "--resolution" in err[0] and "radius scales to 80" in err[0], err
+    assert not (out / "washer" / "parent").exists()
 
 
 def test_patch_distance_is_exact_far_from_the_liquid():

@@ -1,0 +1,101 @@
+"""Keyframe design on a coarser grid (``params.design_resolution``; the paper's Table 1 designs on a
+quarter of the simulation's cells per axis)."""
+import json
+
+import pytest
+import torch
+
+from liquidctl.controls import stroke
+from liquidctl.keyframe import EditParams, design_frame, design_model, design_set, edit_keyframe
+from sim.levelset import particle_levelset, redistance
+from sim.scene import load_scene
+from sim.sequence import Sequence
+from test_cli import cli
+from test_edit_cli import STROKE, tank_seq, write  # noqa: F401 (tank_seq: the module fixture)
+from test_keyframe import bump, nearest, tank
+
+
+def test_design_model_is_the_coarser_grid_of_the_same_domain_and_pose():
+    scene = load_scene("washer", 120)
+    model = scene.model().at(0.4)
+    assert design_model(model, EditParams()) is model
+    d = design_model(model, EditParams(design_resolution=60))
+    assert d.grid.shape == (60, 40, 8) and d.grid.dx == pytest.approx(0.02)
+    assert d.t == model.t and d.solids.t == model.solids.t and d.params == model.params
+    # the agitator at the same pose: the design grid's closed cells are the coarse cells inside it
+    centre = torch.tensor([[0.33, 0.2, 0.08]])
+    assert float(d.solids.sdf(centre)) == float(model.solids.sdf(centre)) < 0
+
+
+def test_design_set_has_the_simulations_density_on_the_design_grid():
+    """One particle per fine cell of a 2D tank at 4 a cell (64 cells) is 4 per cell of the 32-cell design grid."""
+    _, model, x = tank(2, 64)
+    d = design_model(model, EditParams(design_resolution=32))
+    xd = design_set(model, d, x)
+    liquid_cells = 32 * round(0.4 * 32)
+    assert abs(len(xd) / (4 * liquid_cells) - 1) < 0.03, (len(xd), liquid_cells)
+    assert design_set(model, model, x) is x
+
+
+def test_a_stroke_designed_at_the_coarse_grid_deforms_a_finer_frame_alike():
+    """The same world stroke on a 2D tank: at 64 cells designed on the 32-cell grid, the surface is the
+    32-cell design's to a tenth of a coarse cell; designed on the 64-cell grid itself, its bases reach half
+    as far in metres and the surface differs by most of a cell."""
+    _, m32, x32 = tank(2, 32)
+    _, m64, x64 = tank(2, 64)
+    h = m32.grid.dx
+    pts = bump(h, 5.0)
+
+    def designed(model, x, params):
+        d, frame = design_frame(model, x, params)
+        return edit_keyframe(model, x, [stroke(pts.double() / d.grid.dx, "free_surface")], params, frame=frame)
+
+    ref = designed(m32, x32, EditParams())
+    coarse = designed(m64, x64, EditParams(design_resolution=32))
+    own = designed(m64, x64, EditParams())
+    assert coarse.theta.shape == ref.theta.shape and coarse.x.shape == x64.shape
+
+    def phi(x):
+        return redistance(particle_levelset(m32.grid, x.float()), h, 8)
+
+    p_ref = phi(ref.x)
+    band = p_ref.abs() < 3 * h
+    gap_coarse = float((phi(coarse.x) - p_ref)[band].abs().mean()) / h
+    gap_own = float((phi(own.x) - p_ref)[band].abs().mean()) / h
+    assert gap_coarse < 0.25 and gap_own > 2 * gap_coarse, (gap_coarse, gap_own)
+    assert float(nearest(pts, coarse.x).mean()) / h < 0.5                     # the surface reaches the stroke
+    assert abs(coarse.report["volume_change"]) < 0.01
+
+
+def test_a_design_grid_edit_replays_bit_for_bit(tank_seq, tmp_path):  # noqa: F811
+    sess = write(tmp_path, {"version": 1, "edits": [{**STROKE, "params": {"design_resolution": 16}}]})
+    rc, out, err = cli("edit", tank_seq, sess, "--out", tmp_path / "ed", "--keyframe-only")
+    assert rc == 0, err
+    saved = json.loads((tmp_path / "ed" / "session.json").read_text())["edits"][0]
+    assert saved["params"]["design_resolution"] == 16 and len(saved["solution"]["theta"]) > 0
+    rc, out, err = cli("edit", tank_seq, tmp_path / "ed" / "session.json", "--out", tmp_path / "re", "--keyframe-only")
+    assert rc == 0 and "replayed from its stored solution" in out, err
+    a, b = Sequence.open(tmp_path / "ed"), Sequence.open(tmp_path / "re")
+    assert (a.read_frame(2)["x"] == b.read_frame(2)["x"]).all()
+    assert (a.read_frame(2)["x"] != Sequence.open(tank_seq).read_frame(2)["x"]).any()
+
+
+@pytest.mark.parametrize("value, needle", [(32, "below the sequence's 32 cells"), (40, "below the sequence's"),
+                                           (2, "design grid; every axis needs at least 4"),
+                                           (8.5, "must be an integer"), (-1, "must be an integer")])
+def test_a_bad_design_resolution_is_exit_2_in_one_line(tank_seq, tmp_path, value, needle):  # noqa: F811
+    sess = write(tmp_path, {"version": 1, "edits": [{**STROKE, "params": {"design_resolution": value}}]})
+    rc, _, err = cli("edit", tank_seq, sess, "--out", tmp_path / "o", "--keyframe-only")
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and "edits[0].params.design_resolution" in lines[0] and needle in lines[0], err
+    assert not (tmp_path / "o").exists()
+
+
+def test_the_editor_refuses_to_solve_on_a_design_grid():
+    """The window previews on the sequence's grid; such an edit is the CLI's (one line in the status)."""
+    from gui.actions import GuiInputError, check_edit
+
+    _, model, _ = tank(2, 32)
+    with pytest.raises(GuiInputError, match="design_resolution: the editor designs on the sequence's grid"):
+        check_edit({**STROKE, "params": {"design_resolution": 16}}, model, 4)
+    assert check_edit(STROKE, model, 4).params.design_resolution == 0

@@ -283,15 +283,10 @@ def check_edit(obj: dict, model, n_frames: int, source: str = "edit", fps: float
     from liquidctl.session import SessionError, parse_session
 
     try:
-        edit = parse_session({"version": 1, "edits": [obj]}, source, model, n_frames, fps).edits[0]
+        return parse_session({"version": 1, "edits": [obj]}, source, model, n_frames, fps).edits[0]
     except SessionError as err:
         where = err.where.replace("edits[0].", "").replace("edits[0]", "edit")
         raise GuiInputError(f"{where}: {err.message}") from None
-    if edit.params.design_resolution:
-        # the window preprocesses, lifts and previews on the sequence's grid (gui.actions.prepare)
-        raise GuiInputError(f"params.design_resolution: the editor designs on the sequence's grid; solve this "
-                            f"edit with `liquidctl edit` (or set design_resolution to 0)")
-    return edit
 
 
 def lift_module():
@@ -404,8 +399,10 @@ def finalize_velocity(e: PendingEdit, model, frame, n_frames: int, fps: float | 
     return Finalized(obj, edit, None, region, arrow)
 
 
-def finalize_edit(e: PendingEdit, model, frame, n_frames: int, fps: float | None = None) -> Finalized:
-    """Turn the drawn edit into session JSON and its controls.
+def finalize_edit(e: PendingEdit, model, frame, n_frames: int, fps: float | None = None,
+                  design=None) -> Finalized:
+    """Turn the drawn edit into session JSON and its controls (in the cells of ``design``, the model of
+    the grid ``frame`` was preprocessed on, :attr:`Prepared.design`; default ``model``, the sequence's).
 
     2D: the world points as drawn. 3D: the screen form (``pixels`` + ``camera``)
     when the session format takes it, lifted by ``liquidctl edit``'s own
@@ -416,7 +413,8 @@ def finalize_edit(e: PendingEdit, model, frame, n_frames: int, fps: float | None
     """
     if e.kind == "velocity":
         return finalize_velocity(e, model, frame, n_frames, fps)
-    h = model.grid.dx
+    dm = design or model
+    h = dm.grid.dx
     obj = drop_in_solids(edit_object(e, model.grid.size), model)
     if model.grid.dim == 3 and e.camera and e.kind != "patch":
         screen = screen_object(e)
@@ -425,7 +423,7 @@ def finalize_edit(e: PendingEdit, model, frame, n_frames: int, fps: float | None
         except GuiInputError:
             edit = None                              # this session format cannot hold screen input
         if edit is not None:
-            ctrls = controls(edit, model, frame)
+            ctrls = controls(edit, dm, frame)
             return Finalized(screen, edit, ctrls, ctrls[0].points.numpy() * h)
         lift = lift_module()
         if lift is not None:
@@ -433,7 +431,7 @@ def finalize_edit(e: PendingEdit, model, frame, n_frames: int, fps: float | None
             px = [p for p in e.pixels if p is not None]
             try:
                 if e.kind == "drag":
-                    src, dst = lift.lift_drag(cam, px[0], px[-1], model, frame)
+                    src, dst = lift.lift_drag(cam, px[0], px[-1], dm, frame)
                     obj = dict(obj, **{"from": (src.numpy() * h).round(6).tolist(),
                                        "to": (dst.numpy() * h).round(6).tolist()})
                 else:
@@ -443,14 +441,14 @@ def finalize_edit(e: PendingEdit, model, frame, n_frames: int, fps: float | None
                         params = parse_params("edit", "params", obj.get("params"))
                     except SessionError as err:
                         raise GuiInputError(f"{err.where}: {err.message}") from None
-                    detail = lift.lift_stroke_detail(cam, px, model, frame, e.target, params.width,
+                    detail = lift.lift_stroke_detail(cam, px, dm, frame, e.target, params.width,
                                                      params.depth_alpha)
                     obj = drop_in_solids(dict(obj, points=clip_inside(detail.curve.numpy() * h,
                                                                       model.grid.size).round(6).tolist()), model)
             except lift.LiftError as err:
                 raise GuiInputError(f"{err.field}: {err.message}") from None
     edit = check_edit(obj, model, n_frames)
-    ctrls = controls(edit, model, frame)
+    ctrls = controls(edit, dm, frame)
     lifted = ctrls[0].points.numpy() * h if model.grid.dim == 3 else None
     return Finalized(obj, edit, ctrls, lifted)
 
@@ -498,20 +496,34 @@ class Prepared:
     frame: object
     preview: torch.Tensor
     v: torch.Tensor | None = None
+    design: object = None             # the model of the design grid ``frame`` is on (None: the sequence's)
 
 
-def prepare(model, x: np.ndarray, factor: int = 2, v: np.ndarray | None = None) -> Prepared:
-    """Preprocess a keyframe (§4) and downsample it for the preview (§6)."""
+def prepare(model, x: np.ndarray, factor: int = 2, v: np.ndarray | None = None,
+            design_resolution: int = 0) -> Prepared:
+    """Preprocess a keyframe (§4) and downsample it for the preview (§6); with ``design_resolution``, on
+    that design grid (:func:`liquidctl.keyframe.design_frame`), the preview downsampled from the design set.
+    Raises GuiInputError for a design grid the session would refuse."""
+    from liquidctl.keyframe import EditParams, design_model, design_set
     from liquidctl.preprocess import downsample, preprocess
+    from liquidctl.session import SessionError, check_design_grid
 
+    params = EditParams(design_resolution=design_resolution)
+    if design_resolution:
+        try:
+            check_design_grid("edit", "params.design_resolution", params, model)
+        except SessionError as err:
+            raise GuiInputError(f"{err.where}: {err.message}") from None
+    design = design_model(model, params)
     xt = torch.from_numpy(np.ascontiguousarray(x))
-    fr = preprocess(model, xt)
+    xd = design_set(model, design, xt)
+    fr = preprocess(design, xd)
     lift = lift_module()
     if lift is not None and model.grid.dim == 3:
-        lift.frame_rays(model, fr)            # built here, before the stroke: its release then only casts rays
-    warm_node_ramp(model, xt.device)
+        lift.frame_rays(design, fr)           # built here, before the stroke: its release then only casts rays
+    warm_node_ramp(design, xt.device)
     vt = None if v is None else torch.from_numpy(np.ascontiguousarray(v))
-    return Prepared(xt, fr, downsample(model, xt, fr.phi, factor=factor), vt)
+    return Prepared(xt, fr, downsample(design, xd, fr.phi, factor=factor), vt, None if design is model else design)
 
 
 def warm_node_ramp(model, device) -> None:

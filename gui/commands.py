@@ -87,11 +87,15 @@ class Commands:
         if st.tool == "camera" or not st.loaded or st.playing or st.busy:
             return
         seq, frame = st.sequence, st.frame
-        self.solver.submit("prepare", lambda: None if self.closing else self._prepare_job(seq, frame))
+        # on the design grid the solve will use (a velocity arrow's is the sequence's own)
+        design = 0 if st.tool == "velocity" else int(st.params.get("design_resolution", 0))
+        self.solver.submit("prepare", lambda: None if self.closing else self._prepare_job(seq, frame, design))
 
     def set_param(self, name: str, value) -> None:
         if S.set_param(self.state, name, value):
             self._solve_due = time.perf_counter() + SOLVE_DEBOUNCE_S
+            if name == "design_resolution":
+                self.prepare_ahead()               # the frame on the new design grid
         self.apply_state()
 
     def toggle(self, name: str) -> None:

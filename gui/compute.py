@@ -11,7 +11,7 @@ Open3D here or in the child.
 
 Messages are pickled tuples on a socket pair (:class:`multiprocessing.connection.Connection`):
 
-- to the child: ``("prepare", seq, frame)``, ``("solve", token, seq, n_frames, edit)``,
+- to the child: ``("prepare", seq, frame, design_resolution)``, ``("solve", token, seq, n_frames, edit)``,
   ``("latest", token)`` (the newest solve; a solve whose token is older stops
   at its next LM step), ``("quit",)``;
 - from the child: ``("prepared", info)``, ``("preview", token, points, report, ms)``,
@@ -119,10 +119,11 @@ class Compute:
         except OSError:
             pass                                 # gone: the next request restarts it
 
-    def prepare(self, seq: str, frame: int):
-        """Preprocess a frame ahead of its solves; the trace record, or None when it was prepared."""
+    def prepare(self, seq: str, frame: int, design_resolution: int = 0):
+        """Preprocess a frame ahead of its solves (on the design grid of ``design_resolution`` cells, 0: the
+        sequence's); the trace record, or None when it was prepared."""
         self._ensure()
-        self._send(("prepare", seq, frame))
+        self._send(("prepare", seq, frame, design_resolution))
         return self._answer(None)[1]
 
     def solve(self, token, seq: str, n_frames: int, edit, on_preview=None):
@@ -180,9 +181,9 @@ class _Server:
         self.waiting: list = []
         self.prepared: OrderedDict = OrderedDict()
 
-    def prepare(self, seq: str, frame: int):
-        """(Prepared, trace record or None)."""
-        key = (seq, frame)
+    def prepare(self, seq: str, frame: int, design_resolution: int = 0):
+        """(Prepared, trace record or None). Raises GuiInputError for a design grid the session refuses."""
+        key = (seq, frame, design_resolution)
         p = self.prepared.get(key)
         if p is not None:
             self.prepared.move_to_end(key)
@@ -190,7 +191,7 @@ class _Server:
         t0 = time.perf_counter()
         proj = self.act.project(seq)
         x, v = proj.frame_xv(frame)
-        p = self.act.prepare(proj.model_at(frame), x, v=v)
+        p = self.act.prepare(proj.model_at(frame), x, v=v, design_resolution=design_resolution)
         self.prepared[key] = p
         while len(self.prepared) > KEEP_PREPARED:
             self.prepared.popitem(last=False)
@@ -217,11 +218,13 @@ class _Server:
             return self.conn.send(("solved", token, None, None, None))
         t0 = time.perf_counter()
         try:
-            prep, info = self.prepare(seq, edit.frame)
+            # a velocity edit has no keyframe solve, so no design grid
+            design = 0 if edit.kind == "velocity" else int(edit.params.get("design_resolution", 0))
+            prep, info = self.prepare(seq, edit.frame, design)
             t1 = time.perf_counter()
             proj = act.project(seq)
             model = proj.model_at(edit.frame)
-            fin = act.finalize_edit(edit, model, prep.frame, n_frames, fps=float(proj.scene.fps))
+            fin = act.finalize_edit(edit, model, prep.frame, n_frames, fps=float(proj.scene.fps), design=prep.design)
             parts = {"prepare_ms": (t1 - t0) * 1e3, "controls_ms": (time.perf_counter() - t1) * 1e3}
 
             def on_preview(pts, rep):
@@ -257,6 +260,8 @@ class _Server:
             elif kind == "prepare":
                 try:
                     self.conn.send(("prepared", self.prepare(*msg[1:])[1]))
+                except self.act.GuiInputError:
+                    self.conn.send(("prepared", None))    # ahead of a solve, which reports it to the user
                 except Exception as err:
                     print(f"liquidctl gui: preprocessing failed:\n{traceback.format_exc()}", file=sys.stderr,
                           flush=True)

@@ -90,6 +90,8 @@ PARAMS = (
               "to the parent's before the parent's frames take over"),
     ParamSpec("radius", "V radius", False, 0.5, 16.0, "velocity arrow (V): cells around the press point the "
               "target velocity reaches"),
+    ParamSpec("design_resolution", "design grid", True, 0, 512, "cells along the longest axis of the coarser "
+              "grid strokes, drags and patches are designed on (0: the sequence's; the paper: a quarter of it)"),
 )
 PARAM_NAMES = tuple(p.name for p in PARAMS)
 _SPEC = {p.name: p for p in PARAMS}

@@ -49,10 +49,10 @@ class Jobs:
         self.solver.submit("solve", lambda: self._solve_job(seq, n, snap))
         self._after(True)
 
-    def _prepare_job(self, seq: str, frame: int) -> None:
+    def _prepare_job(self, seq: str, frame: int, design_resolution: int = 0) -> None:
         """Preprocess a frame in the solver process (gui.compute), ahead of its solves (solver thread)."""
         try:
-            info = self.compute.prepare(seq, frame)
+            info = self.compute.prepare(seq, frame, design_resolution)
         except (SolveFailed, SolverGone) as err:
             if not self.closing:
                 log.error("preprocessing frame %s failed: %s", frame, err)

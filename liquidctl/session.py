@@ -180,7 +180,7 @@ def parse_params(src, where, raw) -> EditParams:
     return EditParams(**values)
 
 
-def _design_grid(src, where, params: EditParams, model: Model) -> None:
+def check_design_grid(src, where, params: EditParams, model: Model) -> None:
     """A design grid coarser than the simulation's, with the cells every grid needs on each axis."""
     n = max(model.grid.shape)
     if params.design_resolution >= n:
@@ -237,7 +237,7 @@ def parse_session(obj, source: str = "<session>", model: Model | None = None, n_
                 if kind != "velocity" and k == "radius":
                     raise SessionError(src, f"{w}.params.{k}", "applies to velocity edits only")
         if model is not None and params.design_resolution:
-            _design_grid(src, f"{w}.params.design_resolution", params, model)
+            check_design_grid(src, f"{w}.params.design_resolution", params, model)
         if isinstance(e.get("params"), dict) and "window" in e["params"] and params.window > frame:
             raise SessionError(src, f"{w}.params.window", f"{params.window} reaches before the sequence start "
                                f"(frame {frame} has {frame} frames before it)")

@@ -89,13 +89,3 @@ def test_a_bad_design_resolution_is_exit_2_in_one_line(tank_seq, tmp_path, value
     lines = err.strip().splitlines()
     assert rc == 2 and len(lines) == 1 and "edits[0].params.design_resolution" in lines[0] and needle in lines[0], err
     assert not (tmp_path / "o").exists()
-
-
-def test_the_editor_refuses_to_solve_on_a_design_grid():
-    """The window previews on the sequence's grid; such an edit is the CLI's (one line in the status)."""
-    from gui.actions import GuiInputError, check_edit
-
-    _, model, _ = tank(2, 32)
-    with pytest.raises(GuiInputError, match="design_resolution: the editor designs on the sequence's grid"):
-        check_edit({**STROKE, "params": {"design_resolution": 16}}, model, 4)
-    assert check_edit(STROKE, model, 4).params.design_resolution == 0

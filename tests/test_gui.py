@@ -342,23 +342,30 @@ def test_work_dirs_never_reuse_user_paths(tmp_path):
     assert act.new_out(a, "edit").name == "edit-002"
 
 
-def test_3d_strokes_are_lifted_onto_the_liquid(tmp_path):
+@pytest.mark.parametrize("resolution, design", [(12, 0), (24, 12)])
+def test_3d_strokes_are_lifted_onto_the_liquid(tmp_path, resolution, design):
+    """On the sequence's grid, and on a design grid half as fine (the frame prepared there: the
+    control points in its cells, near its surface)."""
     lift = act.lift_module()
     if lift is None:
         pytest.skip("liquidctl.lift not available")
     seq = tmp_path / "t3"
-    simulate(load_scene("tank3d").with_resolution(12).with_frames(1), seq)
+    simulate(load_scene("tank3d").with_resolution(resolution).with_frames(1), seq)
     p = act.project(seq)
     cam = default_camera(3, p.size, 320, 240)
-    prep = act.prepare(p.model, p.frame_x(0))
+    prep = act.prepare(p.model, p.frame_x(0), design_resolution=design)
+    grid = (prep.design or p.model).grid
+    assert max(grid.shape) == (design or resolution)
     # a stroke along the surface's front edge, drawn a little above it
     world = np.array([[0.25, 0.45, 0.9], [0.5, 0.47, 0.9], [0.75, 0.45, 0.9]])
     px = project(cam, world)
     e = S.PendingEdit("stroke", "free_surface", 0, act.camera_dict(cam),
-                      pixels=px.tolist(), points=act.pixels_to_world(cam, px, 3, p.size).tolist())
-    fin = act.finalize_edit(e, p.model, prep.frame, 1)
+                      pixels=px.tolist(), points=act.pixels_to_world(cam, px, 3, p.size).tolist(),
+                      params=dict(S.default_params(), design_resolution=design))
+    fin = act.finalize_edit(e, p.model, prep.frame, 1, design=prep.design)
     assert fin.controls[0].points.shape[1] == 3 and fin.lifted is not None
-    cells = fin.lifted / p.model.grid.dx
+    cells = fin.lifted / grid.dx
+    assert np.allclose(fin.controls[0].points.numpy(), cells)
     d = lift.sample_trilinear(prep.frame.distance["free_surface"], cells)
     print(f"\n3D stroke: lifted control points {np.median(d):.2f} cells (median) from the free surface")
     assert np.median(d) < 1.5

@@ -64,6 +64,38 @@ def test_a_solve_in_the_solver_process_equals_one_in_process(tank, compute, one_
     assert view.mesh is not None and np.array_equal(view.mesh[0], act.frame_view(p.model, here.x).mesh[0])
 
 
+def test_a_solve_on_a_design_grid_is_the_clis_edit(tank, compute, one_thread):
+    """With ``design_resolution`` the child prepares the frame on the coarser grid (its design set is the
+    preview) and solves there: the θ ``liquidctl edit`` solves from the edit's JSON, and the frame its
+    replay of the solution writes, bit for bit."""
+    import torch
+
+    from liquidctl.edit import apply_edit
+    from liquidctl.session import parse_session
+
+    e = stroke(tank)
+    e.params["design_resolution"] = 12
+    token = (e.id, e.revision)
+    info = compute.prepare(str(tank), 2, 12)
+    assert info["preview"] < info["particles"] / 3                     # one particle per fine cell of 4
+    compute.latest(token)
+    out, _, view = compute.solve(token, str(tank), 3, e)
+    assert out.obj["params"]["design_resolution"] == 12 and out.solution is not None
+    p = act.project(tank)
+    x = torch.from_numpy(p.frame_x(2))
+    unsolved = {k: v for k, v in out.obj.items() if k != "solution"}
+    for obj, replayed in ((unsolved, False), (out.obj, True)):
+        edit = parse_session({"version": 1, "edits": [obj]}, "s", p.model, 3).edits[0]
+        x_new, _, solution = apply_edit(p.model, x, edit)
+        assert solution["theta"] == out.solution["theta"]
+        if replayed:
+            assert np.array_equal(view.x, x_new.numpy().astype(np.float32))
+    plain = stroke(tank)
+    compute.latest((plain.id, plain.revision))
+    other, _, _ = compute.solve((plain.id, plain.revision), str(tank), 3, plain)
+    assert len(other.solution["theta"]) != len(out.solution["theta"]) or other.solution["theta"] != out.solution["theta"]
+
+
 def test_a_superseded_solve_answers_none_and_the_next_one_runs(tank, compute):
     e = stroke(tank)
     compute.latest(("another edit", 1))

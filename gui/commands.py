@@ -92,10 +92,11 @@ class Commands:
         self.solver.submit("prepare", lambda: None if self.closing else self._prepare_job(seq, frame, design))
 
     def set_param(self, name: str, value) -> None:
+        before = self.state.params.get(name)
         if S.set_param(self.state, name, value):
             self._solve_due = time.perf_counter() + SOLVE_DEBOUNCE_S
-            if name == "design_resolution":
-                self.prepare_ahead()               # the frame on the new design grid
+        if name == "design_resolution" and self.state.params.get(name) != before:
+            self.prepare_ahead()                   # the frame on the new design grid, before the stroke
         self.apply_state()
 
     def toggle(self, name: str) -> None:

@@ -72,20 +72,22 @@ def design_model(model: Model, params: EditParams) -> Model:
     if not R:
         return model
     dx = max(model.grid.size) / R
-    return replace(model, grid=Grid(tuple(max(2, round(s / dx)) for s in model.grid.size), dx))
+    # covering the whole domain (rounded down, the last design cells would stop short of a wall)
+    return replace(model, grid=Grid(tuple(max(2, math.ceil(s / dx - 1e-6)) for s in model.grid.size), dx))
 
 
 def design_set(model: Model, design: Model, x: torch.Tensor) -> torch.Tensor:
-    """The particles (M, d) m the keyframe is designed with: the frame's own on the simulation's grid,
-    else the §6 downsampling of them to the simulation's particle density on the design grid (its
-    ``rest_particles_per_cell`` per design cell: 1/64 of the particles at a quarter of the cells per
-    axis and 8 a cell, Table 1's reduction)."""
-    if design is model:
-        return x
+    """The particles (M, d) m the keyframe is designed with: the §6 downsampling of the frame's to the
+    simulation's particle density on the design grid (its ``rest_particles_per_cell`` per design cell:
+    1/64 of the particles at a quarter of the cells per axis and 8 a cell, Table 1's reduction); the
+    frame's own where that would take fewer than one a simulation cell (a design grid less than
+    ``rest_particles_per_cell``^(1/d) times coarser, or the simulation's own)."""
     g = model.grid
     factor = design.grid.dx / g.dx / model.params.rest_particles_per_cell() ** (1 / g.dim)
+    if design is model or factor < 1:
+        return x
     phi = redistance(particle_levelset(g, x), g.dx, 8)
-    return downsample(model, x, phi, factor=max(1.0, factor)).to(x.dtype)
+    return downsample(model, x, phi, factor=factor).to(x.dtype)
 
 
 def design_frame(model: Model, x: torch.Tensor, params: EditParams) -> tuple[Model, Frame]:

@@ -7,7 +7,7 @@ from sim.extrapolate import extrapolate_faces
 from sim.flip import Model
 from sim.transfer import g2p, p2g
 
-from .keyframe import EditParams, warp
+from .keyframe import EditParams, design_model, warp
 
 
 def fade(t: float, slope: float) -> float:
@@ -26,16 +26,20 @@ def fluid_velocity(model: Model, x: torch.Tensor, v: torch.Tensor) -> list[torch
     return extrapolate_faces(u, [wa > 0 for wa in w], layers=None)
 
 
-def advect_centres(model: Model, theta: torch.Tensor, x: torch.Tensor, v: torch.Tensor, frame_dt: float) -> torch.Tensor:
-    """Move the bases' centres one frame back in time along frame's fluid velocity (RK2, cells)."""
+def advect_centres(model: Model, theta: torch.Tensor, x: torch.Tensor, v: torch.Tensor, frame_dt: float,
+                   h: float | None = None) -> torch.Tensor:
+    """Move the bases' centres one frame back in time along frame's fluid velocity (RK2). θ's centres
+    are in cells of ``h`` metres (the design grid's, :func:`liquidctl.keyframe.design_model`; default
+    the simulation's); the velocity is the simulation grid's."""
     grid = model.grid
     d = grid.dim
+    h = grid.dx if h is None else h
     u = fluid_velocity(model, x, v)
-    C = theta[:, :d] * grid.dx
+    C = theta[:, :d] * h
     mid = C - 0.5 * frame_dt * g2p(grid, u, C.to(u[0].dtype)).to(C.dtype)
     C = C - frame_dt * g2p(grid, u, mid.to(u[0].dtype)).to(C.dtype)
     out = theta.clone()
-    out[:, :d] = C / grid.dx
+    out[:, :d] = C / h
     return out
 
 
@@ -63,10 +67,11 @@ def blend_window(model: Model, params: EditParams, theta: torch.Tensor, K: int, 
     """
     w = K - window_start(K, params)
     th = theta
+    h = design_model(model, params).grid.dx
     for i in range(1, w):
         k = K - i
         if k < 0:
             break
         x, v = read_frame(k)
-        th = advect_centres(model, th, x, v, 1.0 / fps)
+        th = advect_centres(model, th, x, v, 1.0 / fps, h)
         yield k, warp(model.at(k / fps), params, th, x, fraction=fade(1 - i / w, params.ramp_slope))

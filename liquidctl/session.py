@@ -316,6 +316,8 @@ def parse_session(obj, source: str = "<session>", model: Model | None = None, n_
             _check_theta(src, f"{w}.solution.theta", th, dim)
             if "params" in sol:     # replay with exactly the parameters the solve used
                 edit.params = parse_params(src, f"{w}.solution.params", sol["params"])
+                if model is not None and edit.params.design_resolution:
+                    check_design_grid(src, f"{w}.solution.params.design_resolution", edit.params, model)
             edit.solution = {k: v for k, v in sol.items() if k != "params"}
         edits.append(edit)
     return Session(edits, src)

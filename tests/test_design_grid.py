@@ -22,9 +22,29 @@ def test_design_model_is_the_coarser_grid_of_the_same_domain_and_pose():
     d = design_model(model, EditParams(design_resolution=60))
     assert d.grid.shape == (60, 40, 8) and d.grid.dx == pytest.approx(0.02)
     assert d.t == model.t and d.solids.t == model.solids.t and d.params == model.params
-    # the agitator at the same pose: the design grid's closed cells are the coarse cells inside it
-    centre = torch.tensor([[0.33, 0.2, 0.08]])
-    assert float(d.solids.sdf(centre)) == float(model.solids.sdf(centre)) < 0
+    # the partition and the agitator at the same pose fill as much of the domain on either grid
+    fine, coarse = model.solid_cells.double().mean(), d.solid_cells.double().mean()
+    assert 0.05 < coarse and abs(float(coarse / fine) - 1) < 0.1, (float(fine), float(coarse))
+    # an axis the design cells do not divide is covered to its wall: the lighthouse's 0.64 m at 0.1 m cells
+    lh = load_scene("lighthouse", 64).model()
+    assert design_model(lh, EditParams(design_resolution=32)).grid.shape == (32, 7, 32)
+
+
+@pytest.mark.parametrize("design", [0, 16])
+def test_the_blend_window_moves_the_centres_in_their_own_cells(design):
+    """§5.1's centres carried back one frame along a uniform 0.5 m/s flow move 0.5 dt metres: in design
+    cells on a design grid (θ's), in the simulation's on its own."""
+    from liquidctl.propagate import advect_centres
+
+    _, model, x = tank(2, 32)
+    h = design_model(model, EditParams(design_resolution=design)).grid.dx
+    theta = torch.zeros(3, 7, dtype=torch.float64)
+    theta[:, :2] = torch.tensor([[0.3, 0.2], [0.5, 0.3], [0.7, 0.1]], dtype=torch.float64) / h
+    v = torch.zeros_like(x)
+    v[:, 0] = 0.5
+    moved = advect_centres(model, theta, x, v, 0.1, h)
+    assert torch.allclose((moved - theta)[:, 0] * h, torch.full((3,), -0.05, dtype=torch.float64), atol=1e-6)
+    assert torch.equal(moved[:, 1:], theta[:, 1:])
 
 
 def test_design_set_has_the_simulations_density_on_the_design_grid():

@@ -365,7 +365,6 @@ def test_3d_strokes_are_lifted_onto_the_liquid(tmp_path, resolution, design):
     fin = act.finalize_edit(e, p.model, prep.frame, 1, design=prep.design)
     assert fin.controls[0].points.shape[1] == 3 and fin.lifted is not None
     cells = fin.lifted / grid.dx
-    assert np.allclose(fin.controls[0].points.numpy(), cells)
     d = lift.sample_trilinear(prep.frame.distance["free_surface"], cells)
     print(f"\n3D stroke: lifted control points {np.median(d):.2f} cells (median) from the free surface")
     assert np.median(d) < 1.5

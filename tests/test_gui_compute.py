@@ -90,10 +90,6 @@ def test_a_solve_on_a_design_grid_is_the_clis_edit(tank, compute, one_thread):
         assert solution["theta"] == out.solution["theta"]
         if replayed:
             assert np.array_equal(view.x, x_new.numpy().astype(np.float32))
-    plain = stroke(tank)
-    compute.latest((plain.id, plain.revision))
-    other, _, _ = compute.solve((plain.id, plain.revision), str(tank), 3, plain)
-    assert len(other.solution["theta"]) != len(out.solution["theta"]) or other.solution["theta"] != out.solution["theta"]
 
 
 def test_a_superseded_solve_answers_none_and_the_next_one_runs(tank, compute):

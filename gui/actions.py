@@ -504,8 +504,8 @@ def prepare(model, x: np.ndarray, factor: int = 2, v: np.ndarray | None = None,
     """Preprocess a keyframe (§4) and downsample it for the preview (§6); with ``design_resolution``, on
     that design grid (:func:`liquidctl.keyframe.design_frame`), the preview downsampled from the design set.
     Raises GuiInputError for a design grid the session would refuse."""
-    from liquidctl.keyframe import EditParams, design_model, design_set
-    from liquidctl.preprocess import downsample, preprocess
+    from liquidctl.keyframe import EditParams, design_frame
+    from liquidctl.preprocess import downsample
     from liquidctl.session import SessionError, check_design_grid
 
     params = EditParams(design_resolution=design_resolution)
@@ -514,16 +514,14 @@ def prepare(model, x: np.ndarray, factor: int = 2, v: np.ndarray | None = None,
             check_design_grid("edit", "params.design_resolution", params, model)
         except SessionError as err:
             raise GuiInputError(f"{err.where}: {err.message}") from None
-    design = design_model(model, params)
     xt = torch.from_numpy(np.ascontiguousarray(x))
-    xd = design_set(model, design, xt)
-    fr = preprocess(design, xd)
+    design, fr = design_frame(model, xt, params)          # fr.x: the design set
     lift = lift_module()
     if lift is not None and model.grid.dim == 3:
         lift.frame_rays(design, fr)           # built here, before the stroke: its release then only casts rays
     warm_node_ramp(design, xt.device)
     vt = None if v is None else torch.from_numpy(np.ascontiguousarray(v))
-    return Prepared(xt, fr, downsample(design, xd, fr.phi, factor=factor), vt, None if design is model else design)
+    return Prepared(xt, fr, downsample(design, fr.x, fr.phi, factor=factor), vt, None if design is model else design)
 
 
 def warm_node_ramp(model, device) -> None:

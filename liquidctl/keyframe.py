@@ -174,7 +174,7 @@ def edit_keyframe(model: Model, x: torch.Tensor, controls: list[Control], params
             frame = design_frame(model, x, params)[1]
             preprocess_ms = (time.perf_counter() - t0) * 1e3
         theta, rep = solve_controls(model, frame, controls, params)
-        solve = rep.as_dict()
+        solve = dict(rep.as_dict(), design_particles=int(frame.x.shape[0]))
         if preprocess_ms is not None:
             solve["preprocess_ms"] = preprocess_ms
     else:

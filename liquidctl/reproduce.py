@@ -264,7 +264,10 @@ def reproduce(name: str, out: Path, full: bool = False, resolution: int | None =
         sub = Session([e for _, e in ps.edits], session.source)
         x_in = seq.read_frame(ps.frame)["x"]
         posed = model.at(ps.frame / fps)                 # the solids at the keyframe's pose
-        down = _downsampled(posed, x_in, ps.edits[0][1].params)
+        # Table 1's downsampled particles: the design set an edit on a design grid reports, else the §6
+        # preview set of the keyframe
+        plain = [e for _, e in ps.edits if not e.params.design_resolution]
+        down = _downsampled(posed, x_in, plain[0].params.open_cells) if plain else None
         t1 = time.perf_counter()
         report = edit_sequence(seq, sub, dest, "full", None, require_success=True)
         times[f"pass{p_i}_s"] = time.perf_counter() - t1
@@ -272,7 +275,8 @@ def reproduce(name: str, out: Path, full: bool = False, resolution: int | None =
         x_out = new.read_frame(ps.frame)["x"]
         x_design = designed_keyframe(posed, x_in, dest / "session.json")
         for (i, e), r in zip(ps.edits, report["edits"]):
-            rows.append({"scene": name, "grid": grid, "particles": int(len(x_in)), "downsampled": down,
+            rows.append({"scene": name, "grid": grid, "particles": int(len(x_in)),
+                         "downsampled": r["design_particles"] if e.params.design_resolution else down,
                          "iterations": int(r.get("iterations", 0)), "opt_ms": float(r.get("solve_ms", 0.0)),
                          "warp_ms": float(r["warp_ms"]), "edit": i, "frame": e.frame, "kind": e.kind,
                          "status": r.get("status"), "volume_change": r.get("volume_change"),
@@ -358,15 +362,11 @@ def _drop_stale_parent(path: Path, root: Path, scene) -> None:
         _remove_own(path, root)
 
 
-def _downsampled(model, x: np.ndarray, params) -> int:
-    """Table 1's downsampled particles: the design set on a coarser design grid, else the §6 preview set."""
-    from .keyframe import design_model, design_set
+def _downsampled(model, x: np.ndarray, open_cells: float) -> int:
     from .preprocess import downsample, preprocess
 
     xt = torch.from_numpy(np.ascontiguousarray(x))
-    if params.design_resolution:
-        return int(design_set(model, design_model(model, params), xt).shape[0])
-    frame = preprocess(model, xt, params.open_cells)
+    frame = preprocess(model, xt, open_cells)
     return int(downsample(model, xt, frame.phi, factor=2).shape[0])
 
 

@@ -38,7 +38,7 @@ def test_the_blend_window_moves_the_centres_in_their_own_cells(design):
 
     _, model, x = tank(2, 32)
     h = design_model(model, EditParams(design_resolution=design)).grid.dx
-    theta = torch.zeros(3, 7, dtype=torch.float64)
+    theta = torch.zeros(3, 6, dtype=torch.float64)
     theta[:, :2] = torch.tensor([[0.3, 0.2], [0.5, 0.3], [0.7, 0.1]], dtype=torch.float64) / h
     v = torch.zeros_like(x)
     v[:, 0] = 0.5
@@ -109,3 +109,23 @@ def test_a_bad_design_resolution_is_exit_2_in_one_line(tank_seq, tmp_path, value
     lines = err.strip().splitlines()
     assert rc == 2 and len(lines) == 1 and "edits[0].params.design_resolution" in lines[0] and needle in lines[0], err
     assert not (tmp_path / "o").exists()
+
+
+def test_a_stored_solutions_design_resolution_is_checked(tank_seq, tmp_path):  # noqa: F811
+    """A solution's params replace the edit's for the replay: its design grid is validated as well."""
+    theta = [[8.0, 8.0, 0.0, 0.0, 0.0, 0.3]]            # 2D: centre, curl, wind, fade
+    sess = write(tmp_path, {"version": 1, "edits": [{**STROKE, "solution": {
+        "theta": theta, "params": {"design_resolution": 40}}}]})
+    rc, _, err = cli("edit", tank_seq, sess, "--out", tmp_path / "o", "--keyframe-only")
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and "edits[0].solution.params.design_resolution" in lines[0], err
+    assert not (tmp_path / "o").exists()
+
+
+def test_the_editor_refuses_a_bad_design_grid_in_one_line():
+    from gui.actions import GuiInputError, prepare
+
+    _, model, x = tank(2, 32)
+    with pytest.raises(GuiInputError, match=r"^params.design_resolution: must be below the sequence's 32 cells"):
+        prepare(model, x.numpy(), design_resolution=32)
+    assert prepare(model, x.numpy(), design_resolution=16).design.grid.shape == (16, 16)

@@ -499,16 +499,29 @@ class Prepared:
     design: object = None             # the model of the design grid ``frame`` is on (None: the sequence's)
 
 
+def preparation(kind: str | None, params: dict) -> tuple[int, float]:
+    """What the frame of an edit of ``kind`` (or the tool in hand) with the panel's ``params`` is
+    prepared with: (design resolution, opening radius in cells), :func:`prepare`'s last two arguments.
+    A velocity arrow has no keyframe solve, so no design grid; every kind has the opening."""
+    from liquidctl.keyframe import EditParams
+
+    design = 0 if kind == "velocity" else int(params.get("design_resolution", 0))
+    return design, float(params.get("open_cells", EditParams().open_cells))
+
+
 def prepare(model, x: np.ndarray, factor: int = 2, v: np.ndarray | None = None,
-            design_resolution: int = 0) -> Prepared:
-    """Preprocess a keyframe (§4) and downsample it for the preview (§6); with ``design_resolution``, on
-    that design grid (:func:`liquidctl.keyframe.design_frame`), the preview downsampled from the design set.
+            design_resolution: int = 0, open_cells: float | None = None) -> Prepared:
+    """Preprocess a keyframe (§4, opening radius ``open_cells`` cells, default the edit's default) and
+    downsample it for the preview (§6); with ``design_resolution``, on that design grid
+    (:func:`liquidctl.keyframe.design_frame`), the preview downsampled from the design set.
     Raises GuiInputError for a design grid the session would refuse."""
     from liquidctl.keyframe import EditParams, design_frame
     from liquidctl.preprocess import downsample
     from liquidctl.session import SessionError, check_design_grid
 
     params = EditParams(design_resolution=design_resolution)
+    if open_cells is not None:
+        params.open_cells = float(open_cells)
     if design_resolution:
         try:
             check_design_grid("edit", "params.design_resolution", params, model)

@@ -87,16 +87,16 @@ class Commands:
         if st.tool == "camera" or not st.loaded or st.playing or st.busy:
             return
         seq, frame = st.sequence, st.frame
-        # on the design grid the solve will use (a velocity arrow's is the sequence's own)
-        design = 0 if st.tool == "velocity" else int(st.params.get("design_resolution", 0))
-        self.solver.submit("prepare", lambda: None if self.closing else self._prepare_job(seq, frame, design))
+        # on the design grid and with the opening the solve will use
+        how = act.preparation(st.tool, st.params)
+        self.solver.submit("prepare", lambda: None if self.closing else self._prepare_job(seq, frame, *how))
 
     def set_param(self, name: str, value) -> None:
         before = self.state.params.get(name)
         if S.set_param(self.state, name, value):
             self._solve_due = time.perf_counter() + SOLVE_DEBOUNCE_S
-        if name == "design_resolution" and self.state.params.get(name) != before:
-            self.prepare_ahead()                   # the frame on the new design grid, before the stroke
+        if name in ("design_resolution", "open_cells") and self.state.params.get(name) != before:
+            self.prepare_ahead()                   # the frame prepared anew, before the stroke
         self.apply_state()
 
     def toggle(self, name: str) -> None:

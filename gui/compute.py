@@ -11,7 +11,7 @@ Open3D here or in the child.
 
 Messages are pickled tuples on a socket pair (:class:`multiprocessing.connection.Connection`):
 
-- to the child: ``("prepare", seq, frame, design_resolution)``, ``("solve", token, seq, n_frames, edit)``,
+- to the child: ``("prepare", seq, frame, design_resolution, open_cells)``, ``("solve", token, seq, n_frames, edit)``,
   ``("latest", token)`` (the newest solve; a solve whose token is older stops
   at its next LM step), ``("quit",)``;
 - from the child: ``("prepared", info)``, ``("preview", token, points, report, ms)``,
@@ -119,11 +119,12 @@ class Compute:
         except OSError:
             pass                                 # gone: the next request restarts it
 
-    def prepare(self, seq: str, frame: int, design_resolution: int = 0):
+    def prepare(self, seq: str, frame: int, design_resolution: int = 0, open_cells: float | None = None):
         """Preprocess a frame ahead of its solves (on the design grid of ``design_resolution`` cells, 0: the
-        sequence's); the trace record, or None when it was prepared."""
+        sequence's; with the opening of ``open_cells`` cells, None: the default); the trace record, or None
+        when it was prepared."""
         self._ensure()
-        self._send(("prepare", seq, frame, design_resolution))
+        self._send(("prepare", seq, frame, design_resolution, open_cells))
         return self._answer(None)[1]
 
     def solve(self, token, seq: str, n_frames: int, edit, on_preview=None):
@@ -181,9 +182,11 @@ class _Server:
         self.waiting: list = []
         self.prepared: OrderedDict = OrderedDict()
 
-    def prepare(self, seq: str, frame: int, design_resolution: int = 0):
+    def prepare(self, seq: str, frame: int, design_resolution: int = 0, open_cells: float | None = None):
         """(Prepared, trace record or None). Raises GuiInputError for a design grid the session refuses."""
-        key = (seq, frame, design_resolution)
+        if open_cells is None:
+            open_cells = self.act.preparation(None, {})[1]             # the edit's default: one cache entry
+        key = (seq, frame, design_resolution, float(open_cells))
         p = self.prepared.get(key)
         if p is not None:
             self.prepared.move_to_end(key)
@@ -191,7 +194,8 @@ class _Server:
         t0 = time.perf_counter()
         proj = self.act.project(seq)
         x, v = proj.frame_xv(frame)
-        p = self.act.prepare(proj.model_at(frame), x, v=v, design_resolution=design_resolution)
+        p = self.act.prepare(proj.model_at(frame), x, v=v, design_resolution=design_resolution,
+                             open_cells=open_cells)
         self.prepared[key] = p
         while len(self.prepared) > KEEP_PREPARED:
             self.prepared.popitem(last=False)
@@ -218,9 +222,7 @@ class _Server:
             return self.conn.send(("solved", token, None, None, None))
         t0 = time.perf_counter()
         try:
-            # a velocity edit has no keyframe solve, so no design grid
-            design = 0 if edit.kind == "velocity" else int(edit.params.get("design_resolution", 0))
-            prep, info = self.prepare(seq, edit.frame, design)
+            prep, info = self.prepare(seq, edit.frame, *act.preparation(edit.kind, edit.params))
             t1 = time.perf_counter()
             proj = act.project(seq)
             model = proj.model_at(edit.frame)

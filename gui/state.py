@@ -90,6 +90,9 @@ PARAMS = (
               "to the parent's before the parent's frames take over"),
     ParamSpec("radius", "V radius", False, 0.5, 16.0, "velocity arrow (V): cells around the press point the "
               "target velocity reaches"),
+    ParamSpec("open_cells", "open_cells", False, 0.0, 16.0, "radius (cells) of the opening of §4: liquid "
+              "thinner than about twice it is not the main body strokes and drags land on (0: none); lower it "
+              "to edit thin sheets and splashes"),
     ParamSpec("design_resolution", "design grid", True, 0, 512, "cells along the longest axis of the coarser "
               "grid strokes, drags and patches are designed on (0: the sequence's; the paper: a quarter of it)"),
 )

@@ -49,10 +49,11 @@ class Jobs:
         self.solver.submit("solve", lambda: self._solve_job(seq, n, snap))
         self._after(True)
 
-    def _prepare_job(self, seq: str, frame: int, design_resolution: int = 0) -> None:
+    def _prepare_job(self, seq: str, frame: int, design_resolution: int = 0,
+                     open_cells: float | None = None) -> None:
         """Preprocess a frame in the solver process (gui.compute), ahead of its solves (solver thread)."""
         try:
-            info = self.compute.prepare(seq, frame, design_resolution)
+            info = self.compute.prepare(seq, frame, design_resolution, open_cells)
         except (SolveFailed, SolverGone) as err:
             if not self.closing:
                 log.error("preprocessing frame %s failed: %s", frame, err)

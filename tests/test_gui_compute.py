@@ -92,6 +92,70 @@ def test_a_solve_on_a_design_grid_is_the_clis_edit(tank, compute, one_thread):
             assert np.array_equal(view.x, x_new.numpy().astype(np.float32))
 
 
+# a dam-break column and the 2.5-cell layer spreading from it (tests/test_picking.py's), with a stroke
+# drawn over the layer: the default opening takes the layer out of the main body
+THIN_SCENE = """dim = 3
+size = [2.0, 1.0, 1.0]
+resolution = 32
+fps = 30
+frames = 1
+[[liquid]]
+box = { min = [0.0, 0.0, 0.0], max = [0.5, 0.45, 1.0] }
+[[liquid]]
+box = { min = [0.5, 0.0, 0.0], max = [2.0, 0.15625, 1.0] }
+"""
+
+
+def test_the_editors_opening_is_the_edits_open_cells(tmp_path, compute, one_thread):
+    """The panel's open_cells reaches the solver process's preprocessing: a stroke on a thin layer is
+    refused with the default opening (the message names open_cells) and solves at open_cells = 1, the
+    θ ``liquidctl edit`` solves from the edit's JSON (which carries it)."""
+    import torch
+
+    from liquidctl.camera import Camera
+    from liquidctl.edit import apply_edit
+    from liquidctl.session import parse_session
+
+    (tmp_path / "thin.toml").write_text(THIN_SCENE)
+    seq = tmp_path / "thin"
+    simulate(load_scene(str(tmp_path / "thin.toml")), seq)
+    p = act.project(seq)
+    cam = Camera((1.0, 0.8, 3.0), (1.0, 0.2, 0.5), (0, 1, 0), 45.0, 640, 400)
+    s = np.linspace(0, 1, 12)
+    world = np.stack([1.0 + 0.5 * s, 0.15625 + 0.25 * np.sin(np.pi * s), np.full_like(s, 0.5)], 1)
+    px = project(cam, world)
+
+    def drawn(open_cells) -> S.PendingEdit:
+        st = S.EditorState(work_dir=str(tmp_path))
+        S.load_sequence(st, str(seq), p.dim, p.size, p.seq.frames_written, 30.0, True)
+        st.frame = 0
+        if open_cells is not None:
+            assert not S.set_param(st, "open_cells", open_cells)          # no edit yet: nothing to re-solve
+        S.set_tool(st, "free_surface")
+        pts = act.pixels_to_world(cam, px, 3, st.size)
+        assert S.begin_edit(st, px[0], pts[0], act.camera_dict(cam))
+        for q, w in zip(px[1:], pts[1:]):
+            S.extend_edit(st, q, w)
+        assert S.finish_edit(st)
+        e = copy.deepcopy(st.edit)
+        e.params["max_iter"] = 30
+        return e
+
+    e = drawn(None)
+    compute.latest((e.id, e.revision))
+    with pytest.raises(SolveFailed) as err:
+        compute.solve((e.id, e.revision), str(seq), 1, e)
+    assert err.value.kind == "input" and "open_cells" in str(err.value) and "opening" in str(err.value)
+    e = drawn(1.0)
+    compute.latest((e.id, e.revision))
+    out, _, _ = compute.solve((e.id, e.revision), str(seq), 1, e)
+    assert out.obj["params"]["open_cells"] == 1.0 and out.solution is not None
+    edit = parse_session({"version": 1, "edits": [{k: v for k, v in out.obj.items() if k != "solution"}]},
+                         "s", p.model, 1).edits[0]
+    _, _, solution = apply_edit(p.model, torch.from_numpy(p.frame_x(0)), edit)
+    assert solution["theta"] == out.solution["theta"]
+
+
 def test_a_superseded_solve_answers_none_and_the_next_one_runs(tank, compute):
     e = stroke(tank)
     compute.latest(("another edit", 1))

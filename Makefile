@@ -43,6 +43,7 @@ bench: setup
 	$(PY) bench/propagate_bench.py
 	$(PY) bench/locality_bench.py
 	$(PY) bench/gui_bench.py
+	$(PY) bench/window_floor_bench.py
 	$(PY) bench/dambreak_bench.py --cells 16 32 64 --phiflow --out bench/results/dambreak.json
 
 clean:

@@ -184,8 +184,10 @@ class _Server:
 
     def prepare(self, seq: str, frame: int, design_resolution: int = 0, open_cells: float | None = None):
         """(Prepared, trace record or None). Raises GuiInputError for a design grid the session refuses."""
-        if open_cells is None:
-            open_cells = self.act.preparation(None, {})[1]             # the edit's default: one cache entry
+        if open_cells is None:                  # the edit's default, under one key with the same value given
+            from liquidctl.keyframe import EditParams
+
+            open_cells = EditParams().open_cells
         key = (seq, frame, design_resolution, float(open_cells))
         p = self.prepared.get(key)
         if p is not None:

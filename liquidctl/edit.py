@@ -42,6 +42,8 @@ def controls_for(edit: Edit, model, frame, index: int, source: str) -> list[ctl.
 
     h = model.grid.dx
     w = f"edits[{index}]"
+    if edit.kind != "drag":
+        check_target(edit, model, frame, w, source)
     try:
         if edit.kind == "patch":
             V, F = load_patch(edit.mesh, np.array(edit.transform, dtype=np.float64), h)
@@ -70,6 +72,22 @@ def controls_for(edit: Edit, model, frame, index: int, source: str) -> list[ctl.
 
 #: cells from the nearest particle a world-point drag may start (its ``from`` is on the liquid)
 DRAG_REACH = 2.0
+
+
+def check_target(edit: Edit, model, frame, w: str, source: str) -> None:
+    """Refuse a stroke or patch whose target subset (§4) of the preprocessed keyframe is empty: its
+    controls would have nothing to pull (the solve starts from distances of no liquid and cannot reduce
+    them), most often because the opening took the whole keyframe out of the main body."""
+    if bool(frame.subsets[edit.target].any()):
+        return
+    p = edit.params
+    cells = f"{p.open_cells:g} cells" + (f" of the {p.design_resolution}-cell design grid" if p.design_resolution else "")
+    if not bool(frame.main.any()):
+        why = (f"the opening of params.open_cells = {cells} removes all its liquid (thinner than about twice "
+               f"that); lower params.open_cells" + (" or raise params.design_resolution" if p.design_resolution else ""))
+    else:
+        why = f"its main body (the opening of {cells}) has no {edit.target.replace('_', ' ')} particles"
+    raise SessionError(source, f"{w}.target", f"frame {edit.frame} has no {edit.target} to edit: {why}")
 
 
 def apply_edit(model, x: torch.Tensor, edit: Edit, index: int = 0, source: str = "<session>"):

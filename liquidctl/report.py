@@ -29,6 +29,7 @@ NUMBERS = ("iterations", "objective_before", "objective_after", "gradient_norm",
            "divergence_blend", "divergence_after", "max_velocity_change", "far_velocity_change",
            "far_velocity_mean") + \
     tuple(k for k, _ in STAGES)
+NULLABLE = ("realised_fraction",)         # null when the design moved no surface by more than a cell
 VECTORS = ("target", "region_velocity_before", "region_velocity_after")      # a velocity edit's (m/s)
 
 
@@ -38,7 +39,7 @@ def _is_num(v) -> bool:
 
 def load_report(path) -> tuple[Sequence, dict]:
     """The sequence at ``path`` and its checked ``report.json``: {"mode", "edits": [dict, …]} with every
-    number field (when present) a finite number and ``objective_history`` a list of them."""
+    number field (when present) a finite number (or null where the edit writes one) and ``objective_history`` a list of them."""
     seq = Sequence.open(path)
     rpath = seq.path / "report.json"
     if not rpath.is_file():
@@ -59,7 +60,7 @@ def load_report(path) -> tuple[Sequence, dict]:
             if not (isinstance(e.get(key), int) and not isinstance(e.get(key), bool)):
                 raise InputError(f"{rpath}: edits[{i}].{key}: missing or not an integer")
         for key in NUMBERS:
-            if key in e and not _is_num(e[key]):
+            if key in e and not _is_num(e[key]) and not (e[key] is None and key in NULLABLE):
                 raise InputError(f"{rpath}: edits[{i}].{key}: must be a finite number, got {e[key]!r}")
         hist = e.get("objective_history")
         if hist is not None and not (isinstance(hist, list) and all(_is_num(h) for h in hist)):

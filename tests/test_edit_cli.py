@@ -90,7 +90,22 @@ BAD = {
     "restore text": ({**STROKE, "params": {"restore": "5"}}, "edits[0].params.restore"),
     "restore_tol zero": ({**STROKE, "params": {"restore": 3, "restore_tol": 0}}, "edits[0].params.restore_tol"),
     "restore_tol nan": ({**STROKE, "params": {"restore_tol": float("nan")}}, "edits[0].params.restore_tol"),
+    # the opening leaves no main body: a solve would start from distances to no liquid
+    "opening takes all": ({**STROKE, "params": {"open_cells": 32}}, "edits[0].target"),
+    "opening on the design grid": ({**STROKE, "params": {"design_resolution": 8}}, "edits[0].target"),
 }
+
+
+def test_an_opening_that_takes_all_the_liquid_says_what_to_change(tank_seq, tmp_path):
+    """On an 8-cell design grid the default opening (3 of its cells) removes the tank's 0.4 m of water: the
+    refusal names the opening and both parameters that bring the liquid back."""
+    sess = write(tmp_path, {"version": 1, "edits": [{**STROKE, "params": {"design_resolution": 8}}]})
+    rc, _, err = cli("edit", tank_seq, sess, "--out", tmp_path / "o", "--keyframe-only")
+    assert rc == 2 and "removes all its liquid" in err and "8-cell design grid" in err, err
+    assert "lower params.open_cells or raise params.design_resolution" in err
+    sess = write(tmp_path, {"version": 1, "edits": [{**STROKE, "params": {"design_resolution": 16}}]})
+    rc, _, err = cli("edit", tank_seq, sess, "--out", tmp_path / "o", "--keyframe-only")
+    assert rc == 0, err                                                  # twice the cells: the water is back
 
 
 @pytest.mark.parametrize("case", sorted(BAD))

@@ -80,6 +80,27 @@ def test_full_edit_table_and_plot(seqs, tmp_path):
     assert digest(seqs["full"]) == before and sorted(p.name for p in tmp_path.iterdir()) == ["r.png"]
 
 
+def test_a_null_realised_fraction_reads_as_none(seqs, tmp_path):
+    """``liquidctl edit`` writes ``realised_fraction: null`` when the design moved no surface by more than a
+    cell (docs/formats.md): the report shows it as '-' and still plots."""
+    import shutil
+
+    seq = tmp_path / "still"
+    shutil.copytree(seqs["full"], seq)
+    rep = json.loads((seq / "report.json").read_text())
+    rep["edits"][0]["realised_fraction"] = None
+    (seq / "report.json").write_text(json.dumps(rep))
+    rc, out, err = run("report", seq, "--plot", tmp_path / "r.png")
+    assert rc == 0, err
+    head, row = out.splitlines()[1].split(), out.splitlines()[3].split()
+    assert "realised%" not in head and len(row) == len(head)           # the only edit has none: no column
+    assert (tmp_path / "r.png").is_file()
+    rep["edits"][0]["volume_change"] = None                             # a number that is never null
+    (seq / "report.json").write_text(json.dumps(rep))
+    rc, _, err = run("report", seq)
+    refused(rc, err, "report.json", "edits[0].volume_change")
+
+
 def test_info_of_an_edited_sequence_names_its_edits(seqs):
     for name, line in (("keyframe", "edits: 2 (keyframe mode;"), ("full", "edits: 1 (full mode;")):
         rc, out, err = run("info", seqs[name])

@@ -585,6 +585,7 @@ def solve(model, prep: Prepared, fin: Finalized, on_preview=None, stale=lambda: 
     """
     if fin.edit.kind == "velocity":
         return solve_velocity(model, prep, fin, stale)
+    from liquidctl.edit import empty_target
     from liquidctl.keyframe import edit_keyframe, solve_controls, warp
 
     params = fin.edit.params
@@ -608,7 +609,7 @@ def solve(model, prep: Prepared, fin: Finalized, on_preview=None, stale=lambda: 
     rep = lm.as_dict()
     ok = bool(torch.isfinite(theta).all()) and rep["objective_after"] < rep["objective_before"] * (1 - 1e-6)
     if not ok:
-        rep["status"] = "failed: the solve did not reduce the objective"
+        rep["status"] = f"failed: {empty_target(fin.edit, prep.frame) or 'the solve did not reduce the objective'}"
         return SolveOutcome(fin.obj, None, rep, None, fin.lifted)
     if stale():
         return None

@@ -42,8 +42,6 @@ def controls_for(edit: Edit, model, frame, index: int, source: str) -> list[ctl.
 
     h = model.grid.dx
     w = f"edits[{index}]"
-    if edit.kind != "drag":
-        check_target(edit, model, frame, w, source)
     try:
         if edit.kind == "patch":
             V, F = load_patch(edit.mesh, np.array(edit.transform, dtype=np.float64), h)
@@ -56,7 +54,7 @@ def controls_for(edit: Edit, model, frame, index: int, source: str) -> list[ctl.
                                     edit.params.width, edit.params.depth_alpha, scene=scene)]
             return [ctl.drag(*lift_drag(cam, edit.source, edit.dest, model, frame, scene=scene))]
     except LiftError as e:
-        raise SessionError(source, f"{w}.{e.field}", e.message) from None
+        raise SessionError(source, f"{w}.{e.field}", empty_target(edit, frame) or e.message) from None
     except PatchError as e:
         raise SessionError(source, f"{w}.mesh", e.message) from None
     if edit.kind == "stroke":
@@ -74,12 +72,12 @@ def controls_for(edit: Edit, model, frame, index: int, source: str) -> list[ctl.
 DRAG_REACH = 2.0
 
 
-def check_target(edit: Edit, model, frame, w: str, source: str) -> None:
-    """Refuse a stroke or patch whose target subset (§4) of the preprocessed keyframe is empty: its
-    controls would have nothing to pull (the solve starts from distances of no liquid and cannot reduce
+def empty_target(edit: Edit, frame) -> str | None:
+    """Why a stroke or patch has nothing to pull, or None: its target subset (§4) of the preprocessed
+    keyframe ``frame`` is empty (its solve then starts from distances to no liquid and cannot reduce
     them), most often because the opening took the whole keyframe out of the main body."""
-    if bool(frame.subsets[edit.target].any()):
-        return
+    if edit.kind == "drag" or bool(frame.subsets[edit.target].any()):
+        return None
     p = edit.params
     cells = f"{p.open_cells:g} cells" + (f" of the {p.design_resolution}-cell design grid" if p.design_resolution else "")
     if not bool(frame.main.any()):
@@ -87,7 +85,7 @@ def check_target(edit: Edit, model, frame, w: str, source: str) -> None:
                f"that); lower params.open_cells" + (" or raise params.design_resolution" if p.design_resolution else ""))
     else:
         why = f"its main body (the opening of {cells}) has no {edit.target.replace('_', ' ')} particles"
-    raise SessionError(source, f"{w}.target", f"frame {edit.frame} has no {edit.target} to edit: {why}")
+    return f"frame {edit.frame} has no {edit.target} to edit: {why}"
 
 
 def apply_edit(model, x: torch.Tensor, edit: Edit, index: int = 0, source: str = "<session>"):
@@ -110,7 +108,8 @@ def apply_edit(model, x: torch.Tensor, edit: Edit, index: int = 0, source: str =
     if edit.solution is None:
         ok = (torch.isfinite(res.x).all() and rep["objective_after"] < rep["objective_before"] * (1 - 1e-6))
         if not ok:
-            rep["status"] = "failed: the solve did not reduce the objective; keyframe left unedited"
+            why = empty_target(edit, frame) or "the solve did not reduce the objective"
+            rep["status"] = f"failed: {why}; keyframe left unedited"
             return x, rep, None
         solution = {"theta": res.theta.tolist(), "report": {k: rep[k] for k in
                     ("iterations", "objective_before", "objective_after", "gradient_norm", "status")}}
@@ -396,8 +395,9 @@ def edit_sequence(seq: Sequence, session: Session, out: Path, mode: str = "full"
                 progress("edit", rep)
         failed = [r["edit"] for r in reports if str(r.get("status", "")).startswith("failed")]
         if require_success and reports and len(failed) == len(reports):
+            first = next(r for r in reports if r["edit"] == failed[0])["status"].removeprefix("failed: ")
             raise SessionError(session.source, ", ".join(f"edits[{i}]" for i in failed),
-                               "every edit failed (the solve did not reduce the objective); nothing written")
+                               f"every edit failed (edits[{failed[0]}]: {first}); nothing written")
         for k in range(n):
             if k not in frames.replaced:
                 seq.read_frame(k)          # refuse to pass on a torn parent frame

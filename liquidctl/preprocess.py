@@ -145,6 +145,8 @@ def downsample(model: Model, x: torch.Tensor, phi: torch.Tensor, factor: int = 2
     axes = [(torch.arange(n, dtype=x.dtype, device=x.device) + 0.5) * H for n in shape]
     cand = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, grid.dim)
     cand = cand[sample_cells(grid, phi, cand) < 0]
+    if not len(cand):                    # no liquid in phi (an opening can take it all)
+        return cand
     # moments of the originals on the coarse lattice (sample points at coarse cell centres)
     st = stencil(x, H, shape, [0.5] * grid.dim)
     W = splat(st, None)

@@ -90,6 +90,11 @@ class Session:
         atomic_write_json(Path(path), self.to_json())
 
 
+def _domain(size) -> str:
+    """The domain [0, size] (m) as a message shows it: ``[0, 2] x [0, 1] m``."""
+    return " x ".join(f"[0, {float(c):g}]" for c in size) + " m"
+
+
 def _points(src, where, value, dim, model: Model | None, min_count: int, check_solids: bool = True):
     if not isinstance(value, list) or len(value) < min_count:
         raise SessionError(src, where, f"needs at least {min_count} point(s) of {dim} coordinates")
@@ -103,7 +108,7 @@ def _points(src, where, value, dim, model: Model | None, min_count: int, check_s
         out = ((pts < 0) | (pts > size)).any(dim=1)
         if bool(out.any()):
             i = int(out.nonzero()[0])
-            raise SessionError(src, f"{where}[{i}]", f"{value[i]} is outside the domain [0, {list(model.grid.size)}]")
+            raise SessionError(src, f"{where}[{i}]", f"{value[i]} is outside the domain {_domain(model.grid.size)}")
         inside = model.solids.obstacles_sdf(pts) < 0
         if check_solids and bool(inside.any()):
             i = int(inside.nonzero()[0])
@@ -201,11 +206,11 @@ def parse_session(obj, source: str = "<session>", model: Model | None = None, n_
     src = source
     if not isinstance(obj, dict):
         raise SessionError(src, "session", "must be a JSON object")
+    unknown = sorted(set(obj) - {"version", "edits"})
+    if unknown:                                        # first: a misspelt "version" is what to fix
+        raise SessionError(src, unknown[0], "unknown key; a session has version and edits")
     if obj.get("version") != 1:
         raise SessionError(src, "version", f"must be 1, got {obj.get('version')!r}")
-    unknown = sorted(set(obj) - {"version", "edits"})
-    if unknown:
-        raise SessionError(src, unknown[0], "unknown key; a session has version and edits")
     edits_raw = obj.get("edits")
     if not isinstance(edits_raw, list) or not edits_raw:
         raise SessionError(src, "edits", "must be a non-empty list")
@@ -399,7 +404,7 @@ def _check_patch_placement(src, w, path: Path, T: list, model: Model) -> None:
     if out.any():
         i = int(np.argmax(out))
         raise SessionError(src, f"{w}.transform", f"places vertex {i} of {path.name} at "
-                           f"{np.round(W[i], 4).tolist()}, outside the domain [0, {size.tolist()}]")
+                           f"{np.round(W[i], 4).tolist()}, outside the domain {_domain(size)}")
     if len(F):
         tri = W[F]
         area = float(np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum() / 2)

@@ -90,21 +90,25 @@ BAD = {
     "restore text": ({**STROKE, "params": {"restore": "5"}}, "edits[0].params.restore"),
     "restore_tol zero": ({**STROKE, "params": {"restore": 3, "restore_tol": 0}}, "edits[0].params.restore_tol"),
     "restore_tol nan": ({**STROKE, "params": {"restore_tol": float("nan")}}, "edits[0].params.restore_tol"),
-    # the opening leaves no main body: a solve would start from distances to no liquid
-    "opening takes all": ({**STROKE, "params": {"open_cells": 32}}, "edits[0].target"),
-    "opening on the design grid": ({**STROKE, "params": {"design_resolution": 8}}, "edits[0].target"),
+    "misspelt version": ('{"verison": 1, "edits": [{"frame": 1, "kind": "drag", "from": [0.2, 0.38], '
+                         '"to": [0.22, 0.46]}]}', "verison"),
 }
 
 
 def test_an_opening_that_takes_all_the_liquid_says_what_to_change(tank_seq, tmp_path):
     """On an 8-cell design grid the default opening (3 of its cells) removes the tank's 0.4 m of water: the
-    refusal names the opening and both parameters that bring the liquid back."""
-    sess = write(tmp_path, {"version": 1, "edits": [{**STROKE, "params": {"design_resolution": 8}}]})
-    rc, _, err = cli("edit", tank_seq, sess, "--out", tmp_path / "o", "--keyframe-only")
-    assert rc == 2 and "removes all its liquid" in err and "8-cell design grid" in err, err
-    assert "lower params.open_cells or raise params.design_resolution" in err
+    edit fails saying so and naming both parameters that bring the liquid back, and the others go on."""
+    sess = write(tmp_path, {"version": 1, "edits": [{**STROKE, "params": {"design_resolution": 8}}, DRAG]})
+    rc, out, err = cli("edit", tank_seq, sess, "--out", tmp_path / "o", "--keyframe-only")
+    assert rc == 0 and "1 failed: edits[0]" in out, err
+    line = next(ln for ln in out.splitlines() if ln.startswith("edit 0 "))
+    assert "has no free_surface to edit" in line and "removes all its liquid" in line and "8-cell design grid" in line
+    assert "lower params.open_cells or raise params.design_resolution" in line
+    sess = write(tmp_path, {"version": 1, "edits": [{**STROKE, "params": {"open_cells": 32}}]})
+    rc, _, err = cli("edit", tank_seq, sess, "--out", tmp_path / "o2", "--keyframe-only")
+    assert rc == 2 and "every edit failed" in err and "params.open_cells = 32 cells removes all" in err, err
     sess = write(tmp_path, {"version": 1, "edits": [{**STROKE, "params": {"design_resolution": 16}}]})
-    rc, _, err = cli("edit", tank_seq, sess, "--out", tmp_path / "o", "--keyframe-only")
+    rc, _, err = cli("edit", tank_seq, sess, "--out", tmp_path / "o3", "--keyframe-only")
     assert rc == 0, err                                                  # twice the cells: the water is back
 
 
@@ -142,6 +146,7 @@ def test_failed_solve_is_reported_and_frame_left_alone(tmp_path):
                                                      "points": [[0.3, 0.5], [0.7, 0.5]]}]})
     rc, stdout, err = cli("edit", out, sess, "--out", tmp_path / "o", "--keyframe-only")
     assert rc == 2 and "edits[0]" in err and "every edit failed" in err, err     # nothing succeeded: nothing written
+    assert "has no medial to edit" in err                                          # and why
     assert not (tmp_path / "o").exists()
     sess = write(tmp_path, {"version": 1, "edits": [
         {"frame": 1, "kind": "stroke", "target": "medial", "points": [[0.3, 0.5], [0.7, 0.5]]},

@@ -156,6 +156,18 @@ def test_the_editors_opening_is_the_edits_open_cells(tmp_path, compute, one_thre
     assert solution["theta"] == out.solution["theta"]
 
 
+def test_a_design_grid_the_opening_empties_says_so(tank, compute):
+    """On a 6-cell design grid the default opening (3 of its cells, half the tank) leaves no main body: the
+    solve fails and its status says why and what to change, as ``liquidctl edit``'s report does."""
+    e = stroke(tank)
+    e.params["design_resolution"] = 6
+    compute.latest((e.id, e.revision))
+    out, _, view = compute.solve((e.id, e.revision), str(tank), 3, e)
+    assert out.solution is None and view is None
+    assert out.report["status"].startswith("failed: frame 2 has no free_surface to edit")
+    assert "lower params.open_cells or raise params.design_resolution" in out.report["status"]
+
+
 def test_a_superseded_solve_answers_none_and_the_next_one_runs(tank, compute):
     e = stroke(tank)
     compute.latest(("another edit", 1))

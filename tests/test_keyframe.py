@@ -361,6 +361,13 @@ def test_downsample_keeps_the_shape(tank2d):
     assert float(y[:, 1].max()) > 0.4 - H and float(y[:, 1].min()) < H
 
 
+def test_downsample_of_no_liquid_is_empty(tank2d):
+    """An opening can take all the liquid out of phi (a design grid too coarse for it): no candidates."""
+    sc, m, x, fr = tank2d
+    y = downsample(m, x, torch.ones_like(fr.phi), factor=2)
+    assert y.shape == (0, 2) and y.dtype == x.dtype
+
+
 def test_mean_spacing_exact_on_a_lattice_and_subsampled_estimate():
     # a cubic lattice of spacing 0.1: every nearest neighbour is 0.1 away
     g = torch.stack(torch.meshgrid(*[torch.arange(20, dtype=torch.float64) * 0.1] * 3, indexing="ij"), -1).reshape(-1, 3)

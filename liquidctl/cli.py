@@ -452,6 +452,9 @@ def cmd_edit(args) -> int:
             solve = (f"{rep.get('status')}, {rep.get('iterations', 0)} iterations, objective "
                      f"{rep.get('objective_before', 0):.4g} -> {rep.get('objective_after', 0):.4g}, "
                      f"solve {rep.get('solve_ms', 0):.0f} ms")
+        if rep.get("design_grid"):
+            solve += f" on the {rep['design_grid']} design grid" + (
+                f" ({rep['design_particles']} particles)" if "design_particles" in rep else "")
         print(f"edit {rep['edit']} (frame {rep['frame']}, {rep['kind']}): {solve}, "
               f"warp {rep['warp_ms']:.0f} ms, volume change {100 * rep['volume_change']:+.2f}%{extra}", flush=True)
 

@@ -192,4 +192,6 @@ def edit_keyframe(model: Model, x: torch.Tensor, controls: list[Control], params
     report = dict(solve, warp_ms=warp_ms, volume_change=dv,
                   levelset_volume_change=(v1 - v0) / v0, spacing_change=(s1 - s0) / s0,
                   max_displacement=float((x_new - x).norm(dim=1).max()) if x.shape[0] else 0.0)
+    if design is not model:
+        report["design_grid"] = "x".join(str(n) for n in design.grid.shape)
     return KeyframeResult(x_new, theta, report)

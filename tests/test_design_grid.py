@@ -93,6 +93,8 @@ def test_a_design_grid_edit_replays_bit_for_bit(tank_seq, tmp_path):  # noqa: F8
     assert rc == 0, err
     saved = json.loads((tmp_path / "ed" / "session.json").read_text())["edits"][0]
     assert saved["params"]["design_resolution"] == 16 and len(saved["solution"]["theta"]) > 0
+    rep = json.loads((tmp_path / "ed" / "report.json").read_text())["edits"][0]
+    assert rep["design_grid"] == "16x16" and f"on the 16x16 design grid ({rep['design_particles']} particles)" in out
     rc, out, err = cli("edit", tank_seq, tmp_path / "ed" / "session.json", "--out", tmp_path / "re", "--keyframe-only")
     assert rc == 0 and "replayed from its stored solution" in out, err
     a, b = Sequence.open(tmp_path / "ed"), Sequence.open(tmp_path / "re")

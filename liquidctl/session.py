@@ -273,9 +273,10 @@ def parse_session(obj, source: str = "<session>", model: Model | None = None, n_
                 length = float((p[1:] - p[:-1]).norm(dim=1).sum())
                 if length <= 0:
                     raise SessionError(src, f"{w}.points", "the stroke has zero length")
-                _stroke_memory(src, f"{w}.points", length / model.grid.dx + len(edit.points))
+                _stroke_memory(src, f"{w}.points", length / _design_dx(model, edit.params) + len(edit.points))
             if dim is not None and edit.pixels is not None:
-                _stroke_memory(src, f"{w}.pixels", _lifted_cells(edit.camera, edit.pixels, model) * edit.params.width)
+                _stroke_memory(src, f"{w}.pixels", _lifted_cells(edit.camera, edit.pixels, model, edit.params)
+                               * edit.params.width)
         elif kind == "velocity":
             _velocity_edit(src, w, e, edit, d, posed, fps)
         elif kind == "drag":
@@ -309,7 +310,7 @@ def parse_session(obj, source: str = "<session>", model: Model | None = None, n_
                 raise SessionError(src, f"{w}.transform", "must be a 4x4 matrix of finite numbers")
             edit.transform = T
             if model is not None and path.is_file():
-                _check_patch_placement(src, w, path, T, model)
+                _check_patch_placement(src, w, path, T, model, _design_dx(model, edit.params))
             edit.target = e.get("target", "free_surface")
             if edit.target not in TARGETS:
                 raise SessionError(src, f"{w}.target", f"must be one of {', '.join(TARGETS)}")
@@ -369,9 +370,14 @@ def _stroke_memory(src, where, samples: float) -> None:
         raise SessionError(src, where, problem)
 
 
-def _lifted_cells(cam: dict, pixels: list, model: Model) -> float:
-    """Upper bound on a screen stroke's length once lifted, in cells: its pixel length at the depth
-    of the farthest domain corner (rays through neighbouring pixels diverge linearly with depth)."""
+def _design_dx(model: Model, params: EditParams) -> float:
+    """The cell size (m) of the grid an edit is designed on (liquidctl.keyframe.design_model)."""
+    return max(model.grid.size) / params.design_resolution if params.design_resolution else model.grid.dx
+
+
+def _lifted_cells(cam: dict, pixels: list, model: Model, params: EditParams) -> float:
+    """Upper bound on a screen stroke's length once lifted, in design cells: its pixel length at the
+    depth of the farthest domain corner (rays through neighbouring pixels diverge linearly with depth)."""
     import numpy as np
 
     px = np.asarray(pixels, dtype=np.float64)
@@ -380,12 +386,12 @@ def _lifted_cells(cam: dict, pixels: list, model: Model) -> float:
     corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=np.float64) * size
     depth = float(np.linalg.norm(corners - np.asarray(cam["eye"]), axis=1).max())
     focal = 0.5 * cam["height"] / math.tan(math.radians(cam["fov_deg"]) / 2)
-    return px_len * depth / focal / model.grid.dx + len(pixels)
+    return px_len * depth / focal / _design_dx(model, params) + len(pixels)
 
 
-def _check_patch_placement(src, w, path: Path, T: list, model: Model) -> None:
-    """The placed patch must lie in the domain (within a cell), as stroke points must, and its remeshed
-    vertices (about one per h² of area) must fit in memory."""
+def _check_patch_placement(src, w, path: Path, T: list, model: Model, remesh_h: float) -> None:
+    """The placed patch must lie in the domain (within a cell), as stroke points must, and its vertices
+    remeshed at the design grid's cell ``remesh_h`` (m; about one per remesh_h² of area) must fit in memory."""
     import numpy as np
 
     from sim.limits import memory_problem
@@ -408,7 +414,7 @@ def _check_patch_placement(src, w, path: Path, T: list, model: Model) -> None:
     if len(F):
         tri = W[F]
         area = float(np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum() / 2)
-        verts = 2 * area / (math.sqrt(3) / 2 * h * h) + len(V)
+        verts = 2 * area / (math.sqrt(3) / 2 * remesh_h * remesh_h) + len(V)
         problem = memory_problem(verts * 64 * 1024, f"the remeshed patch (~{verts:.3g} vertices)")
         if problem:
             raise SessionError(src, f"{w}.transform", problem)

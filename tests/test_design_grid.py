@@ -47,6 +47,23 @@ def test_the_blend_window_moves_the_centres_in_their_own_cells(design):
     assert torch.equal(moved[:, 1:], theta[:, 1:])
 
 
+def test_a_strokes_memory_is_counted_in_design_cells(monkeypatch):
+    """The stroke's control samples are one a design cell: its memory check counts those, so a stroke
+    refused on the simulation's grid fits on a coarser design grid."""
+    import sim.limits
+    from liquidctl.session import SessionError, parse_session
+
+    _, model, _ = tank(2, 32)                          # 1 m, 32 cells
+    pts = [[0.2, 0.5], [0.8, 0.5]]                     # 0.6 m: ~21 samples at 32 cells, ~12 at 16
+    monkeypatch.setattr(sim.limits, "machine_memory", lambda: 32 * 16 ** 2)
+    edit = {"frame": 0, "kind": "stroke", "target": "free_surface", "points": pts}
+    with pytest.raises(SessionError) as err:
+        parse_session({"version": 1, "edits": [edit]}, "s", model, 2)
+    assert err.value.where == "edits[0].points" and "a stroke of ~21.2 samples" in err.value.message
+    ok = parse_session({"version": 1, "edits": [{**edit, "params": {"design_resolution": 10}}]}, "s", model, 2)
+    assert ok.edits[0].params.design_resolution == 10
+
+
 def test_design_set_has_the_simulations_density_on_the_design_grid():
     """One particle per fine cell of a 2D tank at 4 a cell (64 cells) is 4 per cell of the 32-cell design grid."""
     _, model, x = tank(2, 64)

@@ -20,6 +20,7 @@ import torch
 
 from sim.flip import State, advance_to
 from sim.sequence import Sequence, SequenceError, atomic_write_json, frame_name
+from sim.transfer import sample_cells
 
 from . import controls as ctl
 from .guided import RESTORE_TOL, RESTORE_VELOCITY_TOL, levelset, restore_window, resimulate_window
@@ -58,7 +59,16 @@ def controls_for(edit: Edit, model, frame, index: int, source: str) -> list[ctl.
     except PatchError as e:
         raise SessionError(source, f"{w}.mesh", e.message) from None
     if edit.kind == "stroke":
-        return [ctl.stroke(torch.tensor(edit.points, dtype=torch.float64) / h, edit.target)]
+        pts = torch.tensor(edit.points, dtype=torch.float64)
+        dist = frame.distance[edit.target]
+        near = float(sample_cells(model.grid, dist, pts.to(dist.device, dist.dtype)).min())
+        if near > STROKE_REACH and not empty_target(edit, frame):
+            # out of every basis' reach the solve lowers E a little and moves nothing (as a screen stroke's
+            # rays that pass no nearer than this are refused: liquidctl.lift)
+            raise SessionError(source, f"{w}.points", f"the stroke lies {near:.3g} cells from the nearest "
+                               f"{edit.target.replace('_', ' ')} liquid of frame {edit.frame} (at most "
+                               f"{STROKE_REACH:g}); draw it on or next to the liquid")
+        return [ctl.stroke(pts / h, edit.target)]
     start = torch.tensor(edit.source, dtype=torch.float64)
     near = float((frame.x.double() - start.to(frame.x.device)).norm(dim=1).min()) / h if frame.x.shape[0] else float("inf")
     if near > DRAG_REACH:
@@ -70,6 +80,9 @@ def controls_for(edit: Edit, model, frame, index: int, source: str) -> list[ctl.
 
 #: cells from the nearest particle a world-point drag may start (its ``from`` is on the liquid)
 DRAG_REACH = 2.0
+#: cells from its target liquid within which some point of a world-point stroke must lie (a screen
+#: stroke's rays must pass as near: liquidctl.lift.lift_curve's ``reach``)
+STROKE_REACH = 8.0
 
 
 def empty_target(edit: Edit, frame) -> str | None:

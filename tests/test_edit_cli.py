@@ -90,6 +90,8 @@ BAD = {
     "restore text": ({**STROKE, "params": {"restore": "5"}}, "edits[0].params.restore"),
     "restore_tol zero": ({**STROKE, "params": {"restore": 3, "restore_tol": 0}}, "edits[0].params.restore_tol"),
     "restore_tol nan": ({**STROKE, "params": {"restore_tol": float("nan")}}, "edits[0].params.restore_tol"),
+    # 0.55 m (17 cells) above the water: out of every basis' reach, as a screen stroke's rays would be
+    "stroke in the air": ({**STROKE, "points": [[0.3, 0.95], [0.5, 0.97]]}, "edits[0].points"),
     "misspelt version": ('{"verison": 1, "edits": [{"frame": 1, "kind": "drag", "from": [0.2, 0.38], '
                          '"to": [0.22, 0.46]}]}', "verison"),
 }

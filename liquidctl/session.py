@@ -162,7 +162,8 @@ def _pixels(src, where, value, cam: dict, min_count: int) -> list:
     return value
 
 
-def parse_params(src, where, raw) -> EditParams:
+def parse_params(src, where, raw, kind: str | None = None) -> EditParams:
+    """An edit's ``params`` object; an unknown name is refused listing the ones an edit of ``kind`` takes."""
     if raw is None:
         return EditParams()
     if not isinstance(raw, dict):
@@ -171,7 +172,8 @@ def parse_params(src, where, raw) -> EditParams:
     values = {}
     for k, v in raw.items():
         if k not in known:
-            raise SessionError(src, f"{where}.{k}", f"unknown parameter; known: {', '.join(sorted(known))}")
+            takes = VELOCITY_PARAMS if kind == "velocity" else known - {"radius"} if kind else known
+            raise SessionError(src, f"{where}.{k}", f"unknown parameter; known: {', '.join(sorted(takes))}")
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise SessionError(src, f"{where}.{k}", f"must be a finite number, got {v!r}")
         lo, hi, closed = RANGES.get(k, (0.0, 1e6, True))
@@ -233,7 +235,7 @@ def parse_session(obj, source: str = "<session>", model: Model | None = None, n_
         if unknown:
             raise SessionError(src, f"{w}.{unknown[0]}", f"unknown field of a {kind} edit; known: "
                                f"{', '.join(sorted(known_keys))}")
-        params = parse_params(src, f"{w}.params", e.get("params"))
+        params = parse_params(src, f"{w}.params", e.get("params"), kind)
         if isinstance(e.get("params"), dict):
             for k in e["params"]:
                 if kind == "velocity" and k not in VELOCITY_PARAMS:
@@ -321,7 +323,7 @@ def parse_session(obj, source: str = "<session>", model: Model | None = None, n_
                 raise SessionError(src, f"{w}.solution.theta", "must be a list of basis parameter rows")
             _check_theta(src, f"{w}.solution.theta", th, dim)
             if "params" in sol:     # replay with exactly the parameters the solve used
-                edit.params = parse_params(src, f"{w}.solution.params", sol["params"])
+                edit.params = parse_params(src, f"{w}.solution.params", sol["params"], kind)
                 if model is not None and edit.params.design_resolution:
                     check_design_grid(src, f"{w}.solution.params.design_resolution", edit.params, model)
             edit.solution = {k: v for k, v in sol.items() if k != "params"}

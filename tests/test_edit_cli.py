@@ -97,6 +97,13 @@ BAD = {
 }
 
 
+def test_a_misspelt_parameter_lists_those_the_edit_takes(tank_seq, tmp_path):
+    sess = write(tmp_path, {"version": 1, "edits": [{**STROKE, "params": {"open_cell": 1}}]})
+    rc, _, err = cli("edit", tank_seq, sess, "--out", tmp_path / "o", "--keyframe-only")
+    assert rc == 2 and "edits[0].params.open_cell: unknown parameter" in err and "open_cells" in err, err
+    assert "radius" not in err                                        # a velocity edit's, refused on a stroke
+
+
 def test_an_opening_that_takes_all_the_liquid_says_what_to_change(tank_seq, tmp_path):
     """On an 8-cell design grid the default opening (3 of its cells) removes the tank's 0.4 m of water: the
     edit fails saying so and naming both parameters that bring the liquid back, and the others go on."""

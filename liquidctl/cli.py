@@ -62,7 +62,7 @@ def cmd_simulate(args) -> int:
 
     from sim.scene import load_scene
 
-    from .simulate import simulate
+    from .simulate import check_resume, simulate
 
     if args.resolution is not None and args.resolution < 2:
         raise InputError(f"--resolution: must be >= 2, got {args.resolution}")
@@ -78,6 +78,8 @@ def cmd_simulate(args) -> int:
     check_out(args.out)
     if not resuming:                         # refused before the scene's summary, not after it
         Sequence.check_new(args.out)
+    else:
+        check_resume(scene, Path(args.out))
     from sim.scene import seed_particles
     n = seed_particles(scene).x.shape[0]
     print(f"{scene.name}: {scene.dim}D grid {'x'.join(map(str, scene.shape))} "

@@ -35,6 +35,22 @@ def scene_difference(a: dict, b: dict) -> str:
     return "grid shape differs"
 
 
+def check_resume(scene: Scene, out: Path) -> Sequence:
+    """The sequence at ``out`` if ``scene`` may resume it (the same scene and grid, at least the frames
+    written); raises SequenceError naming what differs."""
+    seq = Sequence.open(out)
+    m = seq.manifest
+    if _without_frames(m["scene"]) != _without_frames(scene.raw) or m["grid_shape"] != list(scene.shape):
+        raise SequenceError(out, "scene", "the sequence was made from a different scene; cannot resume it "
+                                          f"({scene_difference(m['scene'], scene.raw)})")
+    start = seq.frames_written
+    if scene.frames < start:
+        raise SequenceError(out, "frames", f"the sequence has {start} frames written; {scene.frames} "
+                                           f"frames would drop the last {start - scene.frames} (nothing changed; "
+                                           "simulate a shorter run into a new --out)")
+    return seq
+
+
 def simulate(scene: Scene, out: Path, device: str = "cpu", resume: bool = False, progress=None) -> Sequence:
     """Simulate ``scene.frames`` frames (frame 0 is the seeded initial state) into ``out``.
 
@@ -49,16 +65,9 @@ def simulate(scene: Scene, out: Path, device: str = "cpu", resume: bool = False,
     model = scene.model(device)
     if resume and (out / "manifest.json").exists():
         _remove_torn_temporaries(out)
-        seq = Sequence.open(out)
+        seq = check_resume(scene, out)
         m = seq.manifest
-        if _without_frames(m["scene"]) != _without_frames(scene.raw) or m["grid_shape"] != list(scene.shape):
-            raise SequenceError(out, "scene", "the sequence was made from a different scene; cannot resume it "
-                                              f"({scene_difference(m['scene'], scene.raw)})")
         start = seq.frames_written
-        if scene.frames < start:
-            raise SequenceError(out, "frames", f"the sequence has {start} frames written; {scene.frames} "
-                                               f"frames would drop the last {start - scene.frames} (nothing changed; "
-                                               "simulate a shorter run into a new --out)")
         if start == 0:
             state = seed_particles(scene, device)
         else:

@@ -105,8 +105,9 @@ def test_resume_after_interruption_gives_identical_frames(tmp_path):
     assert part.frames_written == 4 and not part.manifest["complete"]
     with pytest.raises(Exception, match="incomplete"):
         Sequence.open(tmp_path / "part", require_complete=True)
-    rc, _, err = cli("simulate", "dam2d", "--resolution", "20", "--frames", "6", "--out", tmp_path / "part", "--resume")
+    rc, out, err = cli("simulate", "dam2d", "--resolution", "20", "--frames", "6", "--out", tmp_path / "part", "--resume")
     assert rc == 2 and "different scene" in err and "resolution: the sequence has 24, this run asks for 20" in err
+    assert out == ""                                             # refused before the scene's summary line
     rc, out, err = cli("simulate", "dam2d", "--resolution", "24", "--frames", "6", "--out", tmp_path / "part", "--resume")
     assert rc == 0, err
     assert "resumed at frame 4; 2 simulated" in out

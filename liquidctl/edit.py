@@ -92,10 +92,11 @@ def empty_target(edit: Edit, frame) -> str | None:
     if edit.kind == "drag" or bool(frame.subsets[edit.target].any()):
         return None
     p = edit.params
-    cells = f"{p.open_cells:g} cells" + (f" of the {p.design_resolution}-cell design grid" if p.design_resolution else "")
+    grid = f" of the {p.design_resolution}-cell design grid" if p.design_resolution else ""
+    cells = f"{p.open_cells:g} cells{grid}"
     if not bool(frame.main.any()):
         why = (f"the opening of params.open_cells = {cells} removes all its liquid (thinner than about twice "
-               f"that); lower params.open_cells" + (" or raise params.design_resolution" if p.design_resolution else ""))
+               "that); lower params.open_cells" + (" or raise params.design_resolution" if grid else ""))
     else:
         why = f"its main body (the opening of {cells}) has no {edit.target.replace('_', ' ')} particles"
     return f"frame {edit.frame} has no {edit.target} to edit: {why}"

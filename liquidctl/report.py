@@ -39,7 +39,8 @@ def _is_num(v) -> bool:
 
 def load_report(path) -> tuple[Sequence, dict]:
     """The sequence at ``path`` and its checked ``report.json``: {"mode", "edits": [dict, …]} with every
-    number field (when present) a finite number (or null where the edit writes one) and ``objective_history`` a list of them."""
+    number field (when present) a finite number (or null where the edit writes one, :data:`NULLABLE`) and
+    ``objective_history`` a list of them."""
     seq = Sequence.open(path)
     rpath = seq.path / "report.json"
     if not rpath.is_file():

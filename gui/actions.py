@@ -151,9 +151,7 @@ def new_out(work_dir, stem: str) -> Path:
 
 # ----------------------------------------------------------------------------- camera
 def camera_dict(cam: Camera) -> dict:
-    return {"eye": [float(c) for c in cam.eye], "target": [float(c) for c in cam.target],
-            "up": [float(c) for c in cam.up], "fov_deg": float(cam.fov_deg),
-            "width": int(cam.width), "height": int(cam.height)}
+    return cam.to_json()
 
 
 def camera_from_view(model_matrix, projection, width: int, height: int, centre) -> Camera:

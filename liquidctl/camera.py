@@ -36,6 +36,12 @@ class Camera:
     width: int = 960
     height: int = 540
 
+    def to_json(self) -> dict:
+        """The camera object of a session's screen edits and of ``render --camera`` (docs/formats.md)."""
+        return {"eye": [float(c) for c in self.eye], "target": [float(c) for c in self.target],
+                "up": [float(c) for c in self.up], "fov_deg": float(self.fov_deg),
+                "width": int(self.width), "height": int(self.height)}
+
     def basis(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Orthonormal camera frame ``(right, true_up, forward)``, each (3,)."""
         eye = np.asarray(self.eye, dtype=np.float64)

@@ -113,11 +113,14 @@ def cmd_simulate(args) -> int:
 def cmd_info(args) -> int:
     if _is_levelset_dir(args.seq):
         return cmd_info_levelset(args)
+    import json
+
+    from .camera import default_camera
     from .simulate import sequence_model
 
     seq = Sequence.open(args.seq)
     m = seq.manifest
-    sequence_model(seq)                              # the scene it names must be valid and match the grid
+    scene, _ = sequence_model(seq)                   # the scene it names must be valid and match the grid
     missing = seq.missing_frames()
     if missing:
         raise SequenceError(seq.path / "frames" / frame_name(missing[0]), "frame",
@@ -142,6 +145,9 @@ def cmd_info(args) -> int:
         its = [i for s in stats if isinstance(s.get("pressure_iterations"), list)
                for i in s["pressure_iterations"] if number(i)]
         print(f"simulation: {spf:.2f} s/frame, pressure iterations mean {sum(its) / max(len(its), 1):.1f}")
+    if m["dim"] == 3:                # what a hand-written screen stroke needs (docs/formats.md)
+        print("camera (render's default; a session's screen edits take it): "
+              + json.dumps(default_camera(3, scene.size).to_json()))
     return 0
 
 

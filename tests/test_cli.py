@@ -38,7 +38,30 @@ def test_simulate_info_round_trip(tmp_path):
     f = seq.read_frame(3)
     assert f["x"].dtype == np.float32 and f["x"].shape[1] == 2 and f["v"].shape == f["x"].shape
     rc, stdout, _ = cli("info", out)
-    assert rc == 0 and "4/4 frames" in stdout
+    assert rc == 0 and "4/4 frames" in stdout and "camera" not in stdout     # 2D is drawn straight on
+
+
+def test_info_of_a_3d_sequence_gives_the_default_camera_a_screen_stroke_takes(tmp_path):
+    """The camera line is render's default as JSON: render --camera with it draws the same image, and a
+    session takes it for a screen stroke."""
+    from liquidctl.camera import default_camera
+    from liquidctl.session import parse_session
+    from liquidctl.simulate import sequence_model
+
+    out = tmp_path / "t3"
+    simulate(load_scene("tank3d").with_resolution(12).with_frames(1), out)
+    rc, stdout, err = cli("info", out)
+    line = next(ln for ln in stdout.splitlines() if ln.startswith("camera"))
+    cam = json.loads(line[line.index("{"):])
+    assert rc == 0 and cam == default_camera(3, (1.0, 1.0, 1.0)).to_json(), err
+    for name, extra in (("default", []), ("given", ["--camera", json.dumps(cam)])):
+        rc, _, err = cli("render", out, "--frames", "0", "--width", "160", "--height", "90",
+                         "--out", tmp_path / f"{name}.png", *extra)
+        assert rc == 0, err
+    assert (tmp_path / "default.png").read_bytes() == (tmp_path / "given.png").read_bytes()
+    stroke = {"frame": 0, "kind": "stroke", "target": "free_surface", "camera": cam,
+              "pixels": [[300, 300], [500, 280], [700, 300]]}
+    assert parse_session({"version": 1, "edits": [stroke]}, "s", sequence_model(Sequence.open(out))[1], 1).edits[0].camera
 
 
 BAD_SCENES = {

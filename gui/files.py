@@ -11,6 +11,8 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from liquidctl.keyframe import EditParams, design_dx
+
 from . import actions as act
 from . import state as S
 
@@ -65,7 +67,9 @@ class Files:
         if st.dim != 3:
             return self._after(S.refuse(st, "Mesh patches are for 3D scenes"))
         cam, view = self.camera(), self.view(st.sequence, st.frame)
-        size, dx = st.size, act.project(st.root).model.grid.dx
+        # the first scale in the cells the patch is remeshed in: the design grid's when there is one
+        size, dx = st.size, design_dx(act.project(st.root).model, EditParams(
+            design_resolution=int(st.params.get("design_resolution", 0))))
 
         def job():
             try:

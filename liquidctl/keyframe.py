@@ -60,6 +60,12 @@ SCALING = "max"
 REFERENCE_PLATEAU = 2e-3
 
 
+def design_dx(model: Model, params: EditParams) -> float:
+    """The cell size (m) of the grid an edit is designed on (:func:`design_model`)."""
+    R = params.design_resolution
+    return max(model.grid.size) / R if R else model.grid.dx
+
+
 def design_model(model: Model, params: EditParams) -> Model:
     """The model on the grid the keyframe is designed on: ``params.design_resolution`` cells along the
     domain's longest axis, the simulation's own grid when 0.
@@ -68,10 +74,9 @@ def design_model(model: Model, params: EditParams) -> Model:
     downsampled data): the bases, the opening of §4, the solid ramp and every other length in cells
     are then in that grid's cells, so a session authored on a coarse simulation reaches as far, and
     resolves as much, at a finer one. Same solids, pose and domain; θ is in the design grid's cells."""
-    R = params.design_resolution
-    if not R:
+    if not params.design_resolution:
         return model
-    dx = max(model.grid.size) / R
+    dx = design_dx(model, params)
     # covering the whole domain (rounded down, the last design cells would stop short of a wall)
     return replace(model, grid=Grid(tuple(max(2, math.ceil(s / dx - 1e-6)) for s in model.grid.size), dx))
 

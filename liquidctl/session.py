@@ -17,7 +17,7 @@ from sim.flip import Model
 from sim.scene import MIN_CELLS
 
 from .errors import SessionError
-from .keyframe import EditParams, design_model
+from .keyframe import EditParams, design_dx, design_model
 
 TARGETS = ("free_surface", "boundary", "medial")
 KINDS = ("stroke", "drag", "patch", "velocity")
@@ -275,7 +275,7 @@ def parse_session(obj, source: str = "<session>", model: Model | None = None, n_
                 length = float((p[1:] - p[:-1]).norm(dim=1).sum())
                 if length <= 0:
                     raise SessionError(src, f"{w}.points", "the stroke has zero length")
-                _stroke_memory(src, f"{w}.points", length / _design_dx(model, edit.params) + len(edit.points))
+                _stroke_memory(src, f"{w}.points", length / design_dx(model, edit.params) + len(edit.points))
             if dim is not None and edit.pixels is not None:
                 _stroke_memory(src, f"{w}.pixels", _lifted_cells(edit.camera, edit.pixels, model, edit.params)
                                * edit.params.width)
@@ -312,7 +312,7 @@ def parse_session(obj, source: str = "<session>", model: Model | None = None, n_
                 raise SessionError(src, f"{w}.transform", "must be a 4x4 matrix of finite numbers")
             edit.transform = T
             if model is not None and path.is_file():
-                _check_patch_placement(src, w, path, T, model, _design_dx(model, edit.params))
+                _check_patch_placement(src, w, path, T, model, design_dx(model, edit.params))
             edit.target = e.get("target", "free_surface")
             if edit.target not in TARGETS:
                 raise SessionError(src, f"{w}.target", f"must be one of {', '.join(TARGETS)}")
@@ -372,11 +372,6 @@ def _stroke_memory(src, where, samples: float) -> None:
         raise SessionError(src, where, problem)
 
 
-def _design_dx(model: Model, params: EditParams) -> float:
-    """The cell size (m) of the grid an edit is designed on (liquidctl.keyframe.design_model)."""
-    return max(model.grid.size) / params.design_resolution if params.design_resolution else model.grid.dx
-
-
 def _lifted_cells(cam: dict, pixels: list, model: Model, params: EditParams) -> float:
     """Upper bound on a screen stroke's length once lifted, in design cells: its pixel length at the
     depth of the farthest domain corner (rays through neighbouring pixels diverge linearly with depth)."""
@@ -388,7 +383,7 @@ def _lifted_cells(cam: dict, pixels: list, model: Model, params: EditParams) -> 
     corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=np.float64) * size
     depth = float(np.linalg.norm(corners - np.asarray(cam["eye"]), axis=1).max())
     focal = 0.5 * cam["height"] / math.tan(math.radians(cam["fov_deg"]) / 2)
-    return px_len * depth / focal / _design_dx(model, params) + len(pixels)
+    return px_len * depth / focal / design_dx(model, params) + len(pixels)
 
 
 def _check_patch_placement(src, w, path: Path, T: list, model: Model, remesh_h: float) -> None:

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from liquidctl.controls import stroke
-from liquidctl.keyframe import EditParams, design_frame, design_model, design_set, edit_keyframe
+from liquidctl.keyframe import EditParams, design_dx, design_frame, design_model, design_set, edit_keyframe
 from sim.levelset import particle_levelset, redistance
 from sim.scene import load_scene
 from sim.sequence import Sequence
@@ -21,6 +21,9 @@ def test_design_model_is_the_coarser_grid_of_the_same_domain_and_pose():
     assert design_model(model, EditParams()) is model
     d = design_model(model, EditParams(design_resolution=60))
     assert d.grid.shape == (60, 40, 8) and d.grid.dx == pytest.approx(0.02)
+    for R in (0, 60, 47):                      # the cell the session's checks and the editor's patch scale use
+        assert design_dx(model, EditParams(design_resolution=R)) == design_model(model, EditParams(
+            design_resolution=R)).grid.dx
     assert d.t == model.t and d.solids.t == model.solids.t and d.params == model.params
     # the partition and the agitator at the same pose fill as much of the domain on either grid
     fine, coarse = model.solid_cells.double().mean(), d.solid_cells.double().mean()

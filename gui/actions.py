@@ -150,10 +150,6 @@ def new_out(work_dir, stem: str) -> Path:
 
 
 # ----------------------------------------------------------------------------- camera
-def camera_dict(cam: Camera) -> dict:
-    return cam.to_json()
-
-
 def camera_from_view(model_matrix, projection, width: int, height: int, centre) -> Camera:
     """The :class:`Camera` of an Open3D view: camera-to-world ``model_matrix`` (4, 4) (OpenGL: the camera
     looks down its −z), ``projection`` (4, 4), the view's size in pixels, and a point (m) whose depth
@@ -517,9 +513,8 @@ def prepare(model, x: np.ndarray, factor: int = 2, v: np.ndarray | None = None,
     from liquidctl.preprocess import downsample
     from liquidctl.session import SessionError, check_design_grid
 
-    params = EditParams(design_resolution=design_resolution)
-    if open_cells is not None:
-        params.open_cells = float(open_cells)
+    params = EditParams(design_resolution=design_resolution,
+                        open_cells=EditParams.open_cells if open_cells is None else float(open_cells))
     if design_resolution:
         try:
             check_design_grid("edit", "params.design_resolution", params, model)

@@ -80,7 +80,7 @@ class CameraControl:
 
     def _trace_view(self) -> None:
         f = self.scene.frame
-        self.trace("view", frame=[f.x, f.y, f.width, f.height], camera=act.camera_dict(self.camera()))
+        self.trace("view", frame=[f.x, f.y, f.width, f.height], camera=self.camera().to_json())
 
     def _camera_2d(self, ev, px):
         T = gui.MouseEvent.Type

@@ -82,7 +82,7 @@ class Files:
             pl = S.Placement(str(Path(path).expanduser().resolve()), V, F, anchor, scale=S.fit_scale(V, size, dx))
 
             def done():
-                if S.begin_patch(self.state, pl, act.camera_dict(cam)):
+                if S.begin_patch(self.state, pl, cam.to_json()):
                     self._patch_dir = str(Path(pl.mesh).parent)
                     self.trace("patch_loaded", path=pl.mesh, vertices=len(V), faces=len(F), position=pl.position,
                                scale=pl.scale, transform=pl.transform())

@@ -134,11 +134,11 @@ class Input:
             cam = self.camera()
             world = act.pixels_to_world(cam, [px], st.dim, st.size)[0]
             brush = st.tool == "velocity" and (ev.is_modifier_down(gui.KeyModifier.SHIFT) or self._shift)
-            self._drawing = (S.begin_region if brush else S.begin_edit)(st, px, world, act.camera_dict(cam))
+            self._drawing = (S.begin_region if brush else S.begin_edit)(st, px, world, cam.to_json())
             self._after(self._drawing)
             if self._drawing:
                 self._cam_at_draw = cam
-                self.trace("stroke_begin", pixel=px, tool=st.tool, camera=act.camera_dict(cam), region=brush)
+                self.trace("stroke_begin", pixel=px, tool=st.tool, camera=cam.to_json(), region=brush)
         elif ev.type == T.DRAG and getattr(self, "_drawing", False):
             world = act.pixels_to_world(self._cam_at_draw, [px], st.dim, st.size)[0]
             if S.extend_edit(st, px, world):

@@ -407,11 +407,11 @@ def edit_sequence(seq: Sequence, session: Session, out: Path, mode: str = "full"
             reports.append(rep)
             if progress:
                 progress("edit", rep)
-        failed = [r["edit"] for r in reports if str(r.get("status", "")).startswith("failed")]
+        failed = [r for r in reports if str(r.get("status", "")).startswith("failed")]
         if require_success and reports and len(failed) == len(reports):
-            first = next(r for r in reports if r["edit"] == failed[0])["status"].removeprefix("failed: ")
-            raise SessionError(session.source, ", ".join(f"edits[{i}]" for i in failed),
-                               f"every edit failed (edits[{failed[0]}]: {first}); nothing written")
+            why = failed[0]["status"].removeprefix("failed: ")
+            raise SessionError(session.source, ", ".join(f"edits[{r['edit']}]" for r in failed),
+                               f"every edit failed (edits[{failed[0]['edit']}]: {why}); nothing written")
         for k in range(n):
             if k not in frames.replaced:
                 seq.read_frame(k)          # refuse to pass on a torn parent frame

@@ -7,7 +7,7 @@ from sim.extrapolate import extrapolate_faces
 from sim.flip import Model
 from sim.transfer import g2p, p2g
 
-from .keyframe import EditParams, design_model, warp
+from .keyframe import EditParams, design_dx, warp
 
 
 def fade(t: float, slope: float) -> float:
@@ -67,7 +67,7 @@ def blend_window(model: Model, params: EditParams, theta: torch.Tensor, K: int, 
     """
     w = K - window_start(K, params)
     th = theta
-    h = design_model(model, params).grid.dx
+    h = design_dx(model, params)
     for i in range(1, w):
         k = K - i
         if k < 0:

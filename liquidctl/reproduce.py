@@ -363,6 +363,7 @@ def _drop_stale_parent(path: Path, root: Path, scene) -> None:
 
 
 def _downsampled(model, x: np.ndarray, open_cells: float) -> int:
+    """Table 1's downsampled particles of a keyframe designed on the simulation's grid: its §6 preview set."""
     from .preprocess import downsample, preprocess
 
     xt = torch.from_numpy(np.ascontiguousarray(x))

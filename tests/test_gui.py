@@ -51,7 +51,7 @@ def draw(st, cam, world_pts, tool="free_surface"):
     S.set_tool(st, tool)
     px = project(cam, np.c_[np.asarray(world_pts, float), np.zeros(len(world_pts))])
     pts = act.pixels_to_world(cam, px, st.dim, st.size)
-    assert S.begin_edit(st, px[0], pts[0], act.camera_dict(cam))
+    assert S.begin_edit(st, px[0], pts[0], cam.to_json())
     for p, w in zip(px[1:], pts[1:]):
         S.extend_edit(st, p, w)
     return S.finish_edit(st)
@@ -359,7 +359,7 @@ def test_3d_strokes_are_lifted_onto_the_liquid(tmp_path, resolution, design):
     # a stroke along the surface's front edge, drawn a little above it
     world = np.array([[0.25, 0.45, 0.9], [0.5, 0.47, 0.9], [0.75, 0.45, 0.9]])
     px = project(cam, world)
-    e = S.PendingEdit("stroke", "free_surface", 0, act.camera_dict(cam),
+    e = S.PendingEdit("stroke", "free_surface", 0, cam.to_json(),
                       pixels=px.tolist(), points=act.pixels_to_world(cam, px, 3, p.size).tolist(),
                       params=dict(S.default_params(), design_resolution=design))
     fin = act.finalize_edit(e, p.model, prep.frame, 1, design=prep.design)

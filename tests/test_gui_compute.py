@@ -38,7 +38,7 @@ def stroke(tank) -> S.PendingEdit:
     px = project(cam, world)
     pts = act.pixels_to_world(cam, px, st.dim, st.size)
     S.set_tool(st, "free_surface")
-    assert S.begin_edit(st, px[0], pts[0], act.camera_dict(cam))
+    assert S.begin_edit(st, px[0], pts[0], cam.to_json())
     for q, w in zip(px[1:], pts[1:]):
         S.extend_edit(st, q, w)
     assert S.finish_edit(st)
@@ -133,7 +133,7 @@ def test_the_editors_opening_is_the_edits_open_cells(tmp_path, compute, one_thre
             assert not S.set_param(st, "open_cells", open_cells)          # no edit yet: nothing to re-solve
         S.set_tool(st, "free_surface")
         pts = act.pixels_to_world(cam, px, 3, st.size)
-        assert S.begin_edit(st, px[0], pts[0], act.camera_dict(cam))
+        assert S.begin_edit(st, px[0], pts[0], cam.to_json())
         for q, w in zip(px[1:], pts[1:]):
             S.extend_edit(st, q, w)
         assert S.finish_edit(st)

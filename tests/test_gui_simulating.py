@@ -55,7 +55,7 @@ def drag(st, cam, a, b, frame: int) -> bool:
     w = np.linspace(a, b, 5)
     px = project(cam, np.c_[w, np.zeros(len(w))])
     pts = act.pixels_to_world(cam, px, st.dim, st.size)
-    if not S.begin_edit(st, px[0], pts[0], act.camera_dict(cam)):
+    if not S.begin_edit(st, px[0], pts[0], cam.to_json()):
         return False
     for p, q in zip(px[1:], pts[1:]):
         S.extend_edit(st, p, q)

@@ -40,7 +40,7 @@ def arrow(st, cam, a, b, tool="velocity", steps=4):
     w = np.linspace(a, b, steps + 1)
     px = project(cam, np.c_[w, np.zeros(len(w))])
     pts = act.pixels_to_world(cam, px, st.dim, st.size)
-    assert S.begin_edit(st, px[0], pts[0], act.camera_dict(cam))
+    assert S.begin_edit(st, px[0], pts[0], cam.to_json())
     for p, q in zip(px[1:], pts[1:]):
         S.extend_edit(st, p, q)
     return S.finish_edit(st)
@@ -63,7 +63,7 @@ def test_velocity_arrow_becomes_a_session_edit_checked_and_accepted(tank, tmp_pa
     cam = default_camera(2, st.size, 400, 300)
     # too short: dropped with a message, nothing left behind
     S.set_tool(st, "velocity")
-    assert S.begin_edit(st, (50, 50), (0.2, 0.2), act.camera_dict(cam))
+    assert S.begin_edit(st, (50, 50), (0.2, 0.2), cam.to_json())
     assert not S.finish_edit(st) and st.edit is None and "Velocity arrow too short" in st.status
     S.set_param(st, "f0", 0.8)                                   # a solve param: not on a velocity edit
     S.set_param(st, "radius", 4.0)
@@ -186,7 +186,7 @@ def tank3d(tmp_path_factory, one_thread):
 def test_3d_velocity_arrow_is_lifted_to_the_liquid(tank3d):
     p, cam, prep = tank3d
     start, end = project(cam, np.array([[0.5, 0.3, 0.9], [0.6, 0.45, 0.9]]))   # front face, below its top
-    e = S.PendingEdit("velocity", None, 0, act.camera_dict(cam), pixels=[start.tolist(), end.tolist()],
+    e = S.PendingEdit("velocity", None, 0, cam.to_json(), pixels=[start.tolist(), end.tolist()],
                       points=act.pixels_to_world(cam, [start, end], 3, p.size).tolist())
     fin = act.finalize_edit(e, p.model, prep.frame, 1, fps=30.0)
     assert fin.obj["region"] == [np.round(start, 3).tolist()] and fin.obj["camera"] == e.camera
@@ -228,7 +228,7 @@ def test_a_brushed_region_is_the_region_of_the_arrow_drawn_next(tank):
     line = np.linspace([0.3, 0.3], [0.7, 0.3], 9)                      # along the tank, under its surface
     px = project(cam, np.c_[line, np.zeros(len(line))])
     pts = act.pixels_to_world(cam, px, st.dim, st.size)
-    assert S.begin_region(st, px[0], pts[0], act.camera_dict(cam))
+    assert S.begin_region(st, px[0], pts[0], cam.to_json())
     for a, b in zip(px[1:], pts[1:]):
         S.extend_edit(st, a, b)
     assert S.finish_edit(st) and st.edit.kind == "velocity" and not st.edit.has_arrow
@@ -263,10 +263,10 @@ def test_3d_brushed_region_is_lifted_as_liquidctl_edit_lifts_it(tank3d):
     p, cam, prep = tank3d
     brush = project(cam, np.array([[0.3, 0.3, 0.9], [0.5, 0.3, 0.9], [0.7, 0.3, 0.9], [0.5, 0.95, 0.5]]))
     start, end = project(cam, np.array([[0.5, 0.1, 0.9], [0.5, 0.2, 0.9]]))
-    e = S.PendingEdit("velocity", None, 0, act.camera_dict(cam), pixels=[start.tolist(), end.tolist()],
+    e = S.PendingEdit("velocity", None, 0, cam.to_json(), pixels=[start.tolist(), end.tolist()],
                       points=act.pixels_to_world(cam, [start, end], 3, p.size).tolist(),
                       region_pixels=brush.tolist(), region_points=act.pixels_to_world(cam, brush, 3, p.size).tolist(),
-                      region_camera=act.camera_dict(cam))
+                      region_camera=cam.to_json())
     fin = act.finalize_edit(e, p.model, prep.frame, 1, fps=30.0)
     assert fin.obj["camera"] == e.region_camera and len(fin.obj["region"]) == 4
     assert len(fin.lifted) == 3                              # the pixel in the sky above the tank is left out

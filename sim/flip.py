@@ -19,6 +19,7 @@ particles) after advect. A scene without them takes none of these paths:
 """
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import dataclass, field, replace
@@ -33,7 +34,7 @@ from .grid import Grid
 from .levelset import fill_enclosed_air, particle_levelset
 from .limits import MAX_SUBSTEPS
 from .pressure import PoissonSystem, Projection, project
-from .solids import Solids, r_union
+from .solids import Solids
 from .sources import Sink, Source, carry, drain, emit
 from .transfer import g2p, p2g
 
@@ -94,11 +95,9 @@ class Model:
     def __post_init__(self):
         self._poses: dict[float, Model] = {}
         self.solids = self.solids.at(self.t)
-        centers = self.grid.cell_centers(self.device, self.dtype).reshape(-1, self.grid.dim)
-        self._cell_obstacles = self.solids.obstacles_sdf(centers)           # (cells,) m, for near_solids
-        self._cell_solids = None
-        self.solid_cells = (self._cell_obstacles < 0).view(self.grid.shape)
-        active = [(s, (s.sdf(centers) < 0).view(self.grid.shape)) for s in self.sources if s.active(self.t)]
+        self.solid_cells = (self.solids.cells_sdf(self.grid, self.device, self.dtype) < 0).view(self.grid.shape)
+        self._cell_solids = None                   # their field with the walls' (near_solids), when asked
+        active = [(s, s.cells(self.grid, self.device, self.dtype)) for s in self.sources if s.active(self.t)]
         for _, cells in active:
             self.solid_cells = self.solid_cells | cells
         self.closed_faces = self._closed_faces()
@@ -116,11 +115,20 @@ class Model:
         # a sub-step's end pose is the next one's start pose (and cfl_dt's): build each once
         posed = self._poses.get(t)
         if posed is None:
-            posed = replace(self, solids=self.solids.at(t), t=t)
+            if not self.solids.moving and self._active(t) == self._active(self.t):
+                # the same boundary at another time (static solids, the same sources running): its
+                # cells and faces are shared, not rebuilt on the whole grid
+                posed = copy.copy(self)
+                posed.t, posed._poses = t, {}
+            else:
+                posed = replace(self, solids=self.solids.at(t), t=t)
             if len(self._poses) >= 4:
                 self._poses.pop(next(iter(self._poses)))
             self._poses[t] = posed
         return posed
+
+    def _active(self, t: float) -> tuple[bool, ...]:
+        return tuple(s.active(t) for s in self.sources)
 
     @property
     def boundary_speed(self) -> float:
@@ -172,11 +180,10 @@ class Model:
         bound where it is ≥ 0 (``Solids.lipschitz_outside``) times the cell's half diagonal. One gather
         instead of the CSG at every particle (a sixth of a paper-grid washer sub-step)."""
         g = self.grid
-        if self._cell_solids is None:
-            centers = g.cell_centers(self.device, self.dtype).reshape(-1, g.dim)
-            self._cell_solids = r_union(self._cell_obstacles, self.solids.walls_sdf(centers), self.solids.alpha)
         # plus 1e-3 cells for the rounding of the cells' field
         bound = reach + (self.solids.lipschitz_outside() * 0.5 * math.sqrt(g.dim) + 1e-3) * g.dx
+        if self._cell_solids is None:
+            self._cell_solids = self.solids.cells_sdf(g, self.device, self.dtype, walls=True)
         return self._cell_solids[g.cell_of(x)] < bound
 
     @property

@@ -160,7 +160,8 @@ class Solids:
     :meth:`at` gives the same solids at another time. The walls never move.
     """
 
-    def __init__(self, shapes: list[Shape], size, alpha: float = 0.6, motions=None, t: float = 0.0):
+    def __init__(self, shapes: list[Shape], size, alpha: float = 0.6, motions=None, t: float = 0.0,
+                 _cells: dict | None = None):
         self.shapes = list(shapes)
         self.size = tuple(float(s) for s in size)
         self.alpha = alpha
@@ -169,6 +170,12 @@ class Solids:
             raise ValueError("one motion (or None) per shape")
         self.t = float(t)
         self._size_t: dict = {}                    # the domain's size as a tensor, per (dtype, device)
+        # fields on a grid's cells, shared by every pose of these solids (cells_sdf)
+        self._cells: dict = {} if _cells is None else _cells
+
+    def __getstate__(self):
+        # a copy sent to another process recomputes its cell fields (tens of MB at the paper's grids)
+        return self.__dict__ | {"_cells": {}}
 
     @property
     def moving(self) -> bool:
@@ -179,7 +186,7 @@ class Solids:
         """These solids at time ``t`` (s); static solids are returned as they are."""
         if not self.moving or t == self.t:
             return self
-        return Solids(self.shapes, self.size, self.alpha, self.motions, t)
+        return Solids(self.shapes, self.size, self.alpha, self.motions, t, self._cells)
 
     def _shape_sdf(self, i: int, x: torch.Tensor) -> torch.Tensor:
         m = self.motions[i]
@@ -192,6 +199,51 @@ class Solids:
         out = self._shape_sdf(0, x)
         for i in range(1, len(self.shapes)):
             out = r_union(out, self._shape_sdf(i, x), self.alpha)
+        return out
+
+    #: grids whose cell fields are kept (a sequence's grid and an edit's design grid)
+    CELL_GRIDS = 2
+
+    def cells_sdf(self, grid, device, dtype, walls: bool = False) -> torch.Tensor:
+        """:meth:`obstacles_sdf` (``walls``: :meth:`sdf`) at the centres of ``grid``'s cells (a
+        :class:`sim.grid.Grid`), (cells,) m in ``dtype``, bit for bit. A static obstacle's field is
+        computed once per grid and kept for every pose of these solids; only the moving ones are
+        evaluated again at each pose (on a paper-grid waterfall, the CSG on its 15M cells at every
+        sub-step's pose was 40 % of the run)."""
+        key = (grid.shape, grid.dx, dtype, torch.device(device or "cpu"))
+        entry = self._cells.pop(key, None)
+        if entry is None:
+            while len(self._cells) >= self.CELL_GRIDS:
+                self._cells.pop(next(iter(self._cells)))
+            entry = {}
+        self._cells[key] = entry                   # the most recently used grid last
+        pose = "walls" if walls else "obstacles"
+        static = not self.moving
+        if static and pose in entry:
+            return entry[pose]
+        pts = entry.get("centres")
+        if pts is None:
+            pts = grid.cell_centers(device, dtype).reshape(-1, grid.dim)
+            if not static:
+                entry["centres"] = pts             # every pose evaluates the moving obstacles on them
+        if walls:
+            out = r_union(self.cells_sdf(grid, device, dtype), self.walls_sdf(pts), self.alpha)
+        elif not self.shapes:
+            out = torch.full(pts.shape[:1], float("inf"), dtype=dtype, device=pts.device)
+        else:
+            fields = []
+            for i, m in enumerate(self.motions):
+                f = entry.get(i) if m is None else None
+                if f is None:
+                    f = self._shape_sdf(i, pts)
+                    if m is None and not static:
+                        entry[i] = f               # a static obstacle among moving ones
+                fields.append(f)
+            out = fields[0]
+            for f in fields[1:]:
+                out = r_union(out, f, self.alpha)
+        if static:
+            entry[pose] = out
         return out
 
     def velocity(self, x: torch.Tensor) -> torch.Tensor:

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 import struct
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import torch
 
@@ -50,12 +50,27 @@ class Source:
     alpha: float = 0.6
     seed: int = 0
     index: int = 0
+    _cells: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def __getstate__(self):
+        return self.__dict__ | {"_cells": {}}     # a copy in another process computes its own
 
     def active(self, t: float) -> bool:
         return self.start <= t < self.end
 
     def sdf(self, x: torch.Tensor) -> torch.Tensor:
         return self.shape.sdf(x, self.alpha)
+
+    def cells(self, grid: Grid, device=None, dtype=torch.float32) -> torch.Tensor:
+        """(grid.shape) bool: the cells whose centre (in ``dtype``) lies in the source, computed once per
+        grid and kept (a sub-step asks twice; each was the region's CSG on all 15M cells of the paper's
+        waterfall grid)."""
+        key = (grid.shape, grid.dx, dtype, torch.device(device or "cpu"))
+        if key not in self._cells:
+            if len(self._cells) >= Solids.CELL_GRIDS * 2:      # two grids, two dtypes each
+                self._cells.pop(next(iter(self._cells)))
+            self._cells[key] = cell_mask(grid, self.sdf, device, dtype)
+        return self._cells[key]
 
     @property
     def speed(self) -> float:
@@ -117,7 +132,7 @@ def candidates(source: Source, grid: Grid, solids: Solids, ppc: int, t: float):
     d = grid.dim
     sub, cap = bins(d, ppc)
     bs = grid.dx / sub
-    cells = cell_mask(grid, source.sdf, dtype=torch.float64).nonzero()          # (C, d)
+    cells = source.cells(grid, dtype=torch.float64).nonzero()                  # (C, d)
     empty = torch.zeros(0, d, dtype=torch.float64), torch.zeros(0, d, dtype=torch.int64)
     if not cells.shape[0]:
         return empty

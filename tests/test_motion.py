@@ -209,3 +209,35 @@ def test_push_out_of_the_near_particles_only_is_bit_for_bit_the_full_test(name):
         a = m.solids.push_out(x, v, x_safe, m.margin, 0.5 * m.grid.dx)
         b = m.solids.push_out(x, v, x_safe, m.margin, 0.5 * m.grid.dx, candidates=near)
         assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+
+
+def test_cell_fields_kept_across_poses_are_those_evaluated_afresh():
+    """The washer's static tub among its turning drum: the cells' field at each pose (the tub's part kept
+    from the first pose) is bit for bit the CSG evaluated on the cell centres at that pose, with and
+    without the walls; only two grids' fields are kept."""
+    sc = load_scene("washer", resolution=30)
+    solids, g = sc.model().solids, sc.model().grid
+    centres = g.cell_centers(dtype=torch.float32).reshape(-1, 3)
+    for t in (0.0, 0.37, 0.81):
+        posed = solids.at(t)
+        assert torch.equal(posed.cells_sdf(g, None, torch.float32), posed.obstacles_sdf(centres))
+        assert torch.equal(posed.cells_sdf(g, None, torch.float32, walls=True), posed.sdf(centres))
+    assert any(k in solids._cells[(g.shape, g.dx, torch.float32, torch.device("cpu"))] for k in (0, 1))
+    for res in (36, 40, 30):
+        grid = load_scene("washer", resolution=res).model().grid
+        solids.at(0.5).cells_sdf(grid, None, torch.float32)
+    assert len(solids._cells) == Solids.CELL_GRIDS
+
+
+def test_a_static_scene_with_a_source_shares_its_boundary_until_the_source_stops():
+    """Static solids and a source: poses at which the same sources run share one set of solid cells
+    (not rebuilt on the whole grid each sub-step); once the source stops its cells open."""
+    sc = scene({"box": {"min": [0.4, 0.5], "max": [0.6, 0.7]}},
+               source=[{"box": {"min": [0.1, 0.75], "max": [0.3, 0.875]}, "velocity": [0.0, -0.5], "end": 0.3}])
+    model = sc.model()
+    early, late = model.at(0.1), model.at(0.35)
+    assert early.solid_cells is model.solid_cells and early.face_velocity is model.face_velocity
+    h = model.grid.dx
+    src = (int(0.2 / h), int(0.8 / h))
+    assert early.solid_cells[src] and not late.solid_cells[src] and late.solid_cells[int(0.5 / h), int(0.6 / h)]
+    assert torch.equal(model.sources[0].cells(model.grid), early.solid_cells & ~late.solid_cells)

@@ -57,25 +57,39 @@ def face_weights(grid: Grid, phi: torch.Tensor, solid: torch.Tensor) -> tuple[to
 
     phi: (*shape) liquid level set (m); solid: (*shape) bool, cells inside solids.
     Returns ``fluid`` (*shape) bool and ``w[a]`` of face shape (a), zero on
-    closed faces (solid neighbour or domain wall).
+    closed faces (solid neighbour or domain wall). Only faces of the fluid's bounding box are computed:
+    every other one has no fluid cell beside it (a waterfall at the paper's grid is liquid in a few per
+    cent of its 15M cells).
     """
     fluid = (phi < 0) & ~solid
-    w = []
+    box = fluid_box(fluid)
+    w = [torch.zeros(grid.face_shape(a), dtype=phi.dtype, device=phi.device) for a in range(grid.dim)]
+    if box is None:
+        return fluid, w
     for a in range(grid.dim):
-        n = grid.shape[a]
-        wa = torch.zeros(grid.face_shape(a), dtype=phi.dtype, device=phi.device)
-        lo_phi, hi_phi = phi.narrow(a, 0, n - 1), phi.narrow(a, 1, n - 1)
-        lo_f, hi_f = fluid.narrow(a, 0, n - 1), fluid.narrow(a, 1, n - 1)
-        open_ = ~(solid.narrow(a, 0, n - 1) | solid.narrow(a, 1, n - 1))
-        both = lo_f & hi_f
-        one = (lo_f ^ hi_f) & open_
-        phi_in = torch.where(lo_f, lo_phi, hi_phi)
-        phi_out = torch.where(lo_f, hi_phi, lo_phi)
-        theta = (phi_in / (phi_in - phi_out).clamp_max(-1e-30)).clamp(THETA_MIN, 1.0)
-        inner = torch.where(both & open_, torch.ones_like(theta), torch.where(one, 1.0 / theta, torch.zeros_like(theta)))
-        wa.narrow(a, 1, n - 1).copy_(inner)
-        w.append(wa)
+        # the box's cells with a neighbour on either side along a; their inner faces are the faces
+        # max(lo, 1) .. min(hi, n - 1) along a, those with a fluid cell on one side at least
+        lo, hi = box[a]
+        c0, c1 = max(lo - 1, 0), min(hi + 1, grid.shape[a])
+        cells = tuple(slice(c0, c1) if k == a else slice(*box[k]) for k in range(grid.dim))
+        faces = tuple(slice(c0 + 1, c1) if k == a else slice(*box[k]) for k in range(grid.dim))
+        w[a][faces] = _inner_weights(phi[cells], fluid[cells], solid[cells], a)
     return fluid, w
+
+
+def _inner_weights(phi: torch.Tensor, fluid: torch.Tensor, solid: torch.Tensor, a: int) -> torch.Tensor:
+    """The weights of the faces between neighbouring cells along axis a of a block of cells (its shape
+    less one along a): 1 fluid–fluid, 1/θ fluid–air, 0 closed or air–air."""
+    n = phi.shape[a]
+    lo_phi, hi_phi = phi.narrow(a, 0, n - 1), phi.narrow(a, 1, n - 1)
+    lo_f, hi_f = fluid.narrow(a, 0, n - 1), fluid.narrow(a, 1, n - 1)
+    open_ = ~(solid.narrow(a, 0, n - 1) | solid.narrow(a, 1, n - 1))
+    both = lo_f & hi_f
+    one = (lo_f ^ hi_f) & open_
+    phi_in = torch.where(lo_f, lo_phi, hi_phi)
+    phi_out = torch.where(lo_f, hi_phi, lo_phi)
+    theta = (phi_in / (phi_in - phi_out).clamp_max(-1e-30)).clamp(THETA_MIN, 1.0)
+    return torch.where(both & open_, torch.ones_like(theta), torch.where(one, 1.0 / theta, torch.zeros_like(theta)))
 
 
 def build_operator(fluid: torch.Tensor, w: list[torch.Tensor]) -> Operator:

@@ -224,7 +224,8 @@ def carry(model, x_old: torch.Tensor, x: torch.Tensor, v: torch.Tensor, dt: floa
         if not bool(inside.any()):
             continue
         moved = x_old + dt * vel
-        inside &= model.solids.sdf(moved) > model.margin
+        at = inside.nonzero().squeeze(1)           # the CSG on the source's particles only, not all
+        inside[at] = model.solids.sdf(moved[at]) > model.margin
         x = torch.where(inside[:, None], moved, x)
         v = torch.where(inside[:, None], vel.expand_as(v), v)
     return x, v

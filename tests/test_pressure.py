@@ -117,3 +117,26 @@ def test_fluid_box_is_the_index_range_of_the_fluid_cells_per_axis():
     assert fluid_box(fluid) == [(2, 5), (1, 4), (1, 4)]
     assert fluid_box(torch.zeros(3, 3, dtype=torch.bool)) is None
     assert fluid_box(torch.ones(4, dtype=torch.bool)) == [(0, 4)]
+
+
+@pytest.mark.parametrize("shape", [(9, 7), (6, 8, 5)])
+def test_face_weights_from_the_fluid_box_are_those_of_the_whole_grid(shape):
+    """Only the fluid's bounding box is visited; every weight is bit for bit the whole grid's (the weight
+    formula over all cells), with fluid touching walls, solids and open air, and none without fluid."""
+    from sim.pressure import _inner_weights
+
+    gen = torch.Generator().manual_seed(3)
+    g = Grid(shape, 0.1)
+    for lo, hi in [(1, -2), (0, None), (2, 3)]:
+        phi = torch.rand(shape, generator=gen) * 0.2 + 0.01            # air everywhere ...
+        box = tuple(slice(lo, hi) for _ in shape)
+        phi[box] -= torch.rand(phi[box].shape, generator=gen) * 0.3     # ... but in a box, partly liquid
+        solid = torch.rand(shape, generator=gen) < 0.15
+        phi[(lo,) * len(shape)], solid[(lo,) * len(shape)] = -0.05, False    # one liquid cell at least
+        fluid, w = face_weights(g, phi, solid)
+        for a in range(len(shape)):
+            whole = torch.zeros(g.face_shape(a))
+            whole.narrow(a, 1, shape[a] - 1).copy_(_inner_weights(phi, fluid, solid, a))
+            assert torch.equal(w[a], whole)
+    _, w = face_weights(g, torch.ones(shape), torch.zeros(shape, dtype=torch.bool))
+    assert all(not wa.any() for wa in w)

@@ -1,0 +1,116 @@
+"""Boundary benchmark: what a sub-step spends on the scene's solids and sources, with their static parts
+kept (session 21) against the same work done afresh, timed in the same run.
+
+Every sub-step poses the model at its start and end (``sim.flip.Model.at``): the solid cells (the
+obstacles' CSG at every cell centre), the active sources' cells, the closed faces and their velocity.
+Then the pressure solve builds its ghost-fluid face weights. Timed, median over ``--repeat`` new poses:
+
+- ``pose_kept``: ``Model.at`` as the simulator calls it (static obstacles' fields and sources' cells
+  kept per grid; static solids with the same sources running share one boundary);
+- ``pose_afresh``: the baseline, the model built at that pose with nothing kept (what every pose cost
+  before session 21), checked bit for bit against ``pose_kept``;
+- ``weights_box``: ``sim.pressure.face_weights`` on the scene's seeded liquid (the fluid's bounding box);
+- ``weights_whole``: the baseline, the same weights over every cell of the grid, checked bit for bit.
+
+Writes bench/results/boundary.json. Usage: python bench/boundary_bench.py [--scene waterfall]
+[--resolution R] [--repeat 3] [--threads 2]; no ``--resolution``: the scene's own (the paper's) grid.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from pose_bench import _ms  # noqa: E402
+from sim.levelset import fill_enclosed_air, particle_levelset  # noqa: E402
+from sim.pressure import _inner_weights, face_weights  # noqa: E402
+from sim.scene import load_scene, seed_particles  # noqa: E402
+from sim.sequence import atomic_write_json  # noqa: E402
+from sim.solids import Solids  # noqa: E402
+
+
+def afresh(model, t: float):
+    """The baseline: ``model`` at time t built from solids and sources that keep nothing yet."""
+    solids = Solids(model.solids.shapes, model.solids.size, model.solids.alpha, model.solids.motions, t)
+    return replace(model, solids=solids, sources=tuple(replace(s) for s in model.sources), t=t)
+
+
+def same_boundary(a, b) -> bool:
+    faces = a.face_velocity is None and b.face_velocity is None or (
+        a.face_velocity is not None and b.face_velocity is not None
+        and all(torch.equal(x, y) for x, y in zip(a.face_velocity, b.face_velocity)))
+    return torch.equal(a.solid_cells, b.solid_cells) and faces and all(
+        torch.equal(x, y) for x, y in zip(a.closed_faces, b.closed_faces))
+
+
+def whole_grid_weights(grid, phi, solid) -> list[torch.Tensor]:
+    """The baseline: the face weights' formula over every cell."""
+    fluid = (phi < 0) & ~solid
+    out = []
+    for a in range(grid.dim):
+        wa = torch.zeros(grid.face_shape(a), dtype=phi.dtype)
+        wa.narrow(a, 1, grid.shape[a] - 1).copy_(_inner_weights(phi, fluid, solid, a))
+        out.append(wa)
+    return out
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(prog="boundary_bench.py", description=__doc__.splitlines()[0])
+    ap.add_argument("--scene", default="waterfall")
+    ap.add_argument("--resolution", type=int, default=None)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", default="bench/results/boundary.json")
+    args = ap.parse_args(argv)
+    if args.repeat < 1:
+        ap.error("--repeat: at least 1")
+    torch.set_num_threads(args.threads)
+    scene = load_scene(args.scene, args.resolution)
+    model = scene.model()
+    if not model.time_dependent:
+        ap.error(f"--scene: {args.scene} has neither moving solids nor sources: it is posed once")
+    model.at(0.05)                                  # the first pose fills what is kept
+    times = {"pose_kept": [], "pose_afresh": [], "weights_box": [], "weights_whole": []}
+    for i in range(args.repeat):
+        t = 0.1 + 0.0137 * i                       # a new pose each time (Model.at keeps the last few)
+        ms, kept = _ms(lambda: model.at(t))
+        times["pose_kept"].append(ms)
+        ms, fresh = _ms(lambda: afresh(model, t))
+        times["pose_afresh"].append(ms)
+        if not same_boundary(kept, fresh):
+            raise SystemExit("the pose built from kept fields differs from the one built afresh")
+    x = seed_particles(scene).x
+    phi, weights = particle_levelset(model.grid, x, kernel="linear", return_weights=True)
+    phi = fill_enclosed_air(phi, weights, model.solid_cells, model.params.rest_particles_per_cell())
+    for _ in range(args.repeat):
+        ms, (fluid, w_box) = _ms(lambda: face_weights(model.grid, phi, model.solid_cells))
+        times["weights_box"].append(ms)
+        ms, whole = _ms(lambda: whole_grid_weights(model.grid, phi, model.solid_cells))
+        times["weights_whole"].append(ms)
+        if not all(torch.equal(a, b) for a, b in zip(w_box, whole)):
+            raise SystemExit("the fluid box's face weights differ from the whole grid's")
+    med = {k: statistics.median(v) for k, v in times.items()}
+    result = {"scene": args.scene, "grid": list(scene.shape), "cells": int(fluid.numel()),
+              "fluid_cells": int(fluid.sum()), "particles": len(x), "threads": args.threads,
+              "repeat": args.repeat, "ms": times, "median_ms": med,
+              "pose_afresh_over_kept": med["pose_afresh"] / med["pose_kept"],
+              "weights_whole_over_box": med["weights_whole"] / med["weights_box"]}
+    print(f"{args.scene} {'x'.join(map(str, scene.shape))}: a pose {med['pose_kept']:.0f} ms with its static parts "
+          f"kept, {med['pose_afresh']:.0f} ms afresh ({result['pose_afresh_over_kept']:.1f}x), bit for bit the same")
+    print(f"face weights of {result['fluid_cells']} fluid cells: {med['weights_box']:.0f} ms on their box, "
+          f"{med['weights_whole']:.0f} ms on all {result['cells']} cells ({result['weights_whole_over_box']:.1f}x), "
+          "bit for bit the same")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out, result)
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -239,7 +239,7 @@ def reproduce(name: str, out: Path, full: bool = False, resolution: int | None =
               width: int = 640, video: bool = True, gallery: Path | None = None, log=print) -> list[dict]:
     """Run one reproduction into ``out/NAME``; returns its rows of Table 1 (one per edit)."""
     from liquidctl.simulate import simulate
-    from sim.sequence import Sequence
+    from sim.sequence import Sequence, atomic_write_json
 
     from .edit import edit_sequence, sequence_model
     from .session import Session
@@ -260,7 +260,6 @@ def reproduce(name: str, out: Path, full: bool = False, resolution: int | None =
     fps = float(scene.fps)
     for p_i, ps in enumerate(passes(session), 1):
         dest = root / f"pass{p_i}"
-        _remove_own(dest, root)
         sub = Session([e for _, e in ps.edits], session.source)
         x_in = seq.read_frame(ps.frame)["x"]
         posed = model.at(ps.frame / fps)                 # the solids at the keyframe's pose
@@ -268,9 +267,17 @@ def reproduce(name: str, out: Path, full: bool = False, resolution: int | None =
         # preview set of the keyframe
         plain = [e for _, e in ps.edits if not e.params.design_resolution]
         down = _downsampled(posed, x_in, plain[0].params.open_cells) if plain else None
-        t1 = time.perf_counter()
-        report = edit_sequence(seq, sub, dest, "full", None, require_success=True)
-        times[f"pass{p_i}_s"] = time.perf_counter() - t1
+        done = finished_pass(dest, seq, sub)
+        if done is not None:                       # this pass of an earlier run, on the same input
+            report, times[f"pass{p_i}_s"] = done["report"], done["seconds"]
+            log(f"{name} pass {p_i}: reused {dest} (finished earlier on the same input)")
+        else:
+            _remove_own(dest, root)
+            key = _pass_key(seq, sub)             # before the edit: it records its solutions in sub
+            t1 = time.perf_counter()
+            report = edit_sequence(seq, sub, dest, "full", None, require_success=True)
+            times[f"pass{p_i}_s"] = time.perf_counter() - t1
+            atomic_write_json(dest / PASS_MARK, dict(key, report=report, seconds=times[f"pass{p_i}_s"]))
         new = Sequence.open(dest)
         x_out = new.read_frame(ps.frame)["x"]
         x_design = designed_keyframe(posed, x_in, dest / "session.json")
@@ -305,13 +312,44 @@ def reproduce(name: str, out: Path, full: bool = False, resolution: int | None =
     times["render_s"] = time.perf_counter() - t2
     summary = {"scene": name, "figure": rep.figure, "grid": grid, "dx": scene.dx, "frames": scene.frames,
                "edits": rows, "effects": effects, "images": [str(p) for p in images], "times": times}
-    from sim.sequence import atomic_write_json
     atomic_write_json(root / "summary.json", summary)
     for ef in effects:
         designed = f" (designed keyframe {ef['designed']:.4g})" if "designed" in ef else ""
         log(f"{name} pass {ef['pass']} (frame {ef['frame']}): {ef['measure']} {ef['before']:.4g} -> "
             f"{ef['after']:.4g}{designed}")
     return rows
+
+
+#: what a finished pass leaves in its sequence folder: its input, its edits and its report
+PASS_MARK = "reproduce_pass.json"
+
+
+def _pass_key(seq, sub) -> dict:
+    """What a pass's result depends on: its input sequence (its manifest, which records how and from
+    what that sequence was made, so a re-simulated parent or a rerun pass differs) and its edits
+    (as written, and the parameters they run with at this grid)."""
+    import hashlib
+
+    digest = hashlib.sha256((seq.path / "manifest.json").read_bytes()).hexdigest()
+    return {"input": str(seq.path), "input_manifest_sha256": digest,
+            "edits": [{"edit": e.to_json(), "params": e.params.as_dict()} for e in sub.edits]}
+
+
+def finished_pass(dest: Path, seq, sub) -> dict | None:
+    """The mark of a pass an earlier run finished in ``dest`` from the same input and edits, else None
+    (a full pass at the paper's grid is an hour or more: an interrupted reproduction resumes at the
+    first pass not finished)."""
+    from sim.sequence import Sequence, SequenceError
+
+    try:
+        mark = json.loads((dest / PASS_MARK).read_text())
+        Sequence.open(dest, require_complete=True)
+    except (OSError, ValueError, SequenceError):
+        return None
+    key = json.loads(json.dumps(_pass_key(seq, sub)))      # as it reads back from JSON
+    if any(mark.get(k) != v for k, v in key.items()) or not {"report", "seconds"} <= set(mark):
+        return None
+    return mark
 
 
 def _remove_own(dest: Path, root: Path) -> None:

@@ -8,6 +8,7 @@ import pytest
 
 from liquidctl import reproduce as rp
 from liquidctl.cli import main
+from liquidctl.session import Session
 from sim.builtins import builtin_grid
 from sim.scene import load_scene
 from sim.sequence import Sequence
@@ -92,6 +93,7 @@ def test_tiny_reproduction(name, tmp_path, capsys):
         keyframe_of = resimulated
     if video:
         assert (out / name / "before_after.mp4").stat().st_size > 1000
+        check_a_rerun_reuses_finished_passes(args, out, name, table, capsys)
     # the intended effect, measured at each pass's keyframe and at the last frame: never the wrong way,
     # and the edited animation ends with more of it (spirits: the surface nearer the patch)
     effects = summary["effects"]
@@ -109,6 +111,30 @@ def test_tiny_reproduction(name, tmp_path, capsys):
     else:
         assert all(e["after"] >= e["before"] for e in effects), effects
         assert all(e["after"] > e["before"] for e in effects if e["frame"] == frames - 1), effects
+
+
+def check_a_rerun_reuses_finished_passes(args, out, name, table, capsys):
+    """Run again: the parent and every finished pass are reused (their frames untouched, the same
+    table); a pass is not reused once its input, its edits or its sequence differ."""
+    root = out / name
+    stamp = {f: f.stat().st_mtime_ns for f in root.glob("pass*/frames/*.npz")}
+    assert stamp
+    assert main(args + ["--no-video"]) == 0
+    assert f"{name} pass 1: reused" in capsys.readouterr().out
+    assert json.loads((out / "table.json").read_text())["rows"] == table["rows"]
+    assert {f: f.stat().st_mtime_ns for f in stamp} == stamp
+    scene, session = rp.load(rp.SCENES[name], False, *TINY[name])
+    first = rp.passes(session)[0]
+    sub = Session([e for _, e in first.edits], session.source)
+    parent, dest = Sequence.open(root / "parent"), root / "pass1"
+    assert rp.finished_pass(dest, parent, sub) is not None
+    other = Session([dataclasses.replace(e, params=dataclasses.replace(e.params, width=e.params.width + 1))
+                        for e in sub.edits], session.source)
+    assert rp.finished_pass(dest, parent, other) is None                 # other edits
+    assert rp.finished_pass(dest, Sequence.open(dest), sub) is None      # another input
+    mark = dest / rp.PASS_MARK
+    mark.write_text(mark.read_text()[:50])
+    assert rp.finished_pass(dest, parent, sub) is None                   # a torn mark
 
 
 def test_preview_and_full_grids():

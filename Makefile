@@ -44,7 +44,7 @@ bench: setup
 	$(PY) bench/locality_bench.py
 	$(PY) bench/gui_bench.py
 	$(PY) bench/window_floor_bench.py
-	$(PY) bench/boundary_bench.py
+	$(PY) bench/large_grid_bench.py
 	$(PY) bench/dambreak_bench.py --cells 16 32 64 --phiflow --out bench/results/dambreak.json
 
 clean:

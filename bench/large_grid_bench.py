@@ -1,18 +1,21 @@
-"""Boundary benchmark: what a sub-step spends on the scene's solids and sources, with their static parts
-kept (session 21) against the same work done afresh, timed in the same run.
+"""Large-grid benchmark: the parts of a sub-step that scaled with the grid rather than the liquid, as
+they are now (session 21) against the same work over the whole grid, timed in the same run.
 
-Every sub-step poses the model at its start and end (``sim.flip.Model.at``): the solid cells (the
-obstacles' CSG at every cell centre), the active sources' cells, the closed faces and their velocity.
-Then the pressure solve builds its ghost-fluid face weights. Timed, median over ``--repeat`` new poses:
+At the paper's grids the liquid fills a few per cent of the cells (the waterfall: 15M cells). Timed,
+median over ``--repeat``, each checked bit for bit against its baseline:
 
-- ``pose_kept``: ``Model.at`` as the simulator calls it (static obstacles' fields and sources' cells
-  kept per grid; static solids with the same sources running share one boundary);
-- ``pose_afresh``: the baseline, the model built at that pose with nothing kept (what every pose cost
-  before session 21), checked bit for bit against ``pose_kept``;
-- ``weights_box``: ``sim.pressure.face_weights`` on the scene's seeded liquid (the fluid's bounding box);
-- ``weights_whole``: the baseline, the same weights over every cell of the grid, checked bit for bit.
+- ``pose_kept``: ``sim.flip.Model.at`` at a new sub-step's time, as the simulator calls it (static
+  obstacles' cell fields and sources' cells kept per grid; static solids with the same sources
+  running share one boundary); ``pose_afresh``, the baseline: the model built at that pose from
+  solids and sources that keep nothing (what every pose cost before);
+- ``weights_box``: ``sim.pressure.face_weights`` of the scene's seeded liquid, on the fluid's bounding
+  box; ``weights_whole``, the baseline: the same formula over every cell.
 
-Writes bench/results/boundary.json. Usage: python bench/boundary_bench.py [--scene waterfall]
+(Tried and not kept: the velocity extrapolation on the valid faces' reach only, 723 against 743 ms
+at the paper's waterfall grid: its cost is allocating and writing the whole face grids, which a crop
+does as well.)
+
+Writes bench/results/large_grid.json. Usage: python bench/large_grid_bench.py [--scene waterfall]
 [--resolution R] [--repeat 3] [--threads 2]; no ``--resolution``: the scene's own (the paper's) grid.
 """
 from __future__ import annotations
@@ -61,12 +64,12 @@ def whole_grid_weights(grid, phi, solid) -> list[torch.Tensor]:
 
 
 def main(argv=None) -> dict:
-    ap = argparse.ArgumentParser(prog="boundary_bench.py", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="large_grid_bench.py", description=__doc__.splitlines()[0])
     ap.add_argument("--scene", default="waterfall")
     ap.add_argument("--resolution", type=int, default=None)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--out", default="bench/results/boundary.json")
+    ap.add_argument("--out", default="bench/results/large_grid.json")
     args = ap.parse_args(argv)
     if args.repeat < 1:
         ap.error("--repeat: at least 1")

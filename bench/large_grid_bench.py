@@ -6,8 +6,9 @@ median over ``--repeat``, each checked bit for bit against its baseline:
 
 - ``pose_kept``: ``sim.flip.Model.at`` at a new sub-step's time, as the simulator calls it (static
   obstacles' cell fields and sources' cells kept per grid; static solids with the same sources
-  running share one boundary); ``pose_afresh``, the baseline: the model built at that pose from
-  solids and sources that keep nothing (what every pose cost before);
+  running share one boundary; a static obstacle's distance at every face centre, for the closed
+  faces' velocity among moving ones); ``pose_afresh``, the baseline: the model built at that pose
+  from solids and sources that keep nothing (``Solids(keep=False)``: what every pose cost before);
 - ``weights_box``: ``sim.pressure.face_weights`` of the scene's seeded liquid, on the fluid's bounding
   box; ``weights_whole``, the baseline: the same formula over every cell.
 
@@ -39,8 +40,9 @@ from sim.solids import Solids  # noqa: E402
 
 
 def afresh(model, t: float):
-    """The baseline: ``model`` at time t built from solids and sources that keep nothing yet."""
-    solids = Solids(model.solids.shapes, model.solids.size, model.solids.alpha, model.solids.motions, t)
+    """The baseline: ``model`` at time t built from solids and sources that keep nothing."""
+    solids = Solids(model.solids.shapes, model.solids.size, model.solids.alpha, model.solids.motions, t,
+                    keep=False)
     return replace(model, solids=solids, sources=tuple(replace(s) for s in model.sources), t=t)
 
 

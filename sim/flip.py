@@ -147,12 +147,9 @@ class Model:
             # the solids are evaluated on the closed faces inside the domain only (a sixth of the washer's
             # faces; bench/pose_bench.py times it against all of them)
             inner = inner_faces(self.closed_faces[a], a)
-            at = inner.nonzero()
             ua = torch.zeros(self.grid.face_shape(a), dtype=self.dtype, device=self.device)
-            if at.numel():
-                off = torch.tensor([0.0 if b == a else 0.5 for b in range(self.grid.dim)], dtype=self.dtype,
-                                   device=self.device)
-                ua[inner] = self.solids.velocity((at.to(self.dtype) + off) * self.grid.dx)[:, a]
+            if self.solids.moving:
+                ua[inner] = self.solids.face_velocity(self.grid, a, inner, self.device, self.dtype)
             for s, cells in sources:
                 touch = torch.zeros_like(self.closed_faces[a])
                 touch.narrow(a, 0, n).logical_or_(cells)

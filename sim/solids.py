@@ -161,7 +161,7 @@ class Solids:
     """
 
     def __init__(self, shapes: list[Shape], size, alpha: float = 0.6, motions=None, t: float = 0.0,
-                 _cells: dict | None = None):
+                 _cells: dict | None = None, keep: bool = True):
         self.shapes = list(shapes)
         self.size = tuple(float(s) for s in size)
         self.alpha = alpha
@@ -172,6 +172,7 @@ class Solids:
         self._size_t: dict = {}                    # the domain's size as a tensor, per (dtype, device)
         # fields on a grid's cells, shared by every pose of these solids (cells_sdf)
         self._cells: dict = {} if _cells is None else _cells
+        self.keep = keep                           # False: every pose evaluates every obstacle afresh
 
     def __getstate__(self):
         # a copy sent to another process recomputes its cell fields (tens of MB at the paper's grids)
@@ -186,7 +187,7 @@ class Solids:
         """These solids at time ``t`` (s); static solids are returned as they are."""
         if not self.moving or t == self.t:
             return self
-        return Solids(self.shapes, self.size, self.alpha, self.motions, t, self._cells)
+        return Solids(self.shapes, self.size, self.alpha, self.motions, t, self._cells, self.keep)
 
     def _shape_sdf(self, i: int, x: torch.Tensor) -> torch.Tensor:
         m = self.motions[i]
@@ -210,13 +211,7 @@ class Solids:
         computed once per grid and kept for every pose of these solids; only the moving ones are
         evaluated again at each pose (on a paper-grid waterfall, the CSG on its 15M cells at every
         sub-step's pose was 40 % of the run)."""
-        key = (grid.shape, grid.dx, dtype, torch.device(device or "cpu"))
-        entry = self._cells.pop(key, None)
-        if entry is None:
-            while len(self._cells) >= self.CELL_GRIDS:
-                self._cells.pop(next(iter(self._cells)))
-            entry = {}
-        self._cells[key] = entry                   # the most recently used grid last
+        entry = self._grid_entry(grid, device, dtype)
         pose = "walls" if walls else "obstacles"
         static = not self.moving
         if static and pose in entry:
@@ -246,13 +241,56 @@ class Solids:
             entry[pose] = out
         return out
 
+    def _grid_entry(self, grid, device, dtype) -> dict:
+        """The fields kept for one grid (:meth:`cells_sdf`, :meth:`face_velocity`), the last
+        ``CELL_GRIDS`` grids asked for."""
+        if not self.keep:
+            return {}
+        key = (grid.shape, grid.dx, dtype, torch.device(device or "cpu"))
+        entry = self._cells.pop(key, None)
+        if entry is None:
+            while len(self._cells) >= self.CELL_GRIDS:
+                self._cells.pop(next(iter(self._cells)))
+            entry = {}
+        self._cells[key] = entry                   # the most recently used grid last
+        return entry
+
     def velocity(self, x: torch.Tensor) -> torch.Tensor:
         """Velocity (N, d) m/s of the solid material at points x (N, d) m: that of the obstacle whose
         surface is nearest (the one x lies deepest in), zero for static obstacles and without any."""
-        out = torch.zeros_like(x)
         if not self.moving:
-            return out
-        dist = torch.stack([self._shape_sdf(i, x) for i in range(len(self.shapes))])
+            return torch.zeros_like(x)
+        return self._nearest_velocity(x, torch.stack([self._shape_sdf(i, x) for i in range(len(self.shapes))]))
+
+    def face_velocity(self, grid, axis: int, faces: torch.Tensor, device, dtype) -> torch.Tensor:
+        """Component ``axis`` of :meth:`velocity` (M,) m/s at the centres of the faces ``faces``
+        (grid.face_shape(axis) bool, M of them, row-major order), bit for bit. Each static obstacle's
+        distance at every face centre of the grid is kept for the later poses (per grid, with
+        :meth:`cells_sdf`'s fields): on the paper's lighthouse grid the shore's and the tower's CSG at the
+        3.2M closed faces was most of each sub-step's pose."""
+        at = faces.nonzero()
+        off = torch.tensor([0.0 if b == axis else 0.5 for b in range(grid.dim)], dtype=dtype, device=device)
+        pts = (at.to(dtype) + off) * grid.dx
+        if not self.moving:
+            return torch.zeros(pts.shape[0], dtype=dtype, device=device)
+        if not self.keep:
+            return self.velocity(pts)[:, axis]
+        entry = self._grid_entry(grid, device, dtype)
+        flat = faces.flatten().nonzero().squeeze(1)
+        dist = []
+        for i, m in enumerate(self.motions):
+            if m is None:
+                key = ("faces", axis, i)
+                if key not in entry:
+                    entry[key] = self._shape_sdf(i, grid.face_centers(axis, device, dtype).reshape(-1, grid.dim))
+                dist.append(entry[key][flat])
+            else:
+                dist.append(self._shape_sdf(i, pts))
+        return self._nearest_velocity(pts, torch.stack(dist))[:, axis]
+
+    def _nearest_velocity(self, x: torch.Tensor, dist: torch.Tensor) -> torch.Tensor:
+        """:meth:`velocity` at x (N, d) m given every obstacle's distance there (shapes, N)."""
+        out = torch.zeros_like(x)
         nearest = dist.argmin(0)
         for i, m in enumerate(self.motions):
             if m is not None:

@@ -212,16 +212,22 @@ def test_push_out_of_the_near_particles_only_is_bit_for_bit_the_full_test(name):
 
 
 def test_cell_fields_kept_across_poses_are_those_evaluated_afresh():
-    """The washer's static tub among its turning drum: the cells' field at each pose (the tub's part kept
-    from the first pose) is bit for bit the CSG evaluated on the cell centres at that pose, with and
-    without the walls; only two grids' fields are kept."""
+    """The washer's static tub among its turning drum: the cells' field and the closed faces' velocity at
+    each pose (the tub's part kept from the first pose) are bit for bit the CSG evaluated on the cell and
+    face centres at that pose, with and without the walls; only two grids' fields are kept."""
     sc = load_scene("washer", resolution=30)
-    solids, g = sc.model().solids, sc.model().grid
+    model = sc.model()
+    solids, g = model.solids, model.grid
     centres = g.cell_centers(dtype=torch.float32).reshape(-1, 3)
     for t in (0.0, 0.37, 0.81):
         posed = solids.at(t)
         assert torch.equal(posed.cells_sdf(g, None, torch.float32), posed.obstacles_sdf(centres))
         assert torch.equal(posed.cells_sdf(g, None, torch.float32, walls=True), posed.sdf(centres))
+        for a, closed in enumerate(model.at(t).closed_faces):
+            inner = inner_faces(closed, a)
+            at_faces = g.face_centers(a, dtype=torch.float32)[inner]
+            assert torch.equal(posed.face_velocity(g, a, inner, None, torch.float32),
+                               posed.velocity(at_faces)[:, a])
     assert any(k in solids._cells[(g.shape, g.dx, torch.float32, torch.device("cpu"))] for k in (0, 1))
     for res in (36, 40, 30):
         grid = load_scene("washer", resolution=res).model().grid

@@ -144,8 +144,9 @@ class Model:
         out = []
         for a in range(self.grid.dim):
             n = self.grid.shape[a]
-            # the solids are evaluated on the closed faces inside the domain only (a sixth of the washer's
-            # faces; bench/pose_bench.py times it against all of them)
+            # the moving solids are evaluated on the closed faces inside the domain only (a sixth of the
+            # washer's faces; bench/pose_bench.py times it against all of them), the static ones' distances
+            # read where Solids.face_velocity keeps them
             inner = inner_faces(self.closed_faces[a], a)
             ua = torch.zeros(self.grid.face_shape(a), dtype=self.dtype, device=self.device)
             if self.solids.moving:

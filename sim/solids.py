@@ -170,7 +170,7 @@ class Solids:
             raise ValueError("one motion (or None) per shape")
         self.t = float(t)
         self._size_t: dict = {}                    # the domain's size as a tensor, per (dtype, device)
-        # fields on a grid's cells, shared by every pose of these solids (cells_sdf)
+        # fields on a grid's cells and faces, shared by every pose of these solids (_grid_entry)
         self._cells: dict = {} if _cells is None else _cells
         self.keep = keep                           # False: every pose evaluates every obstacle afresh
 
@@ -210,7 +210,7 @@ class Solids:
         :class:`sim.grid.Grid`), (cells,) m in ``dtype``, bit for bit. A static obstacle's field is
         computed once per grid and kept for every pose of these solids; only the moving ones are
         evaluated again at each pose (on a paper-grid waterfall, the CSG on its 15M cells at every
-        sub-step's pose was 40 % of the run)."""
+        sub-step's pose was 41 % of the run)."""
         entry = self._grid_entry(grid, device, dtype)
         pose = "walls" if walls else "obstacles"
         static = not self.moving

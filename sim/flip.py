@@ -223,12 +223,16 @@ def _sync(device):
         torch.cuda.synchronize(device)
 
 
-def apply_boundaries(model: Model, u: list[torch.Tensor]) -> list[torch.Tensor]:
+def apply_boundaries(model: Model, u: list[torch.Tensor], in_place: bool = False) -> list[torch.Tensor]:
     """Free slip: on closed faces the normal velocity is the boundary's (zero for walls and solids at
-    rest, the rigid motion's for moving solids, the inflow for active sources)."""
+    rest, the rigid motion's for moving solids, the inflow for active sources). ``in_place``: written
+    into u's tensors (a paper-grid face field is tens of MB)."""
     if model.face_velocity is None:
+        if in_place:
+            return [ua.masked_fill_(c, 0.0) for ua, c in zip(u, model.closed_faces)]
         return [torch.where(c, torch.zeros_like(ua), ua) for ua, c in zip(u, model.closed_faces)]
-    return [torch.where(c, us, ua) for ua, c, us in zip(u, model.closed_faces, model.face_velocity)]
+    return [torch.where(c, us, ua, out=ua if in_place else None)
+            for ua, c, us in zip(u, model.closed_faces, model.face_velocity)]
 
 
 def gravity_force(state: State, model: Model, u, dt: float) -> list[torch.Tensor]:
@@ -310,16 +314,16 @@ def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) ->
     # the new velocity and the FLIP change, valid next to fluid, extrapolated as far as particles reach
     # (and the correction's displacement: a particle just outside the fluid cells moves with the surface next
     # to it; left at zero there, the push would end at the first air face and pile particles up beneath it)
-    stacks = [torch.stack([ua, ua - uo]) for ua, uo in zip(u, u_old)]
-    if disp is not None:
-        stacks = [torch.cat([s, da[None]]) for s, da in zip(stacks, disp)]
-    both = extrapolate_faces(stacks, _faces_touching(fluid), p.extrapolate_layers)
+    # (each face field a stack written once and then in place: at the paper's grids every copy of the
+    # three is hundreds of MB)
+    stacks = [torch.stack([ua, ua - uo] + ([disp[a]] if disp is not None else []))
+              for a, (ua, uo) in enumerate(zip(u, u_old))]
+    fields = extrapolate_faces(stacks, _faces_touching(fluid), p.extrapolate_layers)
     if disp is not None:                           # never push a particle through a wall or into a solid
-        both = [torch.cat([b[:2], torch.where(c, torch.zeros_like(b[2:]), b[2:])])
-                for b, c in zip(both, model.closed_faces)]
-    u = apply_boundaries(model, [b[0] for b in both])
+        for f, c in zip(fields, model.closed_faces):
+            f[2].masked_fill_(c, 0.0)
+    u = apply_boundaries(model, [f[0] for f in fields], in_place=True)
     # one interpolation of the stacked fields: PIC velocity, FLIP change (and the displacement)
-    fields = [torch.cat([ua[None], b[1:]]) for ua, b in zip(u, both)]
     at_x = g2p(grid, fields, state.x)
     pic, delta = at_x[0], at_x[1]
     shift = cap_shift(at_x[2], p.volume_max_shift * grid.dx) if disp is not None else None

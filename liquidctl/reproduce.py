@@ -270,7 +270,7 @@ def reproduce(name: str, out: Path, full: bool = False, resolution: int | None =
         done = finished_pass(dest, seq, sub)
         if done is not None:                       # this pass of an earlier run, on the same input
             report, times[f"pass{p_i}_s"] = done["report"], done["seconds"]
-            log(f"{name} pass {p_i}: reused {dest} (finished earlier on the same input)")
+            log(f"{name} pass {p_i}: reused {dest} (finished earlier on the same input; remove it to run it again)")
         else:
             _remove_own(dest, root)
             key = _pass_key(seq, sub)             # before the edit: it records its solutions in sub
@@ -345,6 +345,8 @@ def finished_pass(dest: Path, seq, sub) -> dict | None:
         mark = json.loads((dest / PASS_MARK).read_text())
         Sequence.open(dest, require_complete=True)
     except (OSError, ValueError, SequenceError):
+        return None
+    if not isinstance(mark, dict):
         return None
     key = json.loads(json.dumps(_pass_key(seq, sub)))      # as it reads back from JSON
     if any(mark.get(k) != v for k, v in key.items()) or not {"report", "seconds"} <= set(mark):

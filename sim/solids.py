@@ -173,10 +173,11 @@ class Solids:
         # fields on a grid's cells and faces, shared by every pose of these solids (_grid_entry)
         self._cells: dict = {} if _cells is None else _cells
         self.keep = keep                           # False: every pose evaluates every obstacle afresh
+        self._pose_fields: dict = {}               # moving solids: this pose's fields, per grid
 
     def __getstate__(self):
         # a copy sent to another process recomputes its cell fields (tens of MB at the paper's grids)
-        return self.__dict__ | {"_cells": {}}
+        return self.__dict__ | {"_cells": {}, "_pose_fields": {}}
 
     @property
     def moving(self) -> bool:
@@ -195,11 +196,15 @@ class Solids:
 
     def obstacles_sdf(self, x: torch.Tensor) -> torch.Tensor:
         """Distance to the user's obstacles only (+inf where there are none)."""
-        if not self.shapes:
+        return self._union(x, [self._shape_sdf(i, x) for i in range(len(self.shapes))])
+
+    def _union(self, x: torch.Tensor, fields: list[torch.Tensor]) -> torch.Tensor:
+        """The obstacles' R-function union of their fields (N,) at x (N, d), in the shapes' order."""
+        if not fields:
             return torch.full(x.shape[:1], float("inf"), dtype=x.dtype, device=x.device)
-        out = self._shape_sdf(0, x)
-        for i in range(1, len(self.shapes)):
-            out = r_union(out, self._shape_sdf(i, x), self.alpha)
+        out = fields[0]
+        for f in fields[1:]:
+            out = r_union(out, f, self.alpha)
         return out
 
     #: grids whose cell fields are kept (a sequence's grid and an edit's design grid)
@@ -209,44 +214,46 @@ class Solids:
         """:meth:`obstacles_sdf` (``walls``: :meth:`sdf`) at the centres of ``grid``'s cells (a
         :class:`sim.grid.Grid`), (cells,) m in ``dtype``, bit for bit. A static obstacle's field is
         computed once per grid and kept for every pose of these solids; only the moving ones are
-        evaluated again at each pose (on a paper-grid waterfall, the CSG on its 15M cells at every
-        sub-step's pose was 41 % of the run)."""
+        evaluated again at each pose, once (on a paper-grid waterfall, the CSG on its 15M cells at every
+        sub-step's pose was 41 % of the run). With moving obstacles the cell centres are kept too
+        (cells × d floats: 79 MB at the paper's lighthouse grid)."""
         entry = self._grid_entry(grid, device, dtype)
+        kept = entry if not self.moving else self._pose_fields.setdefault(self._grid_key(grid, device, dtype), {})
         pose = "walls" if walls else "obstacles"
-        static = not self.moving
-        if static and pose in entry:
-            return entry[pose]
+        if pose in kept:
+            return kept[pose]
         pts = entry.get("centres")
         if pts is None:
             pts = grid.cell_centers(device, dtype).reshape(-1, grid.dim)
-            if not static:
+            if self.moving:
                 entry["centres"] = pts             # every pose evaluates the moving obstacles on them
         if walls:
-            out = r_union(self.cells_sdf(grid, device, dtype), self.walls_sdf(pts), self.alpha)
-        elif not self.shapes:
-            out = torch.full(pts.shape[:1], float("inf"), dtype=dtype, device=pts.device)
+            out = self.walls_sdf(pts)
+            if self.shapes:
+                out = r_union(self.cells_sdf(grid, device, dtype), out, self.alpha)
         else:
             fields = []
             for i, m in enumerate(self.motions):
                 f = entry.get(i) if m is None else None
                 if f is None:
                     f = self._shape_sdf(i, pts)
-                    if m is None and not static:
+                    if m is None and self.moving:
                         entry[i] = f               # a static obstacle among moving ones
                 fields.append(f)
-            out = fields[0]
-            for f in fields[1:]:
-                out = r_union(out, f, self.alpha)
-        if static:
-            entry[pose] = out
+            out = self._union(pts, fields)
+        kept[pose] = out
         return out
+
+    @staticmethod
+    def _grid_key(grid, device, dtype) -> tuple:
+        return grid.shape, grid.dx, dtype, torch.device(device or "cpu")
 
     def _grid_entry(self, grid, device, dtype) -> dict:
         """The fields kept for one grid (:meth:`cells_sdf`, :meth:`face_velocity`), the last
         ``CELL_GRIDS`` grids asked for."""
         if not self.keep:
             return {}
-        key = (grid.shape, grid.dx, dtype, torch.device(device or "cpu"))
+        key = self._grid_key(grid, device, dtype)
         entry = self._cells.pop(key, None)
         if entry is None:
             while len(self._cells) >= self.CELL_GRIDS:
@@ -268,11 +275,11 @@ class Solids:
         distance at every face centre of the grid is kept for the later poses (per grid, with
         :meth:`cells_sdf`'s fields): on the paper's lighthouse grid the shore's and the tower's CSG at the
         3.2M closed faces was most of each sub-step's pose."""
+        if not self.moving:
+            return torch.zeros(int(faces.sum()), dtype=dtype, device=device)
         at = faces.nonzero()
         off = torch.tensor([0.0 if b == axis else 0.5 for b in range(grid.dim)], dtype=dtype, device=device)
         pts = (at.to(dtype) + off) * grid.dx
-        if not self.moving:
-            return torch.zeros(pts.shape[0], dtype=dtype, device=device)
         if not self.keep:
             return self.velocity(pts)[:, axis]
         entry = self._grid_entry(grid, device, dtype)

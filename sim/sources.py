@@ -65,7 +65,7 @@ class Source:
         """(grid.shape) bool: the cells whose centre (in ``dtype``) lies in the source, computed once per
         grid and kept (a sub-step asks twice; each was the region's CSG on all 15M cells of the paper's
         waterfall grid)."""
-        key = (grid.shape, grid.dx, dtype, torch.device(device or "cpu"))
+        key = Solids._grid_key(grid, device, dtype)
         if key not in self._cells:
             if len(self._cells) >= Solids.CELL_GRIDS * 2:      # two grids, two dtypes each
                 self._cells.pop(next(iter(self._cells)))

@@ -229,6 +229,17 @@ def test_cell_fields_kept_across_poses_are_those_evaluated_afresh():
             assert torch.equal(posed.face_velocity(g, a, inner, None, torch.float32),
                                posed.velocity(at_faces)[:, a])
     assert any(k in solids._cells[(g.shape, g.dx, torch.float32, torch.device("cpu"))] for k in (0, 1))
+    # a pose evaluates its moving obstacle on the cells once, with and without the walls
+    posed, calls = solids.at(0.9), []
+    shape_sdf = posed._shape_sdf
+    posed._shape_sdf = lambda i, x: calls.append(i) or shape_sdf(i, x)
+    posed.cells_sdf(g, None, torch.float32)
+    posed.cells_sdf(g, None, torch.float32, walls=True)
+    assert sorted(calls) == [i for i, m in enumerate(solids.motions) if m is not None]
+    bare = Solids([], (1.0, 1.0))                                          # no obstacles: the walls alone
+    g2 = load_scene("tank2d").model().grid
+    c2 = g2.cell_centers(dtype=torch.float32).reshape(-1, 2)
+    assert torch.equal(bare.cells_sdf(g2, None, torch.float32, walls=True), bare.sdf(c2))
     for res in (36, 40, 30):
         grid = load_scene("washer", resolution=res).model().grid
         solids.at(0.5).cells_sdf(grid, None, torch.float32)

@@ -133,8 +133,9 @@ def check_a_rerun_reuses_finished_passes(args, out, name, table, capsys):
     assert rp.finished_pass(dest, parent, other) is None                 # other edits
     assert rp.finished_pass(dest, Sequence.open(dest), sub) is None      # another input
     mark = dest / rp.PASS_MARK
-    mark.write_text(mark.read_text()[:50])
-    assert rp.finished_pass(dest, parent, sub) is None                   # a torn mark
+    for torn in (mark.read_text()[:50], "[]"):
+        mark.write_text(torn)
+        assert rp.finished_pass(dest, parent, sub) is None               # a torn or foreign record
 
 
 def test_preview_and_full_grids():

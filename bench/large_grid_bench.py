@@ -21,7 +21,6 @@ Writes bench/results/large_grid.json. Usage: python bench/large_grid_bench.py [-
 """
 from __future__ import annotations
 
-import argparse
 import statistics
 import sys
 from dataclasses import replace
@@ -31,10 +30,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pose_bench import _ms  # noqa: E402
+from pose_bench import _ms, scene_args  # noqa: E402
 from sim.levelset import fill_enclosed_air, particle_levelset  # noqa: E402
 from sim.pressure import _inner_weights, face_weights  # noqa: E402
-from sim.scene import load_scene, seed_particles  # noqa: E402
+from sim.scene import seed_particles  # noqa: E402
 from sim.sequence import atomic_write_json  # noqa: E402
 from sim.solids import Solids  # noqa: E402
 
@@ -66,18 +65,8 @@ def whole_grid_weights(grid, phi, solid) -> list[torch.Tensor]:
 
 
 def main(argv=None) -> dict:
-    ap = argparse.ArgumentParser(prog="large_grid_bench.py", description=__doc__.splitlines()[0])
-    ap.add_argument("--scene", default="waterfall")
-    ap.add_argument("--resolution", type=int, default=None)
-    ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--out", default="bench/results/large_grid.json")
-    args = ap.parse_args(argv)
-    if args.repeat < 1:
-        ap.error("--repeat: at least 1")
-    torch.set_num_threads(args.threads)
-    scene = load_scene(args.scene, args.resolution)
-    model = scene.model()
+    ap, args, scene, model = scene_args(argv, "large_grid_bench.py", __doc__, "waterfall",
+                                        "bench/results/large_grid.json")
     if not model.time_dependent:
         ap.error(f"--scene: {args.scene} has neither moving solids nor sources: it is posed once")
     model.at(0.05)                                  # the first pose fills what is kept

@@ -63,19 +63,25 @@ def _ms(f) -> tuple[float, object]:
     return (time.perf_counter() - t0) * 1e3, out
 
 
-def main(argv=None) -> dict:
-    ap = argparse.ArgumentParser(prog="pose_bench.py", description=__doc__.splitlines()[0])
-    ap.add_argument("--scene", default="washer")
+def scene_args(argv, prog: str, doc: str, scene: str, out: str):
+    """The scene benchmarks' flags (--scene, --resolution, --repeat, --threads, --out), parsed and
+    checked, torch's threads set: (argparse parser, args, the scene, its model)."""
+    ap = argparse.ArgumentParser(prog=prog, description=doc.splitlines()[0])
+    ap.add_argument("--scene", default=scene)
     ap.add_argument("--resolution", type=int, default=None)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--out", default="bench/results/pose.json")
+    ap.add_argument("--out", default=out)
     args = ap.parse_args(argv)
     if args.repeat < 1:
         ap.error("--repeat: at least 1")
     torch.set_num_threads(args.threads)
-    scene = load_scene(args.scene, args.resolution)
-    model = scene.model()
+    sc = load_scene(args.scene, args.resolution)
+    return ap, args, sc, sc.model()
+
+
+def main(argv=None) -> dict:
+    ap, args, scene, model = scene_args(argv, "pose_bench.py", __doc__, "washer", "bench/results/pose.json")
     if not model.solids.moving or model.sources:
         ap.error(f"--scene: {args.scene} has no moving solid, or has sources (the baseline covers neither)")
     times = {"pose": [], "face_velocity": [], "baseline": []}

@@ -7,7 +7,9 @@ particle's corners once. Also here: the quadratic B-spline splat of the shape le
 set, the velocity extrapolation and the multigrid's operator, smoother, restriction
 and coarse correction. They are built on first use with torch's C++ extension loader
 (g++ and ninja; cached under ``TORCH_EXTENSIONS_DIR``, by default
-``~/.cache/torch_extensions``, once per machine and source version) and used
+``~/.cache/torch_extensions``, once per checkout and source version: the build is
+named after this file's path, because ninja rebuilds a shared one whenever a
+process from another checkout loads it, about 70 s each time) and used
 for CPU tensors that need no autograd. CUDA tensors, tensors that require grad,
 a machine that cannot build them and ``LIQUIDCTL_NATIVE=0`` take the eager path;
 :func:`disabled` switches them off for a block (tests and benchmarks compare
@@ -17,6 +19,7 @@ for bit (tests/test_native.py).
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import sys
 import threading
@@ -25,6 +28,7 @@ from pathlib import Path
 import torch
 
 _SOURCE = Path(__file__).with_name("native.cpp")
+_NAME = "liquidctl_native_" + hashlib.sha1(str(_SOURCE.resolve()).encode()).hexdigest()[:10]
 _lock = threading.Lock()
 _module = None
 _failed = False
@@ -43,7 +47,7 @@ def module():
         if _module is None and not _failed:
             try:
                 from torch.utils.cpp_extension import load
-                _module = load("liquidctl_native", [str(_SOURCE)], extra_cflags=["-O3", "-fopenmp", "-mtune=native"],
+                _module = load(_NAME, [str(_SOURCE)], extra_cflags=["-O3", "-fopenmp", "-mtune=native"],
                                extra_ldflags=["-fopenmp"], verbose=False)
             except Exception as exc:   # no compiler, no ninja, unwritable cache: the eager path still works
                 _failed = True

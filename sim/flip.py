@@ -37,6 +37,7 @@ from .pressure import PoissonSystem, Projection, project
 from .solids import Solids
 from .sources import Sink, Source, carry, drain, emit
 from .transfer import g2p, p2g
+from .window import Window, liquid_window, margin_cells
 
 #: A force hook: ``(state, model, u, dt) -> face velocity increment`` (list of face tensors, m/s).
 Force = Callable[["State", "Model", list, float], list]
@@ -102,6 +103,15 @@ class Model:
             self.solid_cells = self.solid_cells | cells
         self.closed_faces = self._closed_faces()
         self.face_velocity = self._face_velocity(active) if self.solids.moving or active else None
+        self._crop = None
+
+    def crop(self, win: Window) -> tuple:
+        """(solid_cells, closed_faces, face_velocity) on a sub-step's window (sim/window.py), the last
+        window's kept: its bounds are aligned, so consecutive sub-steps mostly share it."""
+        if self._crop is None or self._crop[0] != win:
+            fv = None if self.face_velocity is None else win.crop_faces(self.face_velocity)
+            self._crop = (win, win.crop_cells(self.solid_cells), win.crop_faces(self.closed_faces), fv)
+        return self._crop[1:]
 
     @property
     def time_dependent(self) -> bool:
@@ -227,12 +237,15 @@ def apply_boundaries(model: Model, u: list[torch.Tensor], in_place: bool = False
     """Free slip: on closed faces the normal velocity is the boundary's (zero for walls and solids at
     rest, the rigid motion's for moving solids, the inflow for active sources). ``in_place``: written
     into u's tensors (a paper-grid face field is tens of MB)."""
-    if model.face_velocity is None:
+    return _boundaries(u, model.closed_faces, model.face_velocity, in_place)
+
+
+def _boundaries(u, closed, face_velocity, in_place):
+    if face_velocity is None:
         if in_place:
-            return [ua.masked_fill_(c, 0.0) for ua, c in zip(u, model.closed_faces)]
-        return [torch.where(c, torch.zeros_like(ua), ua) for ua, c in zip(u, model.closed_faces)]
-    return [torch.where(c, us, ua, out=ua if in_place else None)
-            for ua, c, us in zip(u, model.closed_faces, model.face_velocity)]
+            return [ua.masked_fill_(c, 0.0) for ua, c in zip(u, closed)]
+        return [torch.where(c, torch.zeros_like(ua), ua) for ua, c in zip(u, closed)]
+    return [torch.where(c, us, ua, out=ua if in_place else None) for ua, c, us in zip(u, closed, face_velocity)]
 
 
 def gravity_force(state: State, model: Model, u, dt: float) -> list[torch.Tensor]:
@@ -240,19 +253,20 @@ def gravity_force(state: State, model: Model, u, dt: float) -> list[torch.Tensor
 
 
 def advect(model: Model, u: list[torch.Tensor], x: torch.Tensor, v: torch.Tensor, dt: float,
-           u_at_x: torch.Tensor | None = None, shift: torch.Tensor | None = None):
+           u_at_x: torch.Tensor | None = None, shift: torch.Tensor | None = None, origin=None):
     """Move particles through the grid velocity (midpoint rule), keeping them out of solids.
 
     ``u_at_x``: the grid velocity already interpolated at x (N, d), if known;
     ``shift``: (N, d) m, the volume correction's displacement, added before
-    the particles are kept inside the domain and out of solids.
+    the particles are kept inside the domain and out of solids; ``origin``: u is a
+    window's face field (sim/window.py), its first cell the domain's cell ``origin``.
     """
     grid = model.grid
     if u_at_x is None:
-        u_at_x = g2p(grid, u, x)
+        u_at_x = g2p(grid, u, x, origin)
     # fused multiply-adds and in-place clamps: a 751k-particle step spent 12 ms on these N×d passes
     mid = torch.add(x, u_at_x, alpha=0.5 * dt)
-    x_new = torch.add(x, g2p(grid, u, mid), alpha=dt)
+    x_new = torch.add(x, g2p(grid, u, mid, origin), alpha=dt)
     if shift is not None:
         x_new += shift
     hi = torch.tensor(grid.size, dtype=x.dtype, device=x.device) - model.margin
@@ -279,12 +293,20 @@ def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) ->
     if model.sources:
         state = emit(model, state)
     p = model.params
-    grid = model.grid
     dev = state.x.device
     t0 = time.perf_counter()
+    # the grid work runs on the particles' window (sim/window.py), bit for bit the whole grid's; force
+    # hooks are handed the whole grid's fields
+    win = None if forces else liquid_window(model.grid, state.x, margin_cells(p.extrapolate_layers, p.cfl))
+    if win is None:
+        grid, origin, box = model.grid, None, None
+        solid, closed, face_velocity = model.solid_cells, model.closed_faces, model.face_velocity
+    else:
+        grid, origin, box = win.local, win.lo, win.cells
+        solid, closed, face_velocity = model.crop(win)
     # p2g builds and drops one face stencil at a time: holding all d through the step kept 16 N×3 float32
     # tensors live in 3D (issue 12; the transfer is bit for bit the same, tests/test_sim_bench.py)
-    u, wsum = p2g(grid, state.x, state.v)
+    u, wsum = p2g(grid, state.x, state.v, origin=origin)
     u = extrapolate_faces(u, [w > 0 for w in wsum], 2)          # faces next to fluid that no particle reached
     u_old = [ua.clone() for ua in u]
     # every hook sees the velocity transferred from the particles at the sub-step's start, so a hook
@@ -292,22 +314,21 @@ def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) ->
     for force in (gravity_force, *forces):
         du = force(state, model, u_old, dt)
         u = [ua + da for ua, da in zip(u, du)]
-    u = apply_boundaries(model, u)
-    phi, weights = particle_levelset(grid, state.x, kernel="linear", return_weights=True)
+    u = _boundaries(u, closed, face_velocity, in_place=False)
+    phi, weights = particle_levelset(model.grid, state.x, kernel="linear", return_weights=True, box=box)
     # no spurious p = 0 cell inside the liquid or in a wall's corner
-    phi = fill_enclosed_air(phi, weights, model.solid_cells, p.rest_particles_per_cell())
+    phi = fill_enclosed_air(phi, weights, solid, p.rest_particles_per_cell())
     _sync(dev)
     t1 = time.perf_counter()
-    system = PoissonSystem(grid, phi, model.solid_cells, p.preconditioner)
-    u, fluid, proj = project(grid, u, phi, model.solid_cells, p.pressure_tol, p.pressure_max_iter, p.preconditioner,
+    system = PoissonSystem(grid, phi, solid, p.preconditioner)
+    u, fluid, proj = project(grid, u, phi, solid, p.pressure_tol, p.pressure_max_iter, p.preconditioner,
                              system=system)
     _sync(dev)
     t2 = time.perf_counter()
     disp, vol_iters = None, 0
     if p.volume_correction:
         # same cells, same matrix: the density solve reuses the pressure's multigrid hierarchy
-        err = density_error(density_ratio(weights, p.rest_particles_per_cell()), fluid, model.solid_cells,
-                            p.volume_relax)
+        err = density_error(density_ratio(weights, p.rest_particles_per_cell()), fluid, solid, p.volume_relax)
         disp, vol_iters = density_displacement(grid, system, err, p.volume_tol, p.volume_max_iter)
     _sync(dev)
     t2b = time.perf_counter()
@@ -320,17 +341,17 @@ def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) ->
               for a, (ua, uo) in enumerate(zip(u, u_old))]
     fields = extrapolate_faces(stacks, _faces_touching(fluid), p.extrapolate_layers)
     if disp is not None:                           # never push a particle through a wall or into a solid
-        for f, c in zip(fields, model.closed_faces):
+        for f, c in zip(fields, closed):
             f[2].masked_fill_(c, 0.0)
-    u = apply_boundaries(model, [f[0] for f in fields], in_place=True)
+    u = _boundaries([f[0] for f in fields], closed, face_velocity, in_place=True)
     # one interpolation of the stacked fields: PIC velocity, FLIP change (and the displacement)
-    at_x = g2p(grid, fields, state.x)
+    at_x = g2p(grid, fields, state.x, origin)
     pic, delta = at_x[0], at_x[1]
     shift = cap_shift(at_x[2], p.volume_max_shift * grid.dx) if disp is not None else None
     v = p.flip_ratio * (state.v + delta) + (1 - p.flip_ratio) * pic
     _sync(dev)
     t3 = time.perf_counter()
-    x, v = advect(end_model, u, state.x, v, dt, u_at_x=pic, shift=shift)
+    x, v = advect(end_model, u, state.x, v, dt, u_at_x=pic, shift=shift, origin=origin)
     if model.sources:
         x, v = carry(model, state.x, x, v, dt)
     _sync(dev)

@@ -8,7 +8,7 @@ import torch
 
 from . import native
 from .grid import Grid, neighbour_views, shifted
-from .transfer import cell_stencil, quadratic_stencil, splat
+from .transfer import quadratic_stencil, splat, stencil
 
 FAR = 1e3  # "no information" distance, in cells
 
@@ -33,15 +33,15 @@ def particle_levelset(grid: Grid, x: torch.Tensor, kernel: str = "quadratic", re
     ``return_weights``: also return the kernel weight sums per cell (*shape),
     the particle density the volume correction reads (sim/density.py).
 
-    ``box`` (quadratic kernel only): the cells ``grid.shape[box]`` alone, (*box's shape), equal to
-    ``particle_levelset(grid, x)[box]`` up to rounding at the cost of the box's cells, not the grid's
-    (the guided re-simulation's shape term, every sub-step; particles off the box are skipped by the
-    kernel, whose samples off the lattice weigh 0).
+    ``box``: the cells ``grid.shape[box]`` alone, (*box's shape), equal to
+    ``particle_levelset(grid, x)[box]`` up to rounding at the cost of the box's cells, not the grid's.
+    Quadratic kernel: particles off the box are skipped by the kernel, whose samples off the lattice
+    weigh 0 (the guided re-simulation's shape term, every sub-step). Linear kernel: the tent clamps to
+    the lattice, so every particle must lie more than a cell inside the box or on the domain's walls
+    (a sub-step's window, sim/window.py); then it is bit for bit the whole grid's on the compiled path.
     """
     if kernel not in ("quadratic", "linear"):
         raise ValueError(f"unknown kernel {kernel!r}")
-    if box is not None and kernel != "quadratic":
-        raise ValueError("particle_levelset: a box needs the quadratic kernel")
     radius = 0.5 if kernel == "quadratic" else 0.38
     if box is None:
         shape, offset = grid.shape, [0.5] * grid.dim
@@ -52,7 +52,7 @@ def particle_levelset(grid: Grid, x: torch.Tensor, kernel: str = "quadratic", re
         sums = native.splat(x, x, grid.dx, offset, shape, quadratic=kernel == "quadratic")
         wsum, mean = sums[-1], torch.movedim(sums[:-1], 0, -1)
     else:
-        st = quadratic_stencil(x, grid.dx, shape, offset) if kernel == "quadratic" else cell_stencil(grid, x)
+        st = quadratic_stencil(x, grid.dx, shape, offset) if kernel == "quadratic" else stencil(x, grid.dx, shape, offset)
         wsum = splat(st, None)
         mean = torch.stack([splat(st, x[:, a]) for a in range(grid.dim)], dim=-1)
     centers = grid._lattice(shape, offset, x.device, x.dtype)      # grid.cell_centers() without a box

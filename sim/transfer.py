@@ -88,9 +88,12 @@ def quadratic_stencil(x: torch.Tensor, dx: float, shape: tuple[int, ...], offset
     return Stencil(*_outer(ia, wa, shape), tuple(shape))
 
 
-def face_offset(dim: int, axis: int) -> list[float]:
+def face_offset(dim: int, axis: int, origin=None) -> list[float]:
+    """Offsets (cells) of face lattice ``axis``; ``origin``: of a window's faces, its first cell (d ints)."""
     off = [0.5] * dim
     off[axis] = 0.0
+    if origin is not None:
+        off = [o + c for o, c in zip(off, origin)]
     return off
 
 
@@ -153,18 +156,21 @@ def _sample(fields: torch.Tensor, xr: torch.Tensor, dx: float, offset) -> torch.
     return out[0] if single else out
 
 
-def p2g(grid: Grid, x: torch.Tensor, v: torch.Tensor, stencils: list[Stencil] | None = None):
+def p2g(grid: Grid, x: torch.Tensor, v: torch.Tensor, stencils: list[Stencil] | None = None, origin=None):
     """Particle velocities (N, d) m/s → face velocities and face weight sums.
 
-    Faces with zero weight received no particle; their velocity is 0.
+    Faces with zero weight received no particle; their velocity is 0. ``origin`` (d ints): ``grid`` is
+    a window (sim/window.py) whose first cell is the domain's cell ``origin``; x stays in the domain's
+    metres.
     """
     fast = not stencils and native.usable(x, v)
 
     def axis(a):
+        off = face_offset(grid.dim, a, origin)
         if fast:
-            num, den = native.splat(x, v[:, a:a + 1], grid.dx, face_offset(grid.dim, a), grid.face_shape(a))
+            num, den = native.splat(x, v[:, a:a + 1], grid.dx, off, grid.face_shape(a))
         else:
-            st = stencils[a] if stencils else stencil(x, grid.dx, grid.face_shape(a), face_offset(grid.dim, a))
+            st = stencils[a] if stencils else stencil(x, grid.dx, grid.face_shape(a), off)
             num, den = splat(st, v[:, a]), splat(st, None)
         return torch.where(den > 0, num / den.clamp_min(1e-12), torch.zeros_like(num)), den
 
@@ -172,18 +178,19 @@ def p2g(grid: Grid, x: torch.Tensor, v: torch.Tensor, stencils: list[Stencil] | 
     return [o[0] for o in out], [o[1] for o in out]
 
 
-def g2p(grid: Grid, u: list[torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+def g2p(grid: Grid, u: list[torch.Tensor], x: torch.Tensor, origin=None) -> torch.Tensor:
     """Face velocities → velocity at each particle, (N, d) m/s. ``u`` entries may be stacks (B, ...) → (B, N, d).
+    ``origin``: u is a window's face field (see :func:`p2g`).
 
     (Measured: the fused grid_sample beats a gather through the P2G stencils.)
     """
+    offsets = [face_offset(grid.dim, a, origin) for a in range(grid.dim)]
     if native.usable(x, *u) and grid.dim in (2, 3):
         single = u[0].dim() == grid.dim
-        out = native.sample_faces([ua[None] if single else ua for ua in u], x, grid.dx,
-                                  [face_offset(grid.dim, a) for a in range(grid.dim)])
+        out = native.sample_faces([ua[None] if single else ua for ua in u], x, grid.dx, offsets)
         return out[0] if single else out
     xr = x.flip(-1)
-    return torch.stack([_sample(ua, xr, grid.dx, face_offset(grid.dim, a)) for a, ua in enumerate(u)], dim=-1)
+    return torch.stack([_sample(ua, xr, grid.dx, off) for ua, off in zip(u, offsets)], dim=-1)
 
 
 def sample_cells(grid: Grid, field: torch.Tensor, x: torch.Tensor) -> torch.Tensor:

@@ -113,7 +113,8 @@ def test_fill_enclosed_air_makes_a_full_cell_liquid_even_next_to_air():
 def test_particle_levelset_on_a_box_is_the_grid_s_on_that_box(compiled, monkeypatch):
     """The box's cells alone (the guided re-simulation's shape term): the whole grid's values there,
     bit for bit with the compiled splat and to rounding with the eager one, particles off the box
-    included (the kernel gives them no weight there), also where the box touches the domain's walls."""
+    included (the kernel gives them no weight there), also where the box touches the domain's walls;
+    with the tent kernel (a sub-step's window) for particles inside the box."""
     from sim import native
 
     if not compiled:
@@ -126,5 +127,15 @@ def test_particle_levelset_on_a_box_is_the_grid_s_on_that_box(compiled, monkeypa
         assert got.shape == want.shape
         assert torch.equal(got, want) if compiled and native.usable(x) else torch.allclose(got, want, atol=1e-12)
         assert (want < 0).any() and (want >= FAR * grid.dx).any()        # liquid, and cells no particle reaches
-    with pytest.raises(ValueError, match="quadratic"):
-        particle_levelset(grid, x, kernel="linear", box=box)
+    # the tent (the simulator's level set, on a sub-step's window): the particles more than a cell inside
+    # the box, which touches the walls at x = 0 and z = 0.2
+    lo, hi = torch.tensor([0.0, 0.05, 0.1], dtype=torch.float64), torch.tensor([0.2, 0.1, 0.2], dtype=torch.float64)
+    inner = x[((x >= lo) & (x <= hi)).all(1)]
+    box = (slice(0, 23), slice(3, 13), slice(8, 20))
+    got, wg = particle_levelset(grid, inner, kernel="linear", box=box, return_weights=True)
+    want, ww = (f[box] for f in particle_levelset(grid, inner, kernel="linear", return_weights=True))
+    assert (want < 0).any() and (want >= FAR * grid.dx).any()
+    if compiled and native.usable(x):
+        assert torch.equal(got, want) and torch.equal(wg, ww)
+    else:
+        assert torch.allclose(got, want, atol=1e-12) and torch.allclose(wg, ww, atol=1e-12)

@@ -1,0 +1,88 @@
+"""A sub-step's grid work on the particles' window (sim/window.py): the whole grid's answer, bit for bit."""
+import contextlib
+
+import pytest
+import torch
+
+from sim import native, window
+from sim.flip import advance_to
+from sim.grid import Grid
+from sim.scene import load_scene, parse_scene, seed_particles
+from sim.window import ALIGN, Window, liquid_window, margin_cells
+
+# a tank five times as long as its liquid, with what every boundary can be: a paddle moving through the
+# liquid, a source pouring into it, a static step on the floor, a sink at the left end
+MOVING = {"dim": 3, "size": [1.6, 0.4, 0.3], "resolution": 64, "fps": 30, "frames": 4, "particles_per_cell": 8,
+          "liquid": [{"box": {"min": [0.45, 0.0, 0.0], "max": [0.75, 0.15, 0.3]}}],
+          "solid": [{"box": {"min": [0.55, 0.02, 0.05], "max": [0.58, 0.3, 0.25]},
+                     "motion": {"oscillate": {"direction": [1.0, 0.0, 0.0], "amplitude": 0.04, "period": 0.5}}},
+                    {"box": {"min": [0.75, 0.0, 0.0], "max": [0.85, 0.04, 0.3]}}],
+          "source": [{"box": {"min": [0.65, 0.25, 0.1], "max": [0.7, 0.3, 0.2]}, "velocity": [0.0, -0.6, 0.0]}],
+          "sink": [{"box": {"min": [0.0, 0.0, 0.0], "max": [0.1, 0.1, 0.3]}}]}
+
+
+def test_window_is_the_particles_cells_and_margin_aligned_and_clamped():
+    g = Grid((64, 40, 24), 0.1)
+    x = torch.tensor([[2.05, 1.55, 0.05], [3.95, 2.01, 1.2]])      # cells (20, 15, 0) to (39, 20, 12)
+    w = liquid_window(g, x, 3)
+    # 20 − 3 = 17 → 16; 39 + 3 = 42 → 48; 15 − 3 = 12 → 8; 20 + 3 = 23 → 24; z from 0 (clamped), 15 → 16
+    assert w == Window(g, (16, 8, 0), (48, 24, 16))
+    assert w.shape == (32, 16, 16) and w.local == Grid((32, 16, 16), 0.1)
+    assert w.faces(1) == (slice(16, 48), slice(8, 25), slice(0, 16))
+    f = torch.arange(64 * 41 * 24).view(64, 41, 24)
+    assert torch.equal(w.crop_faces([f, f, f])[1], f[16:48, 8:25, 0:16])
+    assert ALIGN == 8
+    assert liquid_window(g, x[:0], 3) is None                             # no particles
+    assert liquid_window(g, torch.tensor([[0.0, 0.0, 0.0], [6.3, 3.9, 2.3]]), 3) is None     # the whole grid
+    with window.disabled():
+        assert liquid_window(g, x, 3) is None
+    assert margin_cells(3, 1.0) == 9 and margin_cells(3, 1.5) == 11
+
+
+@pytest.mark.parametrize("name", ["dam3d", "waterfall", "moving"])
+def test_sub_steps_on_the_window_are_the_whole_grid_s(name):
+    """Frames with the window and without are the same arrays: no boundary, no source, no sink, no
+    moving solid and no solver sees the window's edge."""
+    sc = parse_scene(MOVING, "moving") if name == "moving" else load_scene(name).with_resolution(40)
+    model = sc.model()
+    s0 = seed_particles(sc)
+    w = liquid_window(model.grid, s0.x, margin_cells(3, sc.params.cfl))
+    assert w is not None and (name == "dam3d" or max(w.lo) > 0)       # the window's origin shifted too
+    runs = []
+    for off in (False, True):
+        s, frames = s0, []
+        with window.disabled() if off else contextlib.nullcontext():
+            for i in range(1, 4):
+                s, _ = advance_to(s, model, i / sc.fps)
+                frames.append(s)
+        runs.append(frames)
+    for a, b in zip(*runs):
+        assert torch.equal(a.x, b.x) and torch.equal(a.v, b.v)
+        assert (a.id is None and b.id is None) or torch.equal(a.id, b.id)
+    if name == "moving":      # every boundary did its part
+        assert runs[0][-1].x.shape[0] > s0.x.shape[0] and runs[0][-1].next_id > s0.x.shape[0]
+
+
+def test_eager_sub_steps_on_the_window_agree_with_the_whole_grid(monkeypatch):
+    """Without the compiled kernels (CUDA's path) the window's interpolation rescales its coordinates
+    differently: the same to float rounding over a frame."""
+    monkeypatch.setattr(native, "usable", lambda *t: False)
+    sc = parse_scene(MOVING, "moving")
+    model, s0 = sc.model(), seed_particles(sc)
+    a, _ = advance_to(s0, model, 1 / sc.fps)
+    with window.disabled():
+        b, _ = advance_to(s0, model, 1 / sc.fps)
+    assert a.x.shape == b.x.shape and torch.equal(a.id, b.id)
+    assert float((a.x - b.x).abs().max()) < 1e-6 and float((a.v - b.v).abs().max()) < 1e-4     # m, m/s
+
+
+def test_the_window_s_crops_are_kept_while_it_stays():
+    sc = parse_scene(MOVING, "moving")
+    model, s = sc.model(), seed_particles(sc)
+    w = liquid_window(model.grid, s.x, 9)
+    first = model.crop(w)
+    assert all(a is b for a, b in zip(first[1], model.crop(w)[1]))
+    other = Window(w.grid, w.lo, tuple(h - ALIGN for h in w.hi))
+    assert model.crop(other)[0].shape == other.shape
+    assert torch.equal(first[0], model.solid_cells[w.cells]) and first[2] is not None
+

@@ -10,7 +10,11 @@ median over ``--repeat``, each checked bit for bit against its baseline:
   faces' velocity among moving ones); ``pose_afresh``, the baseline: the model built at that pose
   from solids and sources that keep nothing (``Solids(keep=False)``: what every pose cost before);
 - ``weights_box``: ``sim.pressure.face_weights`` of the scene's seeded liquid, on the fluid's bounding
-  box; ``weights_whole``, the baseline: the same formula over every cell.
+  box; ``weights_whole``, the baseline: the same formula over every cell;
+- ``step_window`` (session 22): one ``sim.flip.step`` of the seeded liquid, its grid work on the
+  particles' window (sim/window.py); ``step_whole``, the baseline: the same sub-step on the whole grid
+  (``sim.window.disabled``). Skipped (null) where the window would hold more than
+  ``sim.window.MAX_FRACTION`` of the cells: the simulator then takes the whole grid itself.
 
 (Tried and not kept: the velocity extrapolation on the valid faces' reach only, 723 against 743 ms
 at the paper's waterfall grid: its cost is allocating and writing the whole face grids, which a crop
@@ -21,6 +25,7 @@ Writes bench/results/large_grid.json. Usage: python bench/large_grid_bench.py [-
 """
 from __future__ import annotations
 
+import math
 import statistics
 import sys
 from dataclasses import replace
@@ -31,6 +36,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pose_bench import _ms, scene_args  # noqa: E402
+from sim import window  # noqa: E402
+from sim.flip import _speed, cfl_dt, step  # noqa: E402
 from sim.levelset import fill_enclosed_air, particle_levelset  # noqa: E402
 from sim.pressure import _inner_weights, face_weights  # noqa: E402
 from sim.scene import seed_particles  # noqa: E402
@@ -89,17 +96,41 @@ def main(argv=None) -> dict:
         times["weights_whole"].append(ms)
         if not all(torch.equal(a, b) for a, b in zip(w_box, whole)):
             raise SystemExit("the fluid box's face weights differ from the whole grid's")
+    state = seed_particles(scene)
+    dt = cfl_dt(model, _speed(model, state), 1 / scene.fps)
+    win = window.liquid_window(model.grid, state.x, window.margin_cells(model.params.extrapolate_layers,
+                                                                        model.params.cfl))
+    if win is not None:
+        times["step_window"], times["step_whole"] = [], []
+        step(state, model, dt)                     # the poses of the sub-step, built once
+        for _ in range(args.repeat):
+            ms, (a, _) = _ms(lambda: step(state, model, dt))
+            times["step_window"].append(ms)
+            with window.disabled():
+                ms, (b, _) = _ms(lambda: step(state, model, dt))
+            times["step_whole"].append(ms)
+            if not (torch.equal(a.x, b.x) and torch.equal(a.v, b.v)):
+                raise SystemExit("the sub-step on the window differs from the whole grid's")
     med = {k: statistics.median(v) for k, v in times.items()}
     result = {"scene": args.scene, "grid": list(scene.shape), "cells": int(fluid.numel()),
               "fluid_cells": int(fluid.sum()), "particles": len(x), "threads": args.threads,
               "repeat": args.repeat, "ms": times, "median_ms": med,
               "pose_afresh_over_kept": med["pose_afresh"] / med["pose_kept"],
-              "weights_whole_over_box": med["weights_whole"] / med["weights_box"]}
+              "weights_whole_over_box": med["weights_whole"] / med["weights_box"],
+              "window": None if win is None else {"lo": list(win.lo), "hi": list(win.hi)},
+              "step_whole_over_window": med["step_whole"] / med["step_window"] if win is not None else None}
     print(f"{args.scene} {'x'.join(map(str, scene.shape))}: a pose {med['pose_kept']:.0f} ms with its static parts "
           f"kept, {med['pose_afresh']:.0f} ms afresh ({result['pose_afresh_over_kept']:.1f}x), bit for bit the same")
     print(f"face weights of {result['fluid_cells']} fluid cells: {med['weights_box']:.0f} ms on their box, "
           f"{med['weights_whole']:.0f} ms on all {result['cells']} cells ({result['weights_whole_over_box']:.1f}x), "
           "bit for bit the same")
+    if win is None:
+        print("a sub-step: the liquid's window holds most of the grid, which the simulator then takes whole")
+    else:
+        frac = math.prod(win.shape) / result["cells"]
+        print(f"a sub-step of {len(x)} particles: {med['step_window']:.0f} ms on their window ({frac:.0%} of the "
+              f"cells), {med['step_whole']:.0f} ms on the whole grid ({result['step_whole_over_window']:.1f}x), "
+              "bit for bit the same")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out, result)

@@ -185,10 +185,18 @@ class GhostForce:
         return z * (s * (s - 1) / 2) + a * (1 - s * s) + b * (s * (s + 1) / 2)
 
     def shape_force(self, state: State, model: Model, s: float, dt: float) -> torch.Tensor:
-        """Cell-centred shape force (grid.shape + (d,), m/s²), zero outside the support (eq. 11).
+        """Cell-centred shape force (grid.shape + (d,), m/s²), zero outside the support (eq. 11)."""
+        f, box = self.box_force(state, model, s, dt)
+        grid = model.grid
+        out = torch.zeros(*grid.shape, grid.dim, dtype=f.dtype, device=f.device)
+        out[box] = f
+        return out
 
-        Everything, the particle level set included, runs on the support's bounding box (plus ``pad``
-        cells of zero data around it): the support is a few cells across, the grid is not.
+    def box_force(self, state: State, model: Model, s: float, dt: float) -> tuple[torch.Tensor, tuple]:
+        """:meth:`shape_force` on the support's bounding box ``box`` (cell slices): (f (*box, d), box).
+
+        Everything, the particle level set included, runs on that box (plus ``pad`` cells of zero data
+        around it): the support is a few cells across, the grid is not.
         """
         grid = model.grid
         h = grid.dx
@@ -223,25 +231,47 @@ class GhostForce:
         # the spring pulls as at its edge
         gap = (phi_t - phi).clamp(-BAND * h, BAND * h)
         mag, _ = harmonic_extension(-k * gap * w, surface | (fluid & (w == 0)), fluid, solid, tol=self.tol)
-        out = torch.zeros(*grid.shape, grid.dim, dtype=mag.dtype, device=mag.device)
-        out[box] = (mag * w)[..., None] * n
-        return out
+        return (mag * w)[..., None] * n, box
 
-    def __call__(self, state: State, model: Model, u, dt: float):
+    #: sim.flip.step may hand this hook a window's fields (``window=``) instead of the whole grid's
+    takes_window = True
+
+    def __call__(self, state: State, model: Model, u, dt: float, window=None):
+        """Face velocity increments (m/s) on u's faces: the whole grid's, or ``window``'s (sim/window.py)."""
         s = min(1.0, max(0.0, (state.t - self.t0) / self.frame_dt))     # u is the sub-step's start velocity
         relax = 1 - math.exp(-self.c_velocity * dt)
         out = []
         for a, ua in enumerate(u):
-            target = self._blend(self.prev.u[a], self.next.u[a], s)
-            covered = self.prev.covered[a] & self.next.covered[a]
+            faces = window.faces(a) if window is not None else (slice(None),) * ua.dim()
+            target = self._blend(self.prev.u[a][faces], self.next.u[a][faces], s)
+            covered = self.prev.covered[a][faces] & self.next.covered[a][faces]
             out.append(torch.where(covered, relax * (target - ua), torch.zeros_like(ua)))
         if self.prev.active or self.next.active:
-            f = self.shape_force(state, model, s, dt)
-            for a in range(model.grid.dim):
-                n = model.grid.shape[a]
-                fa = f[..., a]
-                out[a].narrow(a, 1, n - 1).add_(dt * (fa.narrow(a, 0, n - 1) + fa.narrow(a, 1, n - 1)) / 2)
+            f, box = self.box_force(state, model, s, dt)
+            add_face_means(out, f, box, dt, model.grid.shape, window.lo if window is not None else None)
         return out
+
+
+def add_face_means(out: list[torch.Tensor], f: torch.Tensor, box: tuple, scale: float, shape, origin=None):
+    """out[a] += scale · the mean of the cell force f[..., a] on either side of each face inside the
+    domain: f (*box's shape, d) on the cells ``box`` (slices) of a grid of ``shape`` cells, zero off
+    the box; ``out`` face fields on the whole grid or, with ``origin``, on a window whose first cell
+    is the domain's cell ``origin`` (the faces off it are left out)."""
+    d = len(shape)
+    origin = origin or (0,) * d
+    for a in range(d):
+        fa = torch.nn.functional.pad(f[..., a].movedim(a, -1), (1, 1)).movedim(-1, a)    # zero on either side
+        m = fa.shape[a] - 1
+        means = scale * (fa.narrow(a, 0, m) + fa.narrow(a, 1, m)) / 2     # faces box[a].start … box[a].stop
+        src, dst = [], []
+        for b in range(d):
+            first = box[b].start
+            lo, hi = (max(first, 1), min(box[b].stop, shape[a] - 1) + 1) if b == a else (first, box[b].stop)
+            lo, hi = max(lo, origin[b]), min(hi, origin[b] + out[a].shape[b])
+            src.append(slice(lo - first, hi - first))
+            dst.append(slice(lo - origin[b], hi - origin[b]))
+        if all(sl.stop > sl.start for sl in dst):
+            out[a][tuple(dst)] += means[tuple(src)]
 
 
 def match_by_id(ids_prev: torch.Tensor, values: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:

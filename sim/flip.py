@@ -39,7 +39,10 @@ from .sources import Sink, Source, carry, drain, emit
 from .transfer import g2p, p2g
 from .window import Window, liquid_window, margin_cells
 
-#: A force hook: ``(state, model, u, dt) -> face velocity increment`` (list of face tensors, m/s).
+#: A force hook: ``(state, model, u, dt) -> face velocity increment`` (list of face tensors, m/s, on u's
+#: faces). A hook whose ``takes_window`` is true is also passed ``window=`` (a sim.window.Window, or None
+#: for the whole grid): u and its increments are then that window's; any other hook makes the sub-step
+#: run on the whole grid.
 Force = Callable[["State", "Model", list, float], list]
 
 
@@ -295,9 +298,10 @@ def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) ->
     p = model.params
     dev = state.x.device
     t0 = time.perf_counter()
-    # the grid work runs on the particles' window (sim/window.py), bit for bit the whole grid's; force
-    # hooks are handed the whole grid's fields
-    win = None if forces else liquid_window(model.grid, state.x, margin_cells(p.extrapolate_layers, p.cfl))
+    # the grid work runs on the particles' window (sim/window.py), bit for bit the whole grid's, unless a
+    # force hook needs the whole grid's fields
+    windowed = all(getattr(f, "takes_window", False) for f in forces)
+    win = liquid_window(model.grid, state.x, margin_cells(p.extrapolate_layers, p.cfl)) if windowed else None
     if win is None:
         grid, origin, box = model.grid, None, None
         solid, closed, face_velocity = model.solid_cells, model.closed_faces, model.face_velocity
@@ -312,7 +316,8 @@ def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) ->
     # every hook sees the velocity transferred from the particles at the sub-step's start, so a hook
     # that compares it with a target at that time is not thrown off by the other forces' increments
     for force in (gravity_force, *forces):
-        du = force(state, model, u_old, dt)
+        du = force(state, model, u_old, dt, window=win) if getattr(force, "takes_window", False) \
+            else force(state, model, u_old, dt)
         u = [ua + da for ua, da in zip(u, du)]
     u = _boundaries(u, closed, face_velocity, in_place=False)
     phi, weights = particle_levelset(model.grid, state.x, kernel="linear", return_weights=True, box=box)

@@ -86,3 +86,68 @@ def test_the_window_s_crops_are_kept_while_it_stays():
     assert model.crop(other)[0].shape == other.shape
     assert torch.equal(first[0], model.solid_cells[w.cells]) and first[2] is not None
 
+
+
+def test_guided_sub_steps_on_the_window_are_the_whole_grid_s():
+    """The ghost forces (§5.2) take the window too: a guided re-simulation toward frames with a lifted
+    patch of liquid, on the moving tank with its source, comes out the same arrays with and without it."""
+    from liquidctl.guided import resimulate_window
+
+    sc = parse_scene(MOVING, "moving")
+    model, s = sc.model(), seed_particles(sc)
+    frames = {0: s}
+    for j in range(1, 4):
+        s, _ = advance_to(s, model, j / sc.fps)
+        frames[j] = s
+    h = sc.dx
+    targets = {}
+    for j in range(1, 4):
+        x = frames[j].x.clone()
+        patch = (x - torch.tensor([0.62, 0.14, 0.15])).norm(dim=1) < 3 * h
+        x[patch, 1] += 1.5 * h
+        targets[j] = x
+    assert int(patch.sum()) > 20
+    assert liquid_window(model.grid, frames[0].x, 9) is not None
+    runs = []
+    for off in (False, True):
+        got = {}
+        with window.disabled() if off else contextlib.nullcontext():
+            resimulate_window(model, lambda j: (frames[j].x, frames[j].v), targets, 0, 3, sc.fps,
+                              write=lambda j, st: got.__setitem__(j, st), read_ids=lambda j: (frames[j].id,
+                                                                                               frames[j].next_id))
+        runs.append(got)
+    for j in range(1, 4):
+        a, b = runs[0][j], runs[1][j]
+        assert torch.equal(a.x, b.x) and torch.equal(a.v, b.v) and torch.equal(a.id, b.id)
+    assert not torch.equal(runs[0][3].x[:frames[3].x.shape[0]], frames[3].x)     # the forces did act
+
+
+def test_face_means_of_a_box_force_on_a_window_are_the_whole_grid_s():
+    """guided.add_face_means: the box's cell force averaged onto faces, on the whole grid and on a
+    window cutting the box, against the formula over every face of the zero-padded field."""
+    from liquidctl.guided import add_face_means
+
+    shape = (10, 8, 6)
+    box = (slice(0, 4), slice(2, 7), slice(3, 6))                  # touches the walls x = 0 and z = 6
+    f = torch.randn(4, 5, 3, 3, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    full = torch.zeros(*shape, 3, dtype=torch.float64)
+    full[box] = f
+    want = []
+    for a in range(3):
+        n = shape[a]
+        wa = torch.zeros([s + (a == b) for b, s in enumerate(shape)], dtype=torch.float64)
+        fa = full[..., a]
+        wa.narrow(a, 1, n - 1).add_(0.01 * (fa.narrow(a, 0, n - 1) + fa.narrow(a, 1, n - 1)) / 2)
+        want.append(wa)
+    got = [torch.zeros_like(w) for w in want]
+    add_face_means(got, f, box, 0.01, shape)
+    assert all(torch.equal(g, w) for g, w in zip(got, want))
+    win = Window(Grid(shape, 1.0), (2, 0, 0), (10, 5, 6))         # cuts the box along x and y
+    got = [torch.zeros(win.local.face_shape(a), dtype=torch.float64) for a in range(3)]
+    add_face_means(got, f, box, 0.01, shape, win.lo)
+    assert all(torch.equal(g, w[win.faces(a)]) for a, (g, w) in enumerate(zip(got, want)))
+    far = Window(Grid(shape, 1.0), (4, 0, 0), (10, 8, 6))          # beside the box: its last x faces' halves
+    got = [torch.zeros(far.local.face_shape(a), dtype=torch.float64) for a in range(3)]
+    add_face_means(got, f, box, 0.01, shape, far.lo)
+    assert all(torch.equal(g, w[far.faces(a)]) for a, (g, w) in enumerate(zip(got, want)))
+    assert got[0][0].abs().sum() > 0 and got[1].abs().sum() == 0 == got[2].abs().sum()

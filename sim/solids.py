@@ -139,6 +139,48 @@ class Shape:
         c = (2 + math.sqrt(2 - 2 * alpha)) / (1 + alpha)
         return c ** (len(self.children) - 1) * max(ch.lipschitz(alpha, False) for ch in self.children)
 
+    def interior_box(self) -> tuple[list[float], list[float]] | None:
+        """(min, max) corners (m) of a box holding every point where sdf < 0; None: unbounded. Exact
+        for the R-function combines, whose sign is the Boolean one's (a union is inside where a child
+        is, an intersection where all are, a difference inside its first child)."""
+        p = self.params
+        if self.kind == "box":
+            return list(p["min"]), list(p["max"])
+        if self.kind == "sphere":
+            return [c - p["radius"] for c in p["center"]], [c + p["radius"] for c in p["center"]]
+        if self.kind == "cylinder":
+            if p.get("height") is None:
+                return None
+            half = [p["height"] / 2 if i == p["axis"] else p["radius"] for i in range(len(p["center"]))]
+            return [c - h for c, h in zip(p["center"], half)], [c + h for c, h in zip(p["center"], half)]
+        if self.kind == "halfspace":
+            return None
+        boxes = [ch.interior_box() for ch in self.children]
+        if self.kind == "difference":
+            return boxes[0]
+        if self.kind == "union":
+            if any(b is None for b in boxes):
+                return None
+            return [min(v) for v in zip(*(b[0] for b in boxes))], [max(v) for v in zip(*(b[1] for b in boxes))]
+        bounded = [b for b in boxes if b is not None]           # an intersection: inside every child
+        if not bounded:
+            return None
+        return [max(v) for v in zip(*(b[0] for b in bounded))], [min(v) for v in zip(*(b[1] for b in bounded))]
+
+    def inside(self, x: torch.Tensor, alpha: float = 0.6) -> torch.Tensor:
+        """(N,) bool: sdf(x) < 0 at points x (N, d) m, the CSG evaluated only on the points inside
+        :meth:`interior_box` (a source's region is a few hundred cells; the paper's waterfall asks
+        about two million particles twice a sub-step)."""
+        box = self.interior_box()
+        if box is None:
+            return self.sdf(x, alpha) < 0
+        lo, hi = (torch.tensor(b, dtype=x.dtype, device=x.device) for b in box)
+        near = ((x >= lo) & (x <= hi)).all(1).nonzero().squeeze(1)
+        out = torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
+        if near.numel():
+            out[near] = self.sdf(x[near], alpha) < 0
+        return out
+
     def sdf_fn(self, dtype, device, alpha: float):
         """The compiled :meth:`sdf` of this node for one dtype, device and alpha."""
         key = (dtype, device, alpha)

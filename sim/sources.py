@@ -61,6 +61,10 @@ class Source:
     def sdf(self, x: torch.Tensor) -> torch.Tensor:
         return self.shape.sdf(x, self.alpha)
 
+    def inside(self, x: torch.Tensor) -> torch.Tensor:
+        """(N,) bool: points x (N, d) m in the source (sdf < 0), the CSG run near it only."""
+        return self.shape.inside(x, self.alpha)
+
     def cells(self, grid: Grid, device=None, dtype=torch.float32) -> torch.Tensor:
         """(grid.shape) bool: the cells whose centre (in ``dtype``) lies in the source, computed once per
         grid and kept (a sub-step asks twice; each was the region's CSG on all 15M cells of the paper's
@@ -167,7 +171,7 @@ def emit(model, state):
         if not src.active(t):
             continue
         vel = torch.tensor(src.velocity, dtype=v.dtype, device=v.device)
-        inside = src.sdf(x) < 0
+        inside = src.inside(x)
         v = torch.where(inside[:, None], vel.expand_as(v), v)
         pts, bb = candidates(src, grid, model.solids, ppc, t)
         if not pts.shape[0]:
@@ -176,7 +180,11 @@ def emit(model, state):
         lo = bb.min(0).values
         span = bb.max(0).values - lo + 1
         bin_id = bin_index(bb, lo, span)
-        have = bin_coords(x, src, grid, sub, t)
+        # only the particles within a bin of the candidates' box can be in one of their bins
+        off, bs = bin_offset(source=src, t=t), grid.dx / sub
+        first, last = ((b * bs + off).to(device=x.device, dtype=x.dtype) for b in (lo - 1, lo + span + 1))
+        near = ((x >= first) & (x <= last)).all(1)
+        have = bin_coords(x[near], src, grid, sub, t)
         inbox = ((have >= lo) & (have < lo + span)).all(1)
         have = bin_index(have[inbox], lo, span)
         have = have[torch.isin(have, bin_id)]
@@ -203,7 +211,7 @@ def drain(model, state):
         return state
     gone = torch.zeros(state.x.shape[0], dtype=torch.bool, device=state.x.device)
     for s in model.sinks:
-        gone |= s.sdf(state.x) < 0
+        gone |= s.shape.inside(state.x, s.alpha)
     if not bool(gone.any()):
         return state
     keep = ~gone
@@ -220,7 +228,7 @@ def carry(model, x_old: torch.Tensor, x: torch.Tensor, v: torch.Tensor, dt: floa
         if not src.active(model.t):
             continue
         vel = torch.tensor(src.velocity, dtype=x.dtype, device=x.device)
-        inside = src.sdf(x_old) < 0
+        inside = src.inside(x_old)
         if not bool(inside.any()):
             continue
         moved = x_old + dt * vel

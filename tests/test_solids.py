@@ -1,5 +1,6 @@
 import math
 
+import pytest
 import torch
 
 from sim.solids import Shape, Solids, r_intersection, r_union
@@ -116,3 +117,31 @@ def test_the_lipschitz_bound_holds_outside_and_anywhere():
     a, b = bars.sdf(x), bars.sdf(y)
     out = (a >= 0) & (b >= 0)
     assert bars.lipschitz() == 1.0 and 0.99 < float(((a - b).abs() / (x - y).norm(dim=1))[out].max()) <= 1 + 1e-6
+
+
+def test_interior_box_holds_every_inside_point_and_inside_is_the_sign_of_sdf():
+    """Shape.interior_box: the primitives' own boxes, the Boolean bounds of the combines (exact for the
+    R-functions, whose sign is the Boolean one's); Shape.inside, which runs the CSG in that box only,
+    equals sdf < 0 on every point of every tree."""
+    box = Shape("box", {"min": [0.1, 0.2], "max": [0.4, 0.3]})
+    ball = Shape("sphere", {"center": [0.6, 0.5], "radius": 0.2})
+    can = Shape("cylinder", {"center": [0.5, 0.5, 0.5], "axis": 1, "radius": 0.1, "height": 0.4})
+    assert box.interior_box() == ([0.1, 0.2], [0.4, 0.3])
+    assert ball.interior_box() == (pytest.approx([0.4, 0.3]), pytest.approx([0.8, 0.7]))
+    assert can.interior_box() == (pytest.approx([0.4, 0.3, 0.4]), pytest.approx([0.6, 0.7, 0.6]))
+    assert Shape("union", {}, [box, ball]).interior_box() == (pytest.approx([0.1, 0.2]), pytest.approx([0.8, 0.7]))
+    assert Shape("intersection", {}, [box, ball]).interior_box() == (pytest.approx([0.4, 0.3]),
+                                                                      pytest.approx([0.4, 0.3]))
+    assert Shape("difference", {}, [ball, box]).interior_box() == ball.interior_box()
+    half = Shape("halfspace", {"normal": [0.0, 1.0], "point": [0.0, 0.5]})
+    assert half.interior_box() is None and Shape("union", {}, [box, half]).interior_box() is None
+    assert Shape("intersection", {}, [half, box]).interior_box() == box.interior_box()
+    x = torch.rand(100_000, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    for alpha in (0.6, 0.2):
+        for tree in _trees() + [box, ball]:
+            inside = tree.sdf(x, alpha) < 0
+            assert torch.equal(tree.inside(x, alpha), inside) and bool(inside.any())
+            b = tree.interior_box()
+            if b is not None:
+                lo, hi = torch.tensor(b[0], dtype=x.dtype), torch.tensor(b[1], dtype=x.dtype)
+                assert bool(((x[inside] >= lo) & (x[inside] <= hi)).all())

@@ -86,6 +86,7 @@ from sim.scene import Scene, SceneError, parse_scene, seed_particles
 from sim.limits import machine_memory
 from sim.sequence import Sequence, SequenceError, atomic_write_bytes, atomic_write_json
 from sim.transfer import face_offset, g2p, interpolate, p2g
+from sim.window import Window
 
 from .exr import ExrError, read_levelset, write_levelset
 from .guided import central_gradient
@@ -183,6 +184,7 @@ class Guide:
         self.face_points = [fine.grid.face_centers(a, dev, dt).reshape(-1, fine.grid.dim) for a in range(fine.grid.dim)]
         self.cell_points = fine.grid.cell_centers(dev, dt).reshape(-1, fine.grid.dim)
         self._cache: dict[int, tuple] = {}
+        self._window_points = (None, None)          # a window's fine face centres (upsample_faces)
 
     def _particles(self, j: int):
         f = self.seq.read_frame(j)
@@ -195,11 +197,21 @@ class Guide:
         g = self.coarse.grid
         return redistance(particle_levelset(g, x, kernel="quadratic"), g.dx)
 
-    def upsample_faces(self, u: list[torch.Tensor]) -> list[torch.Tensor]:
-        """Coarse face field → fine face field by multilinear interpolation."""
+    def upsample_faces(self, u: list[torch.Tensor], window: Window | None = None) -> list[torch.Tensor]:
+        """Coarse face field → fine face field by multilinear interpolation. ``window``: u is the coarse
+        faces of a fine window aligned to the scale (:meth:`lowpass`), the result that window's faces."""
         g, d = self.coarse.grid, self.coarse.grid.dim
-        return [interpolate(ua, self.face_points[a], g.dx, face_offset(d, a)).view(self.fine.grid.face_shape(a))
-                for a, ua in enumerate(u)]
+        if window is None:
+            return [interpolate(ua, self.face_points[a], g.dx, face_offset(d, a)).view(self.fine.grid.face_shape(a))
+                    for a, ua in enumerate(u)]
+        if self._window_points[0] != window:
+            fg, dev, dt = self.fine.grid, self.fine.device, self.fine.dtype
+            pts = [fg._lattice(window.local.face_shape(a), face_offset(d, a, window.lo), dev, dt).reshape(-1, d)
+                   for a in range(d)]
+            self._window_points = (window, pts)
+        coarse_lo = [lo // self.scale for lo in window.lo]
+        return [interpolate(ua, self._window_points[1][a], g.dx, face_offset(d, a, coarse_lo))
+                .view(window.local.face_shape(a)) for a, ua in enumerate(u)]
 
     def upsample_cells(self, phi: torch.Tensor) -> torch.Tensor:
         g = self.coarse.grid
@@ -220,19 +232,24 @@ class Guide:
             self._cache[j] = (self.upsample_faces(u), phi_faces)
         return self._cache[j]
 
-    def fields_at(self, t: float):
-        """Guide velocity and distance on fine faces at time t (s), linear in time between frames."""
+    def fields_at(self, t: float, window: Window | None = None):
+        """Guide velocity and distance on fine faces at time t (s), linear in time between frames; on
+        ``window``'s faces alone if given."""
         f = min(max(t * self.fps, 0.0), self.frames - 1.0)
         j = min(int(math.floor(f)), max(self.frames - 2, 0))
         s = f - j
-        u0, p0 = self.frame(j)
+        crop = window.crop_faces if window is not None else (lambda fields: fields)
+        u0, p0 = (crop(x) for x in self.frame(j))
         if s <= 0 or self.frames == 1:
             return u0, p0
-        u1, p1 = self.frame(j + 1)
+        u1, p1 = (crop(x) for x in self.frame(j + 1))
         return ([a + s * (b - a) for a, b in zip(u0, u1)], [a + s * (b - a) for a, b in zip(p0, p1)])
 
-    def lowpass(self, u: list[torch.Tensor]) -> list[torch.Tensor]:
-        """L(u): fine face field → mean over each coarse face's fine sub-faces → interpolated back to fine faces."""
+    def lowpass(self, u: list[torch.Tensor], window: Window | None = None) -> list[torch.Tensor]:
+        """L(u): fine face field → mean over each coarse face's fine sub-faces → interpolated back to fine faces.
+        ``window``: u is that window's faces (its bounds multiples of the scale), and so is L(u); within
+        the scale's reach of its edge L(u) reads the window's last coarse faces (the sub-step uses
+        nothing there: sim/window.py)."""
         S, d = self.scale, self.fine.grid.dim
         pool = torch.nn.functional.avg_pool2d if d == 2 else torch.nn.functional.avg_pool3d
         coarse = []
@@ -241,7 +258,7 @@ class Guide:
             on_planes = ua.index_select(a, torch.arange(0, ua.shape[a], S, device=ua.device))
             kernel = tuple(1 if b == a else S for b in range(d))
             coarse.append(pool(on_planes[None, None], kernel, stride=kernel)[0, 0])
-        return self.upsample_faces(coarse)
+        return self.upsample_faces(coarse, window)
 
 
 class GuideForce:
@@ -250,16 +267,20 @@ class GuideForce:
     ``band`` B in coarse cells, ``strength`` C in s⁻¹ (see the module docstring).
     """
 
+    #: sim.flip.step may run the sub-step on a window whose bounds are multiples of the scale
+    takes_window = True
+
     def __init__(self, guide: Guide, band: float = DEFAULT_BAND, strength: float = DEFAULT_STRENGTH):
         self.guide, self.band, self.strength = guide, float(band), float(strength)
+        self.window_align = guide.scale
 
     def weight(self, phi_faces: list[torch.Tensor]) -> list[torch.Tensor]:
         h = self.guide.coarse.grid.dx
         return [smoothstep((-p - self.band * h) / h) for p in phi_faces]
 
-    def __call__(self, state: State, model: Model, u, dt: float):
-        target, phi = self.guide.fields_at(state.t + dt)
-        low = self.guide.lowpass(u)
+    def __call__(self, state: State, model: Model, u, dt: float, window: Window | None = None):
+        target, phi = self.guide.fields_at(state.t + dt, window)
+        low = self.guide.lowpass(u, window)
         rate = 1.0 - math.exp(-self.strength * dt)
         g = model.params.gravity
         return [w * rate * (ta - la - g[a] * dt) for a, (w, ta, la) in enumerate(zip(self.weight(phi), target, low))]

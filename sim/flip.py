@@ -37,12 +37,12 @@ from .pressure import PoissonSystem, Projection, project
 from .solids import Solids
 from .sources import Sink, Source, carry, drain, emit
 from .transfer import g2p, p2g
-from .window import Window, liquid_window, margin_cells
+from .window import ALIGN, Window, liquid_window, margin_cells
 
 #: A force hook: ``(state, model, u, dt) -> face velocity increment`` (list of face tensors, m/s, on u's
 #: faces). A hook whose ``takes_window`` is true is also passed ``window=`` (a sim.window.Window, or None
-#: for the whole grid): u and its increments are then that window's; any other hook makes the sub-step
-#: run on the whole grid.
+#: for the whole grid): u and its increments are then that window's, its bounds multiples of the hook's
+#: ``window_align`` (cells) if it has one; any other hook makes the sub-step run on the whole grid.
 Force = Callable[["State", "Model", list, float], list]
 
 
@@ -300,8 +300,10 @@ def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) ->
     t0 = time.perf_counter()
     # the grid work runs on the particles' window (sim/window.py), bit for bit the whole grid's, unless a
     # force hook needs the whole grid's fields
-    windowed = all(getattr(f, "takes_window", False) for f in forces)
-    win = liquid_window(model.grid, state.x, margin_cells(p.extrapolate_layers, p.cfl)) if windowed else None
+    win = None
+    if all(getattr(f, "takes_window", False) for f in forces):
+        align = math.lcm(ALIGN, *(getattr(f, "window_align", 1) for f in forces))
+        win = liquid_window(model.grid, state.x, margin_cells(p.extrapolate_layers, p.cfl), align)
     if win is None:
         grid, origin, box = model.grid, None, None
         solid, closed, face_velocity = model.solid_cells, model.closed_faces, model.face_velocity

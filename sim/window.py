@@ -82,16 +82,17 @@ def margin_cells(extrapolate_layers: int, cfl: float) -> int:
     return int(extrapolate_layers) + 2 * math.ceil(cfl) + 4
 
 
-#: Window bounds are rounded out to multiples of this many cells, so the window of the next sub-step is
-#: mostly the same one and the boundary's crops are reused (Model.crop).
+#: Window bounds are rounded out to multiples of this many cells (of lcm(ALIGN, a force hook's
+#: ``window_align``)), so the window of the next sub-step is mostly the same one and the boundary's
+#: crops are reused (Model.crop).
 ALIGN = 8
 #: A window holding more than this fraction of the grid's cells is not worth its crops: the whole grid.
 MAX_FRACTION = 0.6
 
 
-def liquid_window(grid: Grid, x: torch.Tensor, margin: int) -> Window | None:
+def liquid_window(grid: Grid, x: torch.Tensor, margin: int, align: int = ALIGN) -> Window | None:
     """The window of particles x (N, d) m: their cells and ``margin`` more on every side, rounded out to
-    multiples of :data:`ALIGN` and clamped to the grid. None (the whole grid) when it would hold more
+    multiples of ``align`` cells and clamped to the grid. None (the whole grid) when it would hold more
     than :data:`MAX_FRACTION` of the cells, there are no particles or windows are :func:`disabled`."""
     if _off or not x.shape[0]:
         return None
@@ -100,8 +101,8 @@ def liquid_window(grid: Grid, x: torch.Tensor, margin: int) -> Window | None:
     for a, n in enumerate(grid.shape):
         first = math.floor(bounds[0][a] / grid.dx) - margin
         last = math.floor(bounds[1][a] / grid.dx) + margin
-        lo.append(max(first // ALIGN * ALIGN, 0))
-        hi.append(min((last // ALIGN + 1) * ALIGN, n))
+        lo.append(max(first // align * align, 0))
+        hi.append(min((last // align + 1) * align, n))
     if math.prod(h - l for l, h in zip(lo, hi)) > MAX_FRACTION * math.prod(grid.shape):
         return None
     return Window(grid, tuple(lo), tuple(hi))

@@ -1,10 +1,12 @@
 """A sub-step's grid work on the particles' window (sim/window.py): the whole grid's answer, bit for bit."""
 import contextlib
+import math
 
+import numpy as np
 import pytest
 import torch
 
-from sim import native, window
+from sim import flip, native, window
 from sim.flip import advance_to
 from sim.grid import Grid
 from sim.scene import load_scene, parse_scene, seed_particles
@@ -151,3 +153,33 @@ def test_face_means_of_a_box_force_on_a_window_are_the_whole_grid_s():
     add_face_means(got, f, box, 0.01, shape, far.lo)
     assert all(torch.equal(g, w[far.faces(a)]) for a, (g, w) in enumerate(zip(got, want)))
     assert got[0][0].abs().sum() > 0 and got[1].abs().sum() == 0 == got[2].abs().sum()
+
+
+@pytest.mark.parametrize("scale", [2, 3])
+def test_guided_high_resolution_runs_on_the_window_are_the_whole_grid_s(tmp_path, scale, monkeypatch):
+    """liquidctl highres's guide force takes the window, its bounds multiples of lcm(8, scale) so the
+    low-pass filter pools the same blocks of fine faces: the same particles, bit for bit."""
+    from liquidctl.highres import highres
+    from liquidctl.simulate import simulate
+
+    raw = {"dim": 2, "size": [3.0, 1.0], "resolution": 72, "fps": 30, "frames": 4,
+           "liquid": [{"box": {"min": [1.3, 0.0], "max": [1.7, 0.4]}}]}
+    simulate(parse_scene(dict(raw, gravity=[2.0, -9.81]), "tilted"), tmp_path / "g")     # a guide to follow
+    seen = []
+
+    def spy(*args):
+        seen.append(liquid_window(*args))
+        return seen[-1]
+
+    monkeypatch.setattr(flip, "liquid_window", spy)
+    ends = []
+    for off in (False, True):
+        with window.disabled() if off else contextlib.nullcontext():
+            highres(tmp_path / "g", scale, tmp_path / f"h{off}", strength=30.0)
+        with np.load(tmp_path / f"h{off}" / "checkpoint.npz") as z:
+            ends.append((z["x"], z["v"]))
+        if not off:                    # the guided sub-steps did take windows, aligned to the scale
+            used = [w for w in seen if w is not None]
+            assert len(used) == len(seen) > 0 and used[0].grid.shape == (72 * scale, 24 * scale)
+            assert all(lo % math.lcm(8, scale) == 0 for w in used for lo in w.lo) and max(used[0].lo) > 0
+    assert np.array_equal(ends[0][0], ends[1][0]) and np.array_equal(ends[0][1], ends[1][1])

@@ -107,6 +107,7 @@ class Model:
         self.closed_faces = self._closed_faces()
         self.face_velocity = self._face_velocity(active) if self.solids.moving or active else None
         self._crop = None
+        self._boundary_speed = None
 
     def crop(self, win: Window) -> tuple:
         """(solid_cells, closed_faces, face_velocity) on a sub-step's window (sim/window.py), the last
@@ -145,10 +146,13 @@ class Model:
 
     @property
     def boundary_speed(self) -> float:
-        """Largest prescribed velocity on a closed face (m/s; 0 for static solids)."""
+        """Largest prescribed velocity on a closed face (m/s; 0 for static solids), found once per pose
+        (every sub-step asks; a pass over the whole grid's faces)."""
         if self.face_velocity is None:
             return 0.0
-        return max(float(f.abs().max()) if f.numel() else 0.0 for f in self.face_velocity)
+        if self._boundary_speed is None:
+            self._boundary_speed = max(float(f.abs().max()) if f.numel() else 0.0 for f in self.face_velocity)
+        return self._boundary_speed
 
     def _face_velocity(self, sources) -> list[torch.Tensor]:
         """Normal velocity (m/s) of every closed face: the moving solid's (its rigid motion at the face

@@ -293,7 +293,8 @@ def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) ->
     the grid velocity transferred from its particles (before any force).
     The grid side of the step sees the solids at their pose at the sub-step's
     start (``model.at(state.t)``; hooks get that posed model), particles are
-    pushed out of them at the pose of its end.
+    pushed out of them at the pose of its end. It runs on the particles' window
+    (sim/window.py) unless a hook cannot take one: the whole grid's answer, bit for bit.
     """
     end_model = model.at(state.t + dt)
     model = model.at(state.t)

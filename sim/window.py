@@ -93,10 +93,13 @@ MAX_FRACTION = 0.6
 def liquid_window(grid: Grid, x: torch.Tensor, margin: int, align: int = ALIGN) -> Window | None:
     """The window of particles x (N, d) m: their cells and ``margin`` more on every side, rounded out to
     multiples of ``align`` cells and clamped to the grid. None (the whole grid) when it would hold more
-    than :data:`MAX_FRACTION` of the cells, there are no particles or windows are :func:`disabled`."""
+    than :data:`MAX_FRACTION` of the cells, a position is not finite, there are no particles or windows
+    are :func:`disabled`."""
     if _off or not x.shape[0]:
         return None
     bounds = torch.stack([x.amin(0), x.amax(0)]).tolist()
+    if not all(math.isfinite(v) for row in bounds for v in row):    # the whole grid, as it always was
+        return None
     lo, hi = [], []
     for a, n in enumerate(grid.shape):
         first = math.floor(bounds[0][a] / grid.dx) - margin

@@ -35,6 +35,7 @@ def test_window_is_the_particles_cells_and_margin_aligned_and_clamped():
     assert torch.equal(w.crop_faces([f, f, f])[1], f[16:48, 8:25, 0:16])
     assert ALIGN == 8
     assert liquid_window(g, x[:0], 3) is None                             # no particles
+    assert liquid_window(g, torch.cat([x, torch.tensor([[float("nan"), 1.0, 1.0]])]), 3) is None
     assert liquid_window(g, torch.tensor([[0.0, 0.0, 0.0], [6.3, 3.9, 2.3]]), 3) is None     # the whole grid
     with window.disabled():
         assert liquid_window(g, x, 3) is None

@@ -38,6 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pose_bench import _ms, scene_args  # noqa: E402
 from sim import window  # noqa: E402
 from sim.flip import _speed, cfl_dt, step  # noqa: E402
+from sim.sources import emit  # noqa: E402
 from sim.levelset import fill_enclosed_air, particle_levelset  # noqa: E402
 from sim.pressure import _inner_weights, face_weights  # noqa: E402
 from sim.scene import seed_particles  # noqa: E402
@@ -96,7 +97,7 @@ def main(argv=None) -> dict:
         times["weights_whole"].append(ms)
         if not all(torch.equal(a, b) for a, b in zip(w_box, whole)):
             raise SystemExit("the fluid box's face weights differ from the whole grid's")
-    state = seed_particles(scene)
+    state = emit(model, seed_particles(scene)) if model.sources else seed_particles(scene)   # what step sees
     dt = cfl_dt(model, _speed(model, state), 1 / scene.fps)
     win = window.liquid_window(model.grid, state.x, window.margin_cells(model.params.extrapolate_layers,
                                                                         model.params.cfl))

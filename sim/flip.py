@@ -294,7 +294,8 @@ def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) ->
     The grid side of the step sees the solids at their pose at the sub-step's
     start (``model.at(state.t)``; hooks get that posed model), particles are
     pushed out of them at the pose of its end. It runs on the particles' window
-    (sim/window.py) unless a hook cannot take one: the whole grid's answer, bit for bit.
+    (sim/window.py) unless a hook cannot take one: the whole grid's answer, bit for bit on the
+    compiled CPU path (to float rounding on the eager one).
     """
     end_model = model.at(state.t + dt)
     model = model.at(state.t)
@@ -307,8 +308,10 @@ def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) ->
     # force hook needs the whole grid's fields
     win = None
     if all(getattr(f, "takes_window", False) for f in forces):
-        align = math.lcm(ALIGN, *(getattr(f, "window_align", 1) for f in forces))
-        win = liquid_window(model.grid, state.x, margin_cells(p.extrapolate_layers, p.cfl), align)
+        # a hook's alignment (the high-res guide's scale) is also how far its filter reads past a face
+        extra = max((getattr(f, "window_align", 0) for f in forces), default=0)
+        win = liquid_window(model.grid, state.x, margin_cells(p.extrapolate_layers, p.cfl) + extra,
+                            math.lcm(ALIGN, extra or 1))
     if win is None:
         grid, origin, box = model.grid, None, None
         solid, closed, face_velocity = model.solid_cells, model.closed_faces, model.face_velocity

@@ -170,11 +170,15 @@ class Shape:
     def inside(self, x: torch.Tensor, alpha: float = 0.6) -> torch.Tensor:
         """(N,) bool: sdf(x) < 0 at points x (N, d) m, the CSG evaluated only on the points inside
         :meth:`interior_box` (a source's region is a few hundred cells; the paper's waterfall asks
-        about two million particles twice a sub-step)."""
+        about two million particles twice a sub-step). The box is widened by a few units in the last
+        place of its coordinates: the sdf works from a rounded centre and half extent, and a point
+        an ulp outside a face can read sdf < 0."""
         box = self.interior_box()
         if box is None:
             return self.sdf(x, alpha) < 0
-        lo, hi = (torch.tensor(b, dtype=x.dtype, device=x.device) for b in box)
+        pad = 16 * torch.finfo(x.dtype).eps * (1 + max(abs(v) for corner in box for v in corner))
+        lo, hi = (torch.tensor([v + s * pad for v in b], dtype=x.dtype, device=x.device)
+                  for b, s in zip(box, (-1, 1)))
         near = ((x >= lo) & (x <= hi)).all(1).nonzero().squeeze(1)
         out = torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
         if near.numel():

@@ -91,6 +91,10 @@ class Sink:
     def sdf(self, x: torch.Tensor) -> torch.Tensor:
         return self.shape.sdf(x, self.alpha)
 
+    def inside(self, x: torch.Tensor) -> torch.Tensor:
+        """(N,) bool: points x (N, d) m in the sink (sdf < 0), the CSG run near it only."""
+        return self.shape.inside(x, self.alpha)
+
 
 def cell_mask(grid: Grid, shape_sdf, device=None, dtype=torch.float32) -> torch.Tensor:
     """(grid.shape) bool: cells whose centre lies inside the region of ``shape_sdf``."""
@@ -211,7 +215,7 @@ def drain(model, state):
         return state
     gone = torch.zeros(state.x.shape[0], dtype=torch.bool, device=state.x.device)
     for s in model.sinks:
-        gone |= s.shape.inside(state.x, s.alpha)
+        gone |= s.inside(state.x)
     if not bool(gone.any()):
         return state
     keep = ~gone

@@ -101,10 +101,6 @@ def face_stencils(grid: Grid, x: torch.Tensor) -> list[Stencil]:
     return [stencil(x, grid.dx, grid.face_shape(a), face_offset(grid.dim, a)) for a in range(grid.dim)]
 
 
-def cell_stencil(grid: Grid, x: torch.Tensor) -> Stencil:
-    return stencil(x, grid.dx, grid.shape, [0.5] * grid.dim)
-
-
 def splat(st: Stencil, values: torch.Tensor | None) -> torch.Tensor:
     """Σ_p w_pk · value_p onto the lattice (values None → the weights themselves)."""
     n = 1

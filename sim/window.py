@@ -12,11 +12,16 @@ grid quantity of a sub-step is local (a splat reaches one cell from a
 particle, an extrapolation layer one face, the pressure solve runs on the
 fluid's bounding box already), and beyond that reach the whole grid holds
 values no particle reads. A margin of ``extrapolate_layers`` + 2·⌈cfl⌉ + 4
-cells keeps both the extrapolations' reach and the advection's midpoint
-lookups inside the window, so the edge of the window is never seen. The
+cells (9 at the defaults; a force hook's ``window_align`` more) keeps both
+the extrapolations' reach and the advection's midpoint lookups inside the
+window, so the edge of the window is never seen. (A midpoint would have to
+travel the margin less a cell in half a sub-step, about 16 times what the CFL
+step allows: a run that far gone is unstable with or without the window.) The
 window's cells sit at whole-cell offsets ``lo`` from the domain's, and a
 lattice coordinate x/dx − offset minus a whole number is exact in floating
-point, so the compiled kernels compute the very same weights.
+point, so the compiled kernels compute the very same weights; the eager path
+(CUDA, autograd) rescales grid_sample's coordinates by the lattice's size and
+agrees to float rounding.
 """
 from __future__ import annotations
 
@@ -106,6 +111,6 @@ def liquid_window(grid: Grid, x: torch.Tensor, margin: int, align: int = ALIGN) 
         last = math.floor(bounds[1][a] / grid.dx) + margin
         lo.append(max(first // align * align, 0))
         hi.append(min((last // align + 1) * align, n))
-    if math.prod(h - l for l, h in zip(lo, hi)) > MAX_FRACTION * math.prod(grid.shape):
+    if any(h <= l for l, h in zip(lo, hi)) or math.prod(h - l for l, h in zip(lo, hi)) > MAX_FRACTION * math.prod(grid.shape):
         return None
     return Window(grid, tuple(lo), tuple(hi))

@@ -145,3 +145,28 @@ def test_interior_box_holds_every_inside_point_and_inside_is_the_sign_of_sdf():
             if b is not None:
                 lo, hi = torch.tensor(b[0], dtype=x.dtype), torch.tensor(b[1], dtype=x.dtype)
                 assert bool(((x[inside] >= lo) & (x[inside] <= hi)).all())
+
+
+def test_inside_agrees_with_sdf_an_ulp_either_side_of_every_face_in_float32():
+    """The sdf of a box works from its rounded centre and half extent, so a float32 point one step
+    outside a face can read sdf < 0 (a particle on a source's or sink's face): Shape.inside widens its
+    box by a few ulps and still answers exactly as the sdf does."""
+    g = torch.Generator().manual_seed(7)
+    shapes = [Shape("box", {"min": [0.0011428193144282783, 0.0, 0.2], "max": [0.13065914898912295, 1.0, 0.7]}),
+              Shape("cylinder", {"center": [0.31, 0.52, 0.47], "axis": 2, "radius": 0.123, "height": 0.377}),
+              Shape("sphere", {"center": [0.333, 0.417, 0.5], "radius": 0.0917})]
+    for shape in shapes:
+        lo, hi = (torch.tensor(b, dtype=torch.float32) for b in shape.interior_box())
+        pts = []
+        for a in range(3):
+            for face in (lo[a], hi[a]):
+                p = lo + (hi - lo) * torch.rand(2000, 3, generator=g)
+                for direction in (-1.0, 1.0):
+                    q = p.clone()
+                    q[:, a] = torch.nextafter(face.expand(2000), torch.tensor(direction * 10.0))
+                    pts.append(q)
+                q = p.clone()
+                q[:, a] = face
+                pts.append(q)
+        x = torch.cat(pts)
+        assert torch.equal(shape.inside(x), shape.sdf(x) < 0)

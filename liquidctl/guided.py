@@ -72,15 +72,16 @@ import torch
 
 from sim.flip import Model, State, advance_to
 from sim.grid import shifted
-from sim.levelset import opening, particle_levelset, redistance
+from sim.levelset import band_levelset, opening, particle_levelset, redistance
 from sim.pressure import harmonic_extension
 from sim.transfer import p2g
+from sim.window import liquid_window
 
 from .locality import BAND, _local_mean, interface_cells
 
 
 def levelset(model: Model, x: torch.Tensor) -> torch.Tensor:
-    return redistance(particle_levelset(model.grid, x), model.grid.dx, BAND)
+    return band_levelset(model.grid, x, BAND)
 
 
 def central_gradient(phi: torch.Tensor, dx: float) -> torch.Tensor:
@@ -97,16 +98,25 @@ def _dilate(mask: torch.Tensor) -> torch.Tensor:
 def support_weight(model: Model, points: torch.Tensor, margin: int = 2, fade: int = 2) -> torch.Tensor:
     """Locality weight (grid.shape) around ``points`` (M, d) m: 1 within ``margin`` cells, 0 past margin + fade."""
     grid = model.grid
-    mask = torch.zeros(grid.shape, dtype=torch.bool, device=points.device)
+    # on the points' cells and margin + fade more around them (the dilations' reach), zero elsewhere:
+    # the whole grid's field bit for bit, without its passes over every cell (4 s at the paper's waterfall)
+    win = liquid_window(grid, points, margin + fade + 1, align=1)
+    box = win.cells if win is not None else tuple(slice(0, n) for n in grid.shape)
+    shape = tuple(b.stop - b.start for b in box)
+    mask = torch.zeros(shape, dtype=torch.bool, device=points.device)
     if points.shape[0]:
         hi = torch.tensor(grid.shape, device=points.device) - 1
         idx = (points / grid.dx).floor().long().clamp(min=torch.zeros_like(hi), max=hi)
-        mask[tuple(idx.T)] = True
+        mask[tuple((idx - torch.tensor([b.start for b in box], device=idx.device)).T)] = True
     w = mask.to(points.dtype)
     for k in range(1, margin + fade + 1):
         mask = _dilate(mask)
         w = torch.maximum(w, mask.to(w.dtype) * min(1.0, (margin + fade - k + 1) / (fade + 1)))
-    return w
+    if win is None:
+        return w
+    out = torch.zeros(grid.shape, dtype=w.dtype, device=w.device)
+    out[box] = w
+    return out
 
 
 def support_box(weight: torch.Tensor, pad: int) -> tuple[slice, ...]:

@@ -10,7 +10,7 @@ import torch
 
 from sim.flip import Model
 from sim.grid import Grid
-from sim.levelset import particle_levelset, redistance, volume
+from sim.levelset import band_levelset, volume
 
 from .basis import BasisField, n_params
 from .controls import Control, basis_centres
@@ -91,7 +91,7 @@ def design_set(model: Model, design: Model, x: torch.Tensor) -> torch.Tensor:
     factor = design.grid.dx / g.dx / model.params.rest_particles_per_cell() ** (1 / g.dim)
     if design is model or factor < 1:
         return x
-    phi = redistance(particle_levelset(g, x), g.dx, 8)
+    phi = band_levelset(g, x, 8)
     return downsample(model, x, phi, factor=factor).to(x.dtype)
 
 
@@ -190,8 +190,8 @@ def edit_keyframe(model: Model, x: torch.Tensor, controls: list[Control], params
     u = warp_velocity(field, theta, design.grid, x.dtype)          # the warp's V, also the volume check's
     x_new = post_warp(field, theta, x, params.warp_steps, design.grid, design.solids, u=u)
     warp_ms = (time.perf_counter() - t2) * 1e3
-    v0 = volume(redistance(particle_levelset(grid, x), grid.dx, 8), grid.dx)
-    v1 = volume(redistance(particle_levelset(grid, x_new), grid.dx, 8), grid.dx)
+    v0 = volume(band_levelset(grid, x, 8), grid.dx)
+    v1 = volume(band_levelset(grid, x_new, 8), grid.dx)
     s0, s1 = mean_spacing(x), mean_spacing(x_new)
     dv = jacobian_volume_change(u, x, params.warp_steps, design.grid)
     report = dict(solve, warp_ms=warp_ms, volume_change=dv,

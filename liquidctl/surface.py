@@ -129,10 +129,10 @@ def signed_volume(vertices: np.ndarray, triangles: np.ndarray) -> float:
 def particle_phi(grid, x) -> np.ndarray:
     """The liquid's level set from particles as the renderer draws it: the particle level set of x
     ((N, d) m, numpy or torch) on ``grid`` redistanced 4 cells out (sim.levelset); grid.shape float32."""
-    from sim.levelset import particle_levelset, redistance
+    from sim.levelset import band_levelset
 
     x = torch.from_numpy(np.ascontiguousarray(x)) if isinstance(x, np.ndarray) else x
-    return redistance(particle_levelset(grid, x), grid.dx, 4).numpy()
+    return band_levelset(grid, x, 4).numpy()
 
 
 def solid_mesh(model) -> tuple[np.ndarray, np.ndarray] | None:

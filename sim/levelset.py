@@ -157,6 +157,24 @@ def redistance(phi: torch.Tensor, dx: float, iterations: int | None = None) -> t
     return sign * d
 
 
+def band_levelset(grid: Grid, x: torch.Tensor, iterations: int, kernel: str = "quadratic") -> torch.Tensor:
+    """``redistance(particle_levelset(grid, x, kernel), grid.dx, iterations)`` (*grid.shape, m), bit for
+    bit, computed on the particles' cells and ``iterations`` + 3 more around them only.
+
+    Past a cell beyond the kernel's reach no particle gives φ a value and the band's distance never
+    arrives, so every cell there holds +FAR·dx in the whole grid's field too, and its sweeps stop at
+    the same iteration. (A paper-grid waterfall's target level set took 20 s a frame on all 15M cells.)
+    """
+    from .window import liquid_window
+
+    win = liquid_window(grid, x, iterations + 3, align=1)
+    if win is None:
+        return redistance(particle_levelset(grid, x, kernel), grid.dx, iterations)
+    out = torch.full(grid.shape, FAR * grid.dx, dtype=x.dtype, device=x.device)
+    out[win.cells] = redistance(particle_levelset(grid, x, kernel, box=win.cells), grid.dx, iterations)
+    return out
+
+
 def erode(phi: torch.Tensor, dx: float, cells: float) -> torch.Tensor:
     """Shrink the liquid of a distance field by ``cells`` cells (re-distanced)."""
     return redistance(phi + cells * dx, dx, iterations=int(cells) + 4 + max(phi.shape) // 4)

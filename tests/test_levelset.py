@@ -139,3 +139,27 @@ def test_particle_levelset_on_a_box_is_the_grid_s_on_that_box(compiled, monkeypa
         assert torch.equal(got, want) and torch.equal(wg, ww)
     else:
         assert torch.allclose(got, want, atol=1e-12) and torch.allclose(wg, ww, atol=1e-12)
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_band_levelset_is_the_whole_grid_s_bit_for_bit(compiled, monkeypatch):
+    """The banded distance on the particles' box and FAR elsewhere: the very field the whole grid's
+    sweeps give, in 2D and 3D, on a wall and away from them, for the bands the editor uses (4, 8)."""
+    from sim import native
+    from sim.levelset import band_levelset, redistance
+    from sim.window import liquid_window
+
+    if not compiled:
+        monkeypatch.setattr(native, "usable", lambda *t: False)
+    g = torch.Generator().manual_seed(0)
+    for shape, lo, hi in [((60, 30, 30), [0.0, 0.1, 0.05], [0.15, 0.2, 0.2]), ((80, 40), [0.3, 0.0], [0.4, 0.12]),
+                          ((60, 50, 40), [0.25, 0.2, 0.1], [0.3, 0.26, 0.15])]:
+        grid = Grid(shape, 0.01)
+        lo, hi = torch.tensor(lo, dtype=torch.float64), torch.tensor(hi, dtype=torch.float64)
+        x = lo + torch.rand(5000, len(shape), generator=g, dtype=torch.float64) * (hi - lo)
+        for band in (4, 8):
+            assert liquid_window(grid, x, band + 3, align=1) is not None
+            got = band_levelset(grid, x, band)
+            want = redistance(particle_levelset(grid, x), grid.dx, band)
+            assert (got < 0).any()
+            assert torch.equal(got, want) if compiled else torch.allclose(got, want, atol=1e-12)

@@ -184,3 +184,20 @@ def test_guided_high_resolution_runs_on_the_window_are_the_whole_grid_s(tmp_path
             assert len(used) == len(seen) > 0 and used[0].grid.shape == (72 * scale, 24 * scale)
             assert all(lo % math.lcm(8, scale) == 0 for w in used for lo in w.lo) and max(used[0].lo) > 0
     assert np.array_equal(ends[0][0], ends[1][0]) and np.array_equal(ends[0][1], ends[1][1])
+
+
+def test_support_weight_on_the_points_box_is_the_whole_grid_s():
+    """guided.support_weight (the edit's locality weight, every guided frame) on the points' cells and
+    its dilations' reach: the whole grid's field, also for points on a wall and past it."""
+    from liquidctl.guided import support_weight
+
+    sc = parse_scene(MOVING, "moving")
+    model = sc.model()
+    pts = torch.tensor([[0.5, 0.1, 0.15], [0.52, 0.11, 0.16], [0.7, 0.0, 0.29], [0.6, 0.05, 0.31]])
+    assert liquid_window(model.grid, pts, 5, align=1) is not None
+    for margin, fade in ((2, 2), (0, 1), (3, 0)):
+        got = support_weight(model, pts, margin, fade)
+        with window.disabled():
+            want = support_weight(model, pts, margin, fade)
+        assert torch.equal(got, want) and float(got.sum()) > 0
+    assert float(support_weight(model, pts[:0]).abs().sum()) == 0

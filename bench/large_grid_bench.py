@@ -14,7 +14,10 @@ median over ``--repeat``, each checked bit for bit against its baseline:
 - ``step_window`` (session 22): one ``sim.flip.step`` of the seeded liquid, its grid work on the
   particles' window (sim/window.py); ``step_whole``, the baseline: the same sub-step on the whole grid
   (``sim.window.disabled``). Skipped (null) where the window would hold more than
-  ``sim.window.MAX_FRACTION`` of the cells: the simulator then takes the whole grid itself.
+  ``sim.window.MAX_FRACTION`` of the cells: the simulator then takes the whole grid itself;
+- ``band_box`` (session 22): ``sim.levelset.band_levelset`` of the seeded liquid with the editor's
+  8-cell band (an edit's target level set, every guided frame), on the particles' box;
+  ``band_whole``, the baseline: the particle level set and its redistancing on every cell.
 
 (Tried and not kept: the velocity extrapolation on the valid faces' reach only, 723 against 743 ms
 at the paper's waterfall grid: its cost is allocating and writing the whole face grids, which a crop
@@ -39,7 +42,7 @@ from pose_bench import _ms, scene_args  # noqa: E402
 from sim import window  # noqa: E402
 from sim.flip import _speed, cfl_dt, step  # noqa: E402
 from sim.sources import emit  # noqa: E402
-from sim.levelset import fill_enclosed_air, particle_levelset  # noqa: E402
+from sim.levelset import band_levelset, fill_enclosed_air, redistance, particle_levelset  # noqa: E402
 from sim.pressure import _inner_weights, face_weights  # noqa: E402
 from sim.scene import seed_particles  # noqa: E402
 from sim.sequence import atomic_write_json  # noqa: E402
@@ -112,6 +115,14 @@ def main(argv=None) -> dict:
             times["step_whole"].append(ms)
             if not (torch.equal(a.x, b.x) and torch.equal(a.v, b.v)):
                 raise SystemExit("the sub-step on the window differs from the whole grid's")
+    times["band_box"], times["band_whole"] = [], []
+    for _ in range(args.repeat):
+        ms, banded = _ms(lambda: band_levelset(model.grid, x, 8))
+        times["band_box"].append(ms)
+        ms, whole = _ms(lambda: redistance(particle_levelset(model.grid, x), model.grid.dx, 8))
+        times["band_whole"].append(ms)
+        if not torch.equal(banded, whole):
+            raise SystemExit("the banded level set on the particles' box differs from the whole grid's")
     med = {k: statistics.median(v) for k, v in times.items()}
     result = {"scene": args.scene, "grid": list(scene.shape), "cells": int(fluid.numel()),
               "fluid_cells": int(fluid.sum()), "particles": len(x), "threads": args.threads,
@@ -119,7 +130,8 @@ def main(argv=None) -> dict:
               "pose_afresh_over_kept": med["pose_afresh"] / med["pose_kept"],
               "weights_whole_over_box": med["weights_whole"] / med["weights_box"],
               "window": None if win is None else {"lo": list(win.lo), "hi": list(win.hi)},
-              "step_whole_over_window": med["step_whole"] / med["step_window"] if win is not None else None}
+              "step_whole_over_window": med["step_whole"] / med["step_window"] if win is not None else None,
+              "band_whole_over_box": med["band_whole"] / med["band_box"]}
     print(f"{args.scene} {'x'.join(map(str, scene.shape))}: a pose {med['pose_kept']:.0f} ms with its static parts "
           f"kept, {med['pose_afresh']:.0f} ms afresh ({result['pose_afresh_over_kept']:.1f}x), bit for bit the same")
     print(f"face weights of {result['fluid_cells']} fluid cells: {med['weights_box']:.0f} ms on their box, "
@@ -132,6 +144,8 @@ def main(argv=None) -> dict:
         print(f"a sub-step of {len(x)} particles: {med['step_window']:.0f} ms on their window ({frac:.0%} of the "
               f"cells), {med['step_whole']:.0f} ms on the whole grid ({result['step_whole_over_window']:.1f}x), "
               "bit for bit the same")
+    print(f"an 8-cell band level set: {med['band_box']:.0f} ms on the particles' box, {med['band_whole']:.0f} ms on "
+          f"the whole grid ({result['band_whole_over_box']:.1f}x), bit for bit the same")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out, result)

@@ -18,7 +18,6 @@ for bit (tests/test_native.py).
 """
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import os
 import sys
@@ -27,12 +26,14 @@ from pathlib import Path
 
 import torch
 
+from .switch import Switch
+
 _SOURCE = Path(__file__).with_name("native.cpp")
 _NAME = "liquidctl_native_" + hashlib.sha1(str(_SOURCE.resolve()).encode()).hexdigest()[:10]
 _lock = threading.Lock()
 _module = None
 _failed = False
-_off = 0          # nesting depth of disabled()
+_enabled = Switch()
 
 
 def module():
@@ -59,7 +60,7 @@ def module():
 
 def usable(*tensors: torch.Tensor) -> bool:
     """Whether the compiled kernels take these tensors: CPU, float32/float64, no autograd, 2D or 3D."""
-    if _off:
+    if not _enabled:
         return False
     for t in tensors:
         if t.device.type != "cpu" or t.dtype not in (torch.float32, torch.float64):
@@ -69,15 +70,9 @@ def usable(*tensors: torch.Tensor) -> bool:
     return module() is not None
 
 
-@contextlib.contextmanager
 def disabled():
     """Use the eager torch path inside the block (the reference the compiled one is tested against)."""
-    global _off
-    _off += 1
-    try:
-        yield
-    finally:
-        _off -= 1
+    return _enabled.off()
 
 
 def splat(x: torch.Tensor, values: torch.Tensor | None, dx: float, offset, shape,

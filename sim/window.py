@@ -25,27 +25,21 @@ agrees to float rounding.
 """
 from __future__ import annotations
 
-import contextlib
 import math
 from dataclasses import dataclass
 
 import torch
 
 from .grid import Grid
+from .switch import Switch
 
 
-_off = 0          # nesting depth of disabled()
+_enabled = Switch()
 
 
-@contextlib.contextmanager
 def disabled():
     """Sub-steps inside the block work on the whole grid (the reference the window is tested against)."""
-    global _off
-    _off += 1
-    try:
-        yield
-    finally:
-        _off -= 1
+    return _enabled.off()
 
 
 @dataclass(frozen=True)
@@ -100,7 +94,7 @@ def liquid_window(grid: Grid, x: torch.Tensor, margin: int, align: int = ALIGN) 
     multiples of ``align`` cells and clamped to the grid. None (the whole grid) when it would hold more
     than :data:`MAX_FRACTION` of the cells, a position is not finite, there are no particles or windows
     are :func:`disabled`."""
-    if _off or not x.shape[0]:
+    if not _enabled or not x.shape[0]:
         return None
     bounds = torch.stack([x.amin(0), x.amax(0)]).tolist()
     if not all(math.isfinite(v) for row in bounds for v in row):    # the whole grid, as it always was

@@ -468,14 +468,13 @@ class FrameView:
 
 def frame_view(model, x: np.ndarray, surface: bool = True) -> FrameView:
     """The level set of the particles (sim.levelset) meshed as liquidctl.render draws it."""
-    from liquidctl.surface import liquid_mesh_3d, liquid_region_2d
-    from sim.levelset import particle_levelset, redistance
+    from liquidctl.surface import liquid_mesh_3d, liquid_region_2d, particle_phi
 
     x = np.ascontiguousarray(x, dtype=np.float32)
     mesh = None
     if surface and len(x):
         grid = model.grid
-        phi = redistance(particle_levelset(grid, torch.from_numpy(x)), grid.dx, 4).numpy()
+        phi = particle_phi(grid, x)
         mesh = (liquid_mesh_3d if grid.dim == 3 else liquid_region_2d)(phi, grid.dx)
     return FrameView(x, mesh)
 

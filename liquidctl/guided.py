@@ -100,13 +100,13 @@ def support_weight(model: Model, points: torch.Tensor, margin: int = 2, fade: in
     grid = model.grid
     # on the points' cells and margin + fade more around them (the dilations' reach), zero elsewhere:
     # the whole grid's field bit for bit, without its passes over every cell (4 s at the paper's waterfall)
-    win = liquid_window(grid, points, margin + fade + 1, align=1)
+    hi = torch.tensor(grid.shape, device=points.device) - 1
+    idx = (points / grid.dx).floor().long().clamp(min=torch.zeros_like(hi), max=hi)
+    # the box around the cells the points are counted in (a point past a wall, in the wall's cell)
+    win = liquid_window(grid, (idx.to(points.dtype) + 0.5) * grid.dx, margin + fade + 1, align=1)
     box = win.cells if win is not None else tuple(slice(0, n) for n in grid.shape)
-    shape = tuple(b.stop - b.start for b in box)
-    mask = torch.zeros(shape, dtype=torch.bool, device=points.device)
+    mask = torch.zeros(tuple(b.stop - b.start for b in box), dtype=torch.bool, device=points.device)
     if points.shape[0]:
-        hi = torch.tensor(grid.shape, device=points.device) - 1
-        idx = (points / grid.dx).floor().long().clamp(min=torch.zeros_like(hi), max=hi)
         mask[tuple((idx - torch.tensor([b.start for b in box], device=idx.device)).T)] = True
     w = mask.to(points.dtype)
     for k in range(1, margin + fade + 1):

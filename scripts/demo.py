@@ -43,13 +43,11 @@ def main(out: str = "demo", resolution: int = 32, frames: int = 40) -> None:
     times["edit_s"] = run("edit", parent, ROOT / "scripts" / "demo_session.json", "--out", edited)
     report = json.loads((edited / "report.json").read_text())
 
-    import torch
-
     from liquidctl.edit import sequence_model
     from liquidctl.images import write_mp4, write_png
     from liquidctl.render import FrameRenderer
     from liquidctl.render_sequence import solid_mesh
-    from sim.levelset import particle_levelset, redistance
+    from liquidctl.surface import particle_phi
     from sim.sequence import Sequence
 
     t0 = time.perf_counter()
@@ -64,7 +62,7 @@ def main(out: str = "demo", resolution: int = 32, frames: int = 40) -> None:
             halves = []
             for s in seqs:
                 x = s.read_frame(k)["x"]
-                phi = redistance(particle_levelset(grid, torch.from_numpy(x)), grid.dx, 4).numpy()
+                phi = particle_phi(grid, x)
                 halves.append(renderer.render(x, phi=phi, dx=grid.dx))
             img = np.concatenate(halves, axis=1)
             if k in keyframes:

@@ -159,7 +159,7 @@ def redistance(phi: torch.Tensor, dx: float, iterations: int | None = None) -> t
 
 def band_levelset(grid: Grid, x: torch.Tensor, iterations: int, kernel: str = "quadratic") -> torch.Tensor:
     """``redistance(particle_levelset(grid, x, kernel), grid.dx, iterations)`` (*grid.shape, m), bit for
-    bit, computed on the particles' cells and ``iterations`` + 3 more around them only.
+    bit on the CPU, computed on the particles' cells and ``iterations`` + 3 more around them only.
 
     Past a cell beyond the kernel's reach no particle gives φ a value and the band's distance never
     arrives, so every cell there holds +FAR·dx in the whole grid's field too, and its sweeps stop at
@@ -167,6 +167,8 @@ def band_levelset(grid: Grid, x: torch.Tensor, iterations: int, kernel: str = "q
     """
     from .window import liquid_window
 
+    if not x.shape[0]:                   # no liquid: every cell is far outside it
+        return torch.full(grid.shape, FAR * grid.dx, dtype=x.dtype, device=x.device)
     win = liquid_window(grid, x, iterations + 3, align=1)
     if win is None:
         return redistance(particle_levelset(grid, x, kernel), grid.dx, iterations)

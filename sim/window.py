@@ -38,7 +38,9 @@ _enabled = Switch()
 
 
 def disabled():
-    """Sub-steps inside the block work on the whole grid (the reference the window is tested against)."""
+    """Inside the block sub-steps work on the whole grid, and so do the band level sets and the locality
+    weight that use windows (sim.levelset.band_levelset, liquidctl.guided.support_weight): the
+    references they are tested against."""
     return _enabled.off()
 
 

@@ -163,3 +163,7 @@ def test_band_levelset_is_the_whole_grid_s_bit_for_bit(compiled, monkeypatch):
             want = redistance(particle_levelset(grid, x), grid.dx, band)
             assert (got < 0).any()
             assert torch.equal(got, want) if compiled else torch.allclose(got, want, atol=1e-12)
+        none = x[:0]                     # no liquid: far outside everywhere (the eager splat cannot take none)
+        assert torch.equal(band_levelset(grid, none, 4), torch.full(shape, FAR * grid.dx, dtype=x.dtype))
+        if compiled:
+            assert torch.equal(band_levelset(grid, none, 4), redistance(particle_levelset(grid, none), grid.dx, 4))

@@ -194,10 +194,12 @@ def test_support_weight_on_the_points_box_is_the_whole_grid_s():
     sc = parse_scene(MOVING, "moving")
     model = sc.model()
     pts = torch.tensor([[0.5, 0.1, 0.15], [0.52, 0.11, 0.16], [0.7, 0.0, 0.29], [0.6, 0.05, 0.31]])
+    past = torch.tensor([[0.5, 0.1, 0.35], [0.52, -0.06, 0.37]])         # every point 2 to 3 cells past a wall
     assert liquid_window(model.grid, pts, 5, align=1) is not None
-    for margin, fade in ((2, 2), (0, 1), (3, 0)):
-        got = support_weight(model, pts, margin, fade)
-        with window.disabled():
-            want = support_weight(model, pts, margin, fade)
-        assert torch.equal(got, want) and float(got.sum()) > 0
+    for p in (pts, past):
+        for margin, fade in ((2, 2), (0, 1), (3, 0)):
+            got = support_weight(model, p, margin, fade)
+            with window.disabled():
+                want = support_weight(model, p, margin, fade)
+            assert torch.equal(got, want) and float(got.sum()) > 0
     assert float(support_weight(model, pts[:0]).abs().sum()) == 0

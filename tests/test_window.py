@@ -46,7 +46,7 @@ def test_window_is_the_particles_cells_and_margin_aligned_and_clamped():
 def test_sub_steps_on_the_window_are_the_whole_grid_s(name):
     """Frames with the window and without are the same arrays: no boundary, no source, no sink, no
     moving solid and no solver sees the window's edge."""
-    sc = parse_scene(MOVING, "moving") if name == "moving" else load_scene(name).with_resolution(40)
+    sc = parse_scene(MOVING, "moving") if name == "moving" else load_scene(name, 40)   # not validated at 400 first
     model = sc.model()
     s0 = seed_particles(sc)
     w = liquid_window(model.grid, s0.x, margin_cells(3, sc.params.cfl))

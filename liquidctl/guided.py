@@ -98,11 +98,11 @@ def _dilate(mask: torch.Tensor) -> torch.Tensor:
 def support_weight(model: Model, points: torch.Tensor, margin: int = 2, fade: int = 2) -> torch.Tensor:
     """Locality weight (grid.shape) around ``points`` (M, d) m: 1 within ``margin`` cells, 0 past margin + fade."""
     grid = model.grid
-    # on the points' cells and margin + fade more around them (the dilations' reach), zero elsewhere:
-    # the whole grid's field bit for bit, without its passes over every cell (4 s at the paper's waterfall)
+    # on the cells the points are counted in (a point past a wall in the wall's cell) and margin + fade
+    # more around them (the dilations' reach), zero elsewhere: the whole grid's field bit for bit,
+    # without its passes over every cell (4 s at the paper's waterfall)
     hi = torch.tensor(grid.shape, device=points.device) - 1
     idx = (points / grid.dx).floor().long().clamp(min=torch.zeros_like(hi), max=hi)
-    # the box around the cells the points are counted in (a point past a wall, in the wall's cell)
     win = liquid_window(grid, (idx.to(points.dtype) + 0.5) * grid.dx, margin + fade + 1, align=1)
     box = win.cells if win is not None else tuple(slice(0, n) for n in grid.shape)
     mask = torch.zeros(tuple(b.stop - b.start for b in box), dtype=torch.bool, device=points.device)

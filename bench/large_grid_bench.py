@@ -90,7 +90,8 @@ def main(argv=None) -> dict:
         times["pose_afresh"].append(ms)
         if not same_boundary(kept, fresh):
             raise SystemExit("the pose built from kept fields differs from the one built afresh")
-    x = seed_particles(scene).x
+    seeded = seed_particles(scene)
+    x = seeded.x
     phi, weights = particle_levelset(model.grid, x, kernel="linear", return_weights=True)
     phi = fill_enclosed_air(phi, weights, model.solid_cells, model.params.rest_particles_per_cell())
     for _ in range(args.repeat):
@@ -100,7 +101,7 @@ def main(argv=None) -> dict:
         times["weights_whole"].append(ms)
         if not all(torch.equal(a, b) for a, b in zip(w_box, whole)):
             raise SystemExit("the fluid box's face weights differ from the whole grid's")
-    state = emit(model, seed_particles(scene)) if model.sources else seed_particles(scene)   # what step sees
+    state = emit(model, seeded) if model.sources else seeded            # what step sees
     dt = cfl_dt(model, _speed(model, state), 1 / scene.fps)
     win = window.liquid_window(model.grid, state.x, window.margin_cells(model.params.extrapolate_layers,
                                                                         model.params.cfl))

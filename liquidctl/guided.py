@@ -194,16 +194,9 @@ class GhostForce:
         # Lagrange basis on nodes −1, 0, 1 at s ∈ [0, 1]
         return z * (s * (s - 1) / 2) + a * (1 - s * s) + b * (s * (s + 1) / 2)
 
-    def shape_force(self, state: State, model: Model, s: float, dt: float) -> torch.Tensor:
-        """Cell-centred shape force (grid.shape + (d,), m/s²), zero outside the support (eq. 11)."""
-        f, box = self.box_force(state, model, s, dt)
-        grid = model.grid
-        out = torch.zeros(*grid.shape, grid.dim, dtype=f.dtype, device=f.device)
-        out[box] = f
-        return out
-
     def box_force(self, state: State, model: Model, s: float, dt: float) -> tuple[torch.Tensor, tuple]:
-        """:meth:`shape_force` on the support's bounding box ``box`` (cell slices): (f (*box, d), box).
+        """The cell-centred shape force (m/s², eq. 11) on the support's bounding box ``box`` (cell
+        slices), zero outside the support: (f (*box's shape, d), box).
 
         Everything, the particle level set included, runs on that box (plus ``pad`` cells of zero data
         around it): the support is a few cells across, the grid is not.

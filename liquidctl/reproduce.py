@@ -433,7 +433,7 @@ def camera(rep: Reproduction, width: int):
 
 def _frame_image(model, scene, cam, x: np.ndarray, k: int) -> np.ndarray:
     """Frame k's particles x (N, 3) m drawn as a surface, the moving solids at their pose of frame k."""
-    from sim.levelset import band_levelset
+    from .surface import particle_phi
 
     from .render import FrameRenderer
     from .surface import solid_mesh
@@ -442,7 +442,7 @@ def _frame_image(model, scene, cam, x: np.ndarray, k: int) -> np.ndarray:
     grid = model.grid
     r = FrameRenderer(3, grid.size, camera=cam, solid_mesh=solid_mesh(posed))
     try:
-        phi = band_levelset(grid, torch.from_numpy(np.ascontiguousarray(x)), 4).numpy() if len(x) else None
+        phi = particle_phi(grid, x) if len(x) else None
         return r.render(x, phi=phi, dx=grid.dx)
     finally:
         r.close()

@@ -9,6 +9,7 @@ import torch
 from . import native
 from .grid import Grid, neighbour_views, shifted
 from .transfer import quadratic_stencil, splat, stencil
+from .window import liquid_window
 
 FAR = 1e3  # "no information" distance, in cells
 
@@ -165,8 +166,6 @@ def band_levelset(grid: Grid, x: torch.Tensor, iterations: int, kernel: str = "q
     arrives, so every cell there holds +FAR·dx in the whole grid's field too, and its sweeps stop at
     the same iteration. (A paper-grid waterfall's target level set took 20 s a frame on all 15M cells.)
     """
-    from .window import liquid_window
-
     if not x.shape[0]:                   # no liquid: every cell is far outside it
         return torch.full(grid.shape, FAR * grid.dx, dtype=x.dtype, device=x.device)
     win = liquid_window(grid, x, iterations + 3, align=1)

@@ -47,7 +47,7 @@ def test_shape_force_is_bounded_where_the_target_lies_past_the_band():
     lifted[block, 1] += 20 * h
     target, _ = make_target(model, st.x, st.v, lifted, torch.zeros_like(st.x), 30.0)
     force = GhostForce(target, target, 0.0, 1 / 30)
-    f = force.shape_force(st, model, 1.0, 1e-3)
+    f, _ = force.box_force(st, model, 1.0, 1e-3)
     bound = 2 * force.c_shape * BAND * h
     assert torch.isfinite(f).all()
     assert float(f.norm(dim=-1).max()) <= bound * (1 + 1e-6)

@@ -12,7 +12,10 @@ the solid cells, the closed faces and the prescribed normal velocity of each clo
 - ``push_out``: the push-out after advection (``Solids.push_out``) of the scene's seeded particles
   at the pose one sub-step (``SUBSTEP``) after their seeding, testing only the particles ``Model.near_solids`` keeps
   (``push_out_near``, with the time of that test) against testing every particle with the CSG
-  (``push_out_all``, what the advection did before session 18), checked bit for bit.
+  (``push_out_all``, what the advection did before session 18), checked bit for bit;
+- ``near_solids_gather`` (session 24): that test through the eager gather (``Grid.cell_of``'s flat
+  indices, then an index), its baseline for ``near_solids``' compiled lookup (``Grid.cell_values``),
+  checked bit for bit.
 
 Writes bench/results/pose.json. Usage: python bench/pose_bench.py [--scene washer] [--resolution R]
 [--repeat 3] [--threads 2]; no ``--resolution``: the scene's own (the paper's) grid.
@@ -29,6 +32,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from sim import native  # noqa: E402
 from sim.flip import inner_faces  # noqa: E402
 from sim.scene import load_scene  # noqa: E402
 from sim.sequence import atomic_write_json  # noqa: E402
@@ -105,10 +109,15 @@ def main(argv=None) -> dict:
             raise SystemExit("face velocities differ from the baseline's")
     posed = model.at(SUBSTEP)
     x, v, candidates = push_out_particles(scene, posed)
-    times.update(near_solids=[], push_out_near=[], push_out_all=[])
+    times.update(near_solids=[], near_solids_gather=[], push_out_near=[], push_out_all=[])
     for _ in range(args.repeat):
         ms, near = _ms(lambda: posed.near_solids(x, posed.margin))
         times["near_solids"].append(ms)
+        with native.disabled():
+            ms, gathered = _ms(lambda: posed.near_solids(x, posed.margin))
+        times["near_solids_gather"].append(ms)
+        if not torch.equal(near, gathered):
+            raise SystemExit("the compiled cell lookup differs from the eager gather")
         ms, a = _ms(lambda: posed.solids.push_out(x, v, x, posed.margin, 0.5 * posed.grid.dx, candidates=near))
         times["push_out_near"].append(ms + times["near_solids"][-1])
         ms, b = _ms(lambda: posed.solids.push_out(x, v, x, posed.margin, 0.5 * posed.grid.dx))
@@ -119,13 +128,16 @@ def main(argv=None) -> dict:
     result = {"scene": args.scene, "grid": list(scene.shape), "threads": args.threads, "repeat": args.repeat,
               "particles": len(x), "near_fraction": candidates, "ms": times, "median_ms": med,
               "baseline_over_face_velocity": med["baseline"] / med["face_velocity"],
-              "push_out_all_over_near": med["push_out_all"] / med["push_out_near"]}
+              "push_out_all_over_near": med["push_out_all"] / med["push_out_near"],
+              "gather_over_lookup": med["near_solids_gather"] / med["near_solids"]}
     print(f"{args.scene} {'x'.join(map(str, scene.shape))}: pose {med['pose']:.0f} ms, of which face velocities "
           f"{med['face_velocity']:.0f} ms; on every face {med['baseline']:.0f} ms "
           f"({result['baseline_over_face_velocity']:.1f}x), bit for bit the same")
     print(f"push-out of {len(x)} particles: near solids only {med['push_out_near']:.0f} ms (the test "
           f"{med['near_solids']:.0f} ms, {100 * candidates:.0f} % kept), every particle {med['push_out_all']:.0f} ms "
           f"({result['push_out_all_over_near']:.1f}x), bit for bit the same")
+    print(f"the test's cell lookup compiled {med['near_solids']:.0f} ms, through the eager gather "
+          f"{med['near_solids_gather']:.0f} ms ({result['gather_over_lookup']:.1f}x), bit for bit the same")
     return write_result(args.out, result)
 
 

@@ -124,7 +124,7 @@ def preprocess(model: Model, x: torch.Tensor, open_cells: float = 3.0, band: flo
     S = main & (air_p > -band * h)
     # the medial axis is that of the whole boundary, solids included
     ridge = medial_cells(torch.minimum(-phi_open, solid_grid) / h, min_depth=1.0)
-    M = main & ridge.reshape(-1)[grid.cell_of(x)]
+    M = main & grid.cell_values(ridge, x)
     subsets = {"boundary": B, "free_surface": S, "medial": M}
     distance = {k: unsigned_distance(model, x[m]) for k, m in subsets.items()}
     return Frame(x, phi_open, main, subsets, distance, phi)

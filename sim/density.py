@@ -125,6 +125,8 @@ def density_displacement(grid: Grid, system: PoissonSystem, error: torch.Tensor,
 
 
 def cap_shift(d: torch.Tensor, limit: float) -> torch.Tensor:
-    """Scale per-particle displacements d (N, dim) m down to at most ``limit`` metres long (direction kept)."""
-    n = d.norm(dim=1, keepdim=True)
-    return d * (limit / n.clamp_min(limit)).clamp_max(1.0)
+    """Scale per-particle displacements d (N, dim) m down to at most ``limit`` metres long (direction
+    kept), in place; returns d. (In place because at the paper's grids each N×dim temporary is
+    hundreds of MB: 0.55 s of a 10.7M-particle sub-step went to this line's four.)"""
+    scale = d.norm(dim=1, keepdim=True).clamp_min_(limit).reciprocal_().mul_(limit).clamp_max_(1.0)
+    return d.mul_(scale)

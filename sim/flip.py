@@ -199,7 +199,7 @@ class Model:
         bound = reach + (self.solids.lipschitz_outside() * 0.5 * math.sqrt(g.dim) + 1e-3) * g.dx
         if self._cell_solids is None:
             self._cell_solids = self.solids.cells_sdf(g, self.device, self.dtype, walls=True)
-        return self._cell_solids[g.cell_of(x)] < bound
+        return g.cell_values(self._cell_solids, x) < bound
 
     @property
     def margin(self) -> float:
@@ -363,7 +363,8 @@ def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) ->
     at_x = g2p(grid, fields, state.x, origin)
     pic, delta = at_x[0], at_x[1]
     shift = cap_shift(at_x[2], p.volume_max_shift * grid.dx) if disp is not None else None
-    v = p.flip_ratio * (state.v + delta) + (1 - p.flip_ratio) * pic
+    # the same products and sum as flip·(v + δ) + (1 − flip)·pic, written in place (two N×d temporaries, not four)
+    v = torch.add(state.v, delta).mul_(p.flip_ratio).add_(pic * (1 - p.flip_ratio))
     _sync(dev)
     t3 = time.perf_counter()
     x, v = advect(end_model, u, state.x, v, dt, u_at_x=pic, shift=shift, origin=origin)

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import torch
 
+from . import native
+
 
 @dataclass(frozen=True)
 class Grid:
@@ -49,6 +51,14 @@ class Grid:
         """Row-major flat index (N,) int64 of the cell holding each point x (N, d) m (clamped to the grid)."""
         hi = torch.tensor(self.shape, device=x.device) - 1
         return flat_index((x / self.dx).floor().long().clamp_(min=0).minimum(hi), self.shape)
+
+    def cell_values(self, field: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """``field`` (*shape or flat, any dtype) at the cell holding each point x (N, d) m (:meth:`cell_of`): (N,).
+        Compiled on the CPU in one pass (the five N×d integer tensors of the gather through
+        :meth:`cell_of` took 2 s of a 10.7M-particle sub-step), the same values."""
+        if native.usable(x) and field.device.type == "cpu" and self.dim in (2, 3) and x.shape[1] == self.dim:
+            return native.cell_values(field.reshape(self.shape), x, self.dx)
+        return field.reshape(-1)[self.cell_of(x)]
 
     def cell_centers(self, device=None, dtype=torch.float32) -> torch.Tensor:
         """(*shape, d) metres."""

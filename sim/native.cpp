@@ -834,6 +834,48 @@ void cell_smooth(torch::Tensor x, torch::Tensor b, torch::Tensor inv_diag, torch
   });
 }
 
+// ------------------------------------------------------------------ cell lookups (sim/grid.py)
+// field (a cell field over the lattice of field's shape, row-major) at the cell holding each point of
+// x (N, d) metres: (N,) of field's dtype. The cell is sim.grid.Grid.cell_of's: floor(x / dx) per axis
+// (a division, as the eager path divides), clamped to [0, n - 1]; a coordinate that is not finite
+// reads cell 0 along its axis (the eager path's float-to-integer conversion is the machine's: NaN
+// and -inf land there everywhere, +inf on x86 only).
+// One pass instead of five N x d integer tensors (2 s of a 10.7M-particle sub-step).
+torch::Tensor cell_values(torch::Tensor field, torch::Tensor x, double dx) {
+  const int64_t d = field.dim();
+  TORCH_CHECK(d == 2 || d == 3, "2D or 3D cell fields");
+  check(x, d);
+  TORCH_CHECK(field.device().is_cpu(), "a CPU cell field");
+  x = x.contiguous();
+  field = field.contiguous();
+  auto out = torch::empty({x.size(0)}, field.options());
+  int64_t n[3] = {1, 1, 1};
+  for (int64_t a = 0; a < d; ++a) n[a] = field.size(a);
+  const int64_t N = x.size(0);
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "cell_values", [&] {
+    using T = scalar_t;
+    const T* xp = x.data_ptr<T>();
+    const T h = static_cast<T>(dx);
+    AT_DISPATCH_ALL_TYPES_AND(at::kBool, field.scalar_type(), "cell_values_field", [&] {
+      const scalar_t* f = field.data_ptr<scalar_t>();
+      scalar_t* o = out.data_ptr<scalar_t>();
+      at::parallel_for(0, N, 16384, [&](int64_t lo, int64_t hi) {
+        for (int64_t p = lo; p < hi; ++p) {
+          int64_t flat = 0;
+          for (int64_t a = 0; a < d; ++a) {
+            const T q = std::floor(xp[p * d + a] / h);
+            int64_t i = 0;
+            if (std::isfinite(q) && q > 0) i = q >= static_cast<T>(n[a] - 1) ? n[a] - 1 : static_cast<int64_t>(q);
+            flat = flat * n[a] + i;
+          }
+          o[p] = f[flat];
+        }
+      });
+    });
+  });
+  return out;
+}
+
 // ------------------------------------------------------------------ multigrid transfers (sim/pressure.py)
 // Sum over each block of 2^d children (zero past the lattice's end): sim/pressure.py's restrict.
 torch::Tensor restrict_sum(torch::Tensor r) {
@@ -1025,6 +1067,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("poisson_smooth", &poisson_smooth, "one red-black Gauss-Seidel half-sweep in place");
   m.def("cell_apply", &cell_apply, "the Poisson operator of one level of listed cells applied to a vector");
   m.def("cell_smooth", &cell_smooth, "one red-black Gauss-Seidel half-sweep in place on listed cells");
+  m.def("cell_values", &cell_values, "a cell field at the cell holding each point");
   m.def("restrict_sum", &restrict_sum, "sum over blocks of 2^d children: the multigrid's restriction");
   m.def("integrate_faces", &integrate_faces, "RK4 of points through a MAC velocity's face lattices");
   m.def("lattice_index", &lattice_index, "fractional indices and cells of points in a rectilinear lattice");

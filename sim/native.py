@@ -116,6 +116,11 @@ def poisson_smooth(x: torch.Tensor, b: torch.Tensor, inv_diag: torch.Tensor, up:
     module().poisson_smooth(x, b, inv_diag, up, int(colour))
 
 
+def cell_values(field: torch.Tensor, x: torch.Tensor, dx: float) -> torch.Tensor:
+    """:meth:`sim.grid.Grid.cell_values`: field (*shape) at the cell holding each point x (N, d) m, (N,)."""
+    return module().cell_values(field, x, float(dx))
+
+
 def cell_apply(p: torch.Tensor, diag: torch.Tensor, nb: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
     """:meth:`sim.cells.CellOperator.apply`: diag·p − Σ_k c[:, k]·p[nb[:, k]] over M listed cells (nb = M: none)."""
     return module().cell_apply(p, diag, nb, c)

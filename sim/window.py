@@ -98,7 +98,7 @@ def liquid_window(grid: Grid, x: torch.Tensor, margin: int, align: int = ALIGN) 
     are :func:`disabled`."""
     if not _enabled or not x.shape[0]:
         return None
-    bounds = torch.stack([x.amin(0), x.amax(0)]).tolist()
+    bounds = [m.tolist() for m in torch.aminmax(x, dim=0)]      # one pass (amin, amax: 0.28 s at 10.7M)
     if not all(math.isfinite(v) for row in bounds for v in row):    # the whole grid, as it always was
         return None
     lo, hi = [], []

@@ -1,5 +1,7 @@
+import pytest
 import torch
 
+from sim import native
 from sim.grid import Grid, curl_to_faces, divergence, flat_index, gradient, shifted
 
 
@@ -51,3 +53,32 @@ def test_cell_of_is_the_row_major_index_of_the_holding_cell_clamped_to_the_grid(
     cells = torch.tensor([[0, 0, 0], [0, 1, 1], [3, 2, 1], [3, 2, 1], [0, 0, 1]])
     want = (cells[:, 0] * 3 + cells[:, 1]) * 2 + cells[:, 2]
     assert torch.equal(g.cell_of(x), want) and torch.equal(flat_index(cells, g.shape), want)
+
+
+def test_cell_values_reads_the_holding_cell_clamped_to_the_grid():
+    g = Grid((4, 3, 2), 0.5)
+    field = torch.arange(24, dtype=torch.float32).reshape(4, 3, 2)
+    x = torch.tensor([[0.0, 0.0, 0.0], [0.49, 0.5, 0.51], [1.99, 1.49, 0.99], [2.0, 1.5, 1.0], [-0.1, 0.2, 0.7]])
+    want = torch.tensor([0.0, 3.0, 23.0, 23.0, 1.0])        # the cells of the test above, (i·3 + j)·2 + k
+    assert torch.equal(g.cell_values(field, x), want)
+    assert torch.equal(g.cell_values(field.reshape(-1), x), want)    # a flat field reads the same
+    with native.disabled():
+        assert torch.equal(g.cell_values(field, x), want)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_compiled_cell_values_are_the_eager_gathers_bit_for_bit(dtype):
+    gen = torch.Generator().manual_seed(7)
+    for shape, dx in (((37, 21, 13), 0.03), ((40, 25), 0.07)):
+        g = Grid(shape, dx)
+        size = torch.tensor(shape, dtype=dtype) * dx
+        x = (torch.rand(50_000, len(shape), generator=gen, dtype=dtype) * 1.1 - 0.05) * size
+        # points on cell faces (x / dx an exact or nearly exact integer) and off the grid
+        x[:5000] = torch.randint(-1, max(shape) + 2, (5000, len(shape)), generator=gen).to(dtype) * dx
+        # (not +inf: its eager conversion to an integer is the machine's, 0 on x86, the last cell on ARM)
+        x[0, 0], x[2, 0] = float("nan"), -float("inf")
+        for field in (torch.randn(shape, generator=gen, dtype=dtype), torch.rand(shape, generator=gen) > 0.5):
+            got = g.cell_values(field, x)
+            with native.disabled():
+                want = g.cell_values(field, x)
+            assert got.dtype == field.dtype and torch.equal(got, want)

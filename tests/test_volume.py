@@ -72,11 +72,20 @@ def test_no_error_means_no_displacement():
     assert iters == 0 and all(bool((da == 0).all()) for da in d)
 
 
-def test_cap_shift_keeps_direction_and_short_shifts():
+def test_cap_shift_keeps_direction_and_short_shifts_in_place():
     d = torch.tensor([[3.0, 4.0], [0.1, 0.0], [0.0, 0.0]])
     c = cap_shift(d, 1.0)
+    assert c is d                                       # in place: a paper grid's N×d temporaries are large
     assert torch.allclose(c[0], torch.tensor([0.6, 0.8]))
-    assert torch.equal(c[1:], d[1:])
+    assert torch.equal(c[1:], torch.tensor([[0.1, 0.0], [0.0, 0.0]]))
+
+
+def test_cap_shift_is_the_formula_bit_for_bit():
+    g = torch.Generator().manual_seed(3)
+    d = torch.randn(20_000, 3, generator=g) * torch.logspace(-7, -3, 20_000)[:, None]
+    for limit in (1e-4, 3.7e-5, 0.3 * 0.02):
+        want = d * (limit / d.norm(dim=1, keepdim=True).clamp_min(limit)).clamp_max(1.0)
+        assert torch.equal(cap_shift(d.clone(), limit), want)
 
 
 def test_scene_switch():

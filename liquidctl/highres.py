@@ -68,7 +68,6 @@ the solver's parallel float reductions are ordered by the thread count).
 """
 from __future__ import annotations
 
-import io
 import json
 import math
 import time
@@ -84,7 +83,7 @@ from sim.grid import Grid
 from sim.levelset import particle_levelset, redistance, volume
 from sim.scene import Scene, SceneError, parse_scene, seed_particles
 from sim.limits import machine_memory
-from sim.sequence import Sequence, SequenceError, atomic_write_bytes, atomic_write_json
+from sim.sequence import Sequence, SequenceError, atomic_write_bytes, atomic_write_json, npz_bytes
 from sim.transfer import face_offset, g2p, interpolate, p2g
 from sim.window import Window
 
@@ -400,11 +399,10 @@ def write_frame(out: Path, i: int, state: State, guide: Guide, origin, path: Pat
     scene numbers its particles), written before the EXR so a frame's EXR implies its particles."""
     fgrid = guide.fine.grid
     if particles:
-        buf = io.BytesIO()
         extra = {} if state.id is None else {"id": state.id.cpu().numpy()}
-        np.savez(buf, x=state.x.cpu().numpy().astype(np.float32), v=state.v.cpu().numpy().astype(np.float32),
-                 **extra)
-        atomic_write_bytes(out / "particles" / f"{i:06d}.npz", buf.getvalue())
+        data = npz_bytes(x=state.x.cpu().numpy().astype(np.float32), v=state.v.cpu().numpy().astype(np.float32),
+                         **extra)
+        atomic_write_bytes(out / "particles" / f"{i:06d}.npz", data)
     phi = redistance(particle_levelset(fgrid, state.x, kernel="quadratic"), fgrid.dx)
     write_levelset(path or out / "levelset" / levelset_name(i), phi.cpu().numpy(), fgrid.dx, origin)
     return frame_stats(phi, state.x.shape[0], guide, i)
@@ -429,9 +427,7 @@ def resample_guide(guide: Guide, scene: Scene, j: int) -> State:
 
 
 def _checkpoint_bytes(frame: int, state: State) -> bytes:
-    buf = io.BytesIO()
-    np.savez(buf, frame=np.int64(frame), x=state.x.cpu().numpy(), v=state.v.cpu().numpy())
-    return buf.getvalue()
+    return npz_bytes(frame=np.int64(frame), x=state.x.cpu().numpy(), v=state.v.cpu().numpy())
 
 
 def prepare(guide_path, scale, out, device: str = "cpu", resume: bool = False):

@@ -35,7 +35,6 @@ in this process when neither is given.
 """
 from __future__ import annotations
 
-import io
 import json
 import time
 import zipfile
@@ -46,7 +45,7 @@ import torch
 
 from sim.flip import State, advance_to
 from sim.scene import seed_particles
-from sim.sequence import Sequence, atomic_write_bytes, atomic_write_json
+from sim.sequence import Sequence, atomic_write_bytes, atomic_write_json, npz_bytes
 
 from sim.levelset import redistance
 
@@ -127,10 +126,8 @@ def run_chunk(guide_path: str, scale: int, out: str, band: float, strength: floa
         st.update(seconds=time.perf_counter() - t0, simulate_seconds=sim_s, substeps=len(infos))
         if i >= first:
             stats.append(st)
-        buf = io.BytesIO()
-        np.savez(buf, frame=np.int64(i), x=state.x.cpu().numpy(), v=state.v.cpu().numpy(),
-                 stats=np.array(json.dumps(stats)))
-        atomic_write_bytes(ck, buf.getvalue())
+        atomic_write_bytes(ck, npz_bytes(frame=np.int64(i), x=state.x.cpu().numpy(), v=state.v.cpu().numpy(),
+                                         stats=np.array(json.dumps(stats))))
         if stop_after is not None and i == stop_after:
             raise ChunkStopped(f"stopped after frame {i}")
     return stats

@@ -71,6 +71,23 @@ def atomic_write_json(path: Path, obj) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
 
 
+def npz_bytes(**arrays) -> bytes:
+    """The arrays as the bytes of an .npz file.
+
+    A signal's exception (KeyboardInterrupt, the CLI's Terminated: BaseExceptions that are not
+    Exceptions) raised while numpy writes into the zip archive is replaced by zipfile's "can't close
+    the ZIP file while there is an open writing handle" from numpy's own cleanup, which turned Ctrl-C
+    during a frame's write into exit 1 and a traceback; that exception is raised as it was."""
+    buf = io.BytesIO()
+    try:
+        np.savez(buf, **arrays)
+    except Exception as e:
+        if isinstance(e.__context__, BaseException) and not isinstance(e.__context__, Exception):
+            raise e.__context__ from None
+        raise
+    return buf.getvalue()
+
+
 def frame_name(i: int) -> str:
     return f"{i:06d}.npz"
 
@@ -147,9 +164,8 @@ class Sequence:
 
     def write_frame(self, i: int, x: np.ndarray, v: np.ndarray, **extra) -> None:
         """Write frame i (x, v: (N, d) float32) atomically."""
-        buf = io.BytesIO()
-        np.savez(buf, x=np.asarray(x, np.float32), v=np.asarray(v, np.float32), **extra)
-        atomic_write_bytes(self.path / "frames" / frame_name(i), buf.getvalue())
+        data = npz_bytes(x=np.asarray(x, np.float32), v=np.asarray(v, np.float32), **extra)
+        atomic_write_bytes(self.path / "frames" / frame_name(i), data)
 
     def finish_frame(self, i: int, stats: dict | None = None) -> None:
         """Record that frames 0..i are on disk (and the run's stats for frame i)."""

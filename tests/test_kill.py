@@ -156,3 +156,34 @@ def test_render_mp4_terminated_leaves_no_file(long, tmp_path):
     rc, _, err = stop(p, signal.SIGTERM)
     assert rc == 143, err
     assert not (tmp_path / "a.mp4").exists() and leftovers(tmp_path) == []
+
+
+def test_a_signal_inside_a_frames_zip_write_stays_the_signal(monkeypatch):
+    """Ctrl-C landing inside numpy's zip writing came out as zipfile's ValueError from numpy's cleanup
+    (exit 1 and a traceback, once in a fresh-clone run of the SIGINT test above): npz_bytes raises the
+    signal's exception itself, and leaves other errors and the bytes as they are."""
+    import io
+
+    import numpy as np
+
+    from sim import sequence
+
+    x = np.arange(6, dtype=np.float32).reshape(3, 2)
+    assert np.array_equal(np.load(io.BytesIO(sequence.npz_bytes(x=x)))["x"], x)
+
+    def interrupted_savez(*args, **kwargs):                  # what numpy's savez does when the signal lands
+        try:
+            raise KeyboardInterrupt
+        finally:
+            raise ValueError("Can't close the ZIP file while there is an open writing handle on it.")
+
+    monkeypatch.setattr(sequence.np, "savez", interrupted_savez)
+    with pytest.raises(KeyboardInterrupt):
+        sequence.npz_bytes(x=x)
+
+    def broken_savez(*args, **kwargs):
+        raise ValueError("a real error")
+
+    monkeypatch.setattr(sequence.np, "savez", broken_savez)
+    with pytest.raises(ValueError, match="a real error"):
+        sequence.npz_bytes(x=x)

@@ -266,7 +266,8 @@ def advect(model: Model, u: list[torch.Tensor], x: torch.Tensor, v: torch.Tensor
     ``u_at_x``: the grid velocity already interpolated at x (N, d), if known;
     ``shift``: (N, d) m, the volume correction's displacement, added before
     the particles are kept inside the domain and out of solids; ``origin``: u is a
-    window's face field (sim/window.py), its first cell the domain's cell ``origin``.
+    window's face field (sim/window.py), its first cell the domain's cell ``origin``. v (N, d) is
+    changed in place where a particle is pushed out of a solid (:func:`step` passes its own new velocity).
     """
     grid = model.grid
     if u_at_x is None:
@@ -282,7 +283,7 @@ def advect(model: Model, u: list[torch.Tensor], x: torch.Tensor, v: torch.Tensor
     if not model.solids.shapes:        # the walls alone: the clamp keeps every particle a margin inside them
         return x_new, v
     return model.solids.push_out(x_new, v, x, model.margin, 0.5 * grid.dx,
-                                 candidates=model.near_solids(x_new, model.margin))
+                                 candidates=model.near_solids(x_new, model.margin), in_place=True)
 
 
 def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) -> tuple[State, StepInfo]:

@@ -395,7 +395,7 @@ class Solids:
         return max([1.0] + [s.lipschitz(self.alpha, True) for s in self.shapes])
 
     def push_out(self, x: torch.Tensor, v: torch.Tensor, x_safe: torch.Tensor, margin: float, h: float,
-                 candidates: torch.Tensor | None = None):
+                 candidates: torch.Tensor | None = None, in_place: bool = False):
         """Move particles that ended inside a solid back out; remove their inward velocity.
 
         Newton steps on the solid field take each offending particle to
@@ -410,7 +410,9 @@ class Solids:
         outside the solids at their current pose.
 
         ``candidates`` (N,) bool: the particles that may be within ``margin`` (the others are known
-        to be farther, :meth:`sim.flip.Model.near_solids`); only they are evaluated.
+        to be farther, :meth:`sim.flip.Model.near_solids`); only they are evaluated. ``in_place``: x and v
+        are the caller's to overwrite (the advection's own new tensors: two N×d copies at the paper's
+        grids are 0.3–0.7 s of a 10.7M-particle sub-step).
         """
         if candidates is None:
             inside = self.sdf(x) < margin
@@ -420,8 +422,8 @@ class Solids:
             inside[at] = self.sdf(x[at]) < margin
         if not bool(inside.any()):
             return x, v
-        x = x.clone()
-        v = v.clone()
+        if not in_place:
+            x, v = x.clone(), v.clone()
         idx = inside.nonzero().squeeze(1)
         xi = x[idx]
         for _ in range(12 if self.moving else 4):

@@ -51,6 +51,18 @@ def test_walls_are_solids_and_push_out_never_leaves_particles_inside():
     assert bool((solids.sdf(x[~moved]) >= 1e-3).all())
 
 
+def test_push_out_leaves_its_inputs_unless_in_place():
+    torch.manual_seed(2)
+    solids = Solids([Shape("sphere", {"center": [0.5, 0.5], "radius": 0.2})], [1.0, 1.0])
+    x, v = torch.rand(300, 2), torch.randn(300, 2)
+    x_safe = torch.tensor([[0.5, 0.9]]).repeat(300, 1)
+    x0, v0 = x.clone(), v.clone()
+    x2, v2 = solids.push_out(x, v, x_safe, margin=1e-3, h=1e-3)
+    assert torch.equal(x, x0) and torch.equal(v, v0) and not torch.equal(x2, x0)
+    x3, v3 = solids.push_out(x, v, x_safe, margin=1e-3, h=1e-3, in_place=True)
+    assert x3 is x and v3 is v and torch.equal(x3, x2) and torch.equal(v3, v2)
+
+
 def test_compiled_tree_with_batched_boxes_equals_folding_its_children_one_by_one():
     """Sibling boxes are evaluated in one batch; the fold keeps the children's order (the smooth R-functions
     are not associative), so the tree equals its children's distances combined by hand."""

@@ -46,6 +46,7 @@ bench: setup
 	$(PY) bench/window_floor_bench.py
 	$(PY) bench/large_grid_bench.py
 	$(PY) bench/pressure_bench.py
+	$(PY) bench/allocator_bench.py
 	$(PY) bench/dambreak_bench.py --cells 16 32 64 --phiflow --out bench/results/dambreak.json
 
 clean:

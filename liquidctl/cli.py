@@ -13,6 +13,7 @@ from pathlib import Path
 
 # no torch at import: `liquidctl -h`, `scenes` and a bad flag answer without loading it (each
 # command imports what it needs)
+from sim.allocator import keep_freed_memory
 from sim.builtins import builtin_description, builtin_grid, builtin_names
 from sim.errors import SceneError, SimulationError
 from sim.sequence import Sequence, SequenceError, frame_name
@@ -671,6 +672,7 @@ def main(argv=None) -> int:
     if in_main:
         signal.signal(signal.SIGTERM, _on_signal)
         signal.signal(signal.SIGINT, _on_signal)
+        keep_freed_memory()                     # paper-grid sub-steps' big temporaries (sim/allocator.py)
     try:
         rc = args.func(args)
         sys.stdout.flush()                      # a closed pipe shows here, not at interpreter exit

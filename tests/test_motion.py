@@ -258,3 +258,17 @@ def test_a_static_scene_with_a_source_shares_its_boundary_until_the_source_stops
     src = (int(0.2 / h), int(0.8 / h))
     assert early.solid_cells[src] and not late.solid_cells[src] and late.solid_cells[int(0.5 / h), int(0.6 / h)]
     assert torch.equal(model.sources[0].cells(model.grid), early.solid_cells & ~late.solid_cells)
+
+
+def test_the_lighthouse_wave_maker_leaves_no_water_behind_it():
+    """The lighthouse's piston reaches back past the wall at every pose of its stroke: no cell between the
+    wall and its face is ever open, so no water is trapped there and squeezed out (a paddle with water
+    behind it shot jets up the wall at 10–38 m/s at the paper's grid, session 24)."""
+    sc = load_scene("lighthouse", 64)
+    model = sc.model()
+    x = model.grid.cell_centers()
+    behind = (x[..., 0] < 0.05 - 1e-6) & (x[..., 1] < 0.45)      # short of the face at its farthest back
+    for t in [k * 1.5 / 8 for k in range(8)]:                    # a period of the stroke
+        assert bool(model.at(t).solid_cells[behind].all()), t
+    s = seed_particles(sc)
+    assert float(s.x[:, 0].min()) > 0.05

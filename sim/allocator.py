@@ -2,8 +2,8 @@
 
 glibc's malloc serves every block over 32 MB with a fresh ``mmap`` and hands it back with ``munmap``
 when freed, so each N×d temporary of a paper-grid sub-step (128 MB at 10.7M particles) is new
-memory whose every page faults in on first touch: a plain ``torch.add`` of two such tensors took
-46–67 ms, 9 ms into memory the process had used before. :func:`keep_freed_memory` makes malloc
+memory whose every page faults in on first touch (tests/test_allocator.py counts the faults).
+:func:`keep_freed_memory` makes malloc
 serve large blocks from its heap and keep up to :data:`KEEP_BYTES` of freed memory there for the
 next request. The price is a resident size that stays near the run's peak instead of falling
 between sub-steps. The numbers are the same either way (``bench/allocator_bench.py`` checks the

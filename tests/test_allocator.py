@@ -70,9 +70,11 @@ def test_allocator_bench_gives_the_same_bytes_both_ways(tmp_path):
     assert r["set"] == GLIBC and r["system_over_keep"] > 0 and len(r["ms"]["keep"]) == 1
 
 
-@pytest.mark.parametrize("argv", [["--steps", "0"], ["--rounds", "0"], ["--scene", "nowhere"]])
-def test_allocator_bench_bad_flags_are_exit_2(tmp_path, argv):
+@pytest.mark.parametrize("argv", [["--steps", "0"], ["--rounds", "0"], ["--threads", "0"], ["--scene", "nowhere"],
+                                  ["--resolution", "0"]])
+def test_allocator_bench_bad_flags_are_exit_2(tmp_path, argv, capsys):
     with pytest.raises(SystemExit) as e:
         allocator_bench.main(argv + ["--out", str(tmp_path / "a.json")])
     assert e.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1].startswith("allocator_bench.py: error: ")
     assert not (tmp_path / "a.json").exists()

@@ -22,7 +22,8 @@ system:
 
 # torch==2.13.0 first: that pin is the CPU build here; a looser spec pulls a multi-GB CUDA build.
 $(STAMP): pyproject.toml
-	test -x $(PY) || python3 -m venv $(VENV)
+	test -x $(PY) || python3 -m venv $(VENV) || { rm -rf $(VENV); \
+	  echo "make: python3 -m venv failed (on Debian: apt-get install python3-venv)"; exit 2; }
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0
 	$(PY) -m pip install -q -e '.[dev]'
@@ -47,6 +48,9 @@ bench: setup
 	$(PY) bench/large_grid_bench.py
 	$(PY) bench/pressure_bench.py
 	$(PY) bench/allocator_bench.py
+	$(PY) bench/pose_bench.py
+	$(PY) bench/highres_bench.py
+	xvfb-run -a -s "-screen 0 1280x800x24" $(PY) bench/gil_bench.py
 	$(PY) bench/dambreak_bench.py --cells 16 32 64 --phiflow --out bench/results/dambreak.json
 
 clean:

@@ -107,7 +107,8 @@ def test_tiny_reproduction(name, tmp_path, capsys, monkeypatch):
         assert all(e["designed"] < e["before"] for e in effects[1:]), effects
     elif name == "waterfall":
         # at this grid (5 cm cells) the sheet is a cell thick: the first pass's designed keyframe bends
-        # it into the middle box; what the re-simulation makes of it is checked at the preview scale
+        # it into the middle box; what the re-simulation makes of it is measured at the preview scale
+        # (the README's "What the edits did", where it falls short of Fig. 18)
         assert effects[0]["designed"] > effects[0]["before"], effects
     else:
         assert all(e["after"] >= e["before"] for e in effects), effects

@@ -148,6 +148,19 @@ def measure(effect: dict, model, x: np.ndarray) -> float:
     raise ValueError(f"unknown effect {kind!r}")
 
 
+def effect_entry(p_i: int, frame: int, effect: dict, model, **frames: np.ndarray) -> dict:
+    """One ``summary.json`` effect: the measure on each named frame's particles (N, 3) m, and with several
+    ``boxes`` each box's volume too (``by_box``, in the effect's order), since their union hides which box
+    an edit fills."""
+    entry = {"pass": p_i, "frame": frame, "measure": effect["label"]}
+    entry.update({tag: measure(effect, model, x) for tag, x in frames.items()})
+    boxes = effect.get("boxes", [])
+    if len(boxes) > 1:
+        entry["by_box"] = {tag: [measure(dict(effect, boxes=[b]), model, x) for b in boxes]
+                           for tag, x in frames.items()}
+    return entry
+
+
 # ----------------------------------------------------------------------------- checks
 def check_request(name: str | None, all_: bool, resolution: int | None, full: bool, frames: int | None,
                   width: int) -> list[str]:
@@ -289,14 +302,11 @@ def reproduce(name: str, out: Path, full: bool = False, resolution: int | None =
             eff = rep.effect
             if eff["kind"] == "patch_distance":         # this pass's patches, placed
                 eff = dict(eff, points=_patch_points([e for _, e in ps.edits]))
-            effects.append({"pass": p_i, "frame": ps.frame, "measure": eff["label"],
-                            "before": measure(eff, model, x_in), "after": measure(eff, model, x_out),
-                            "designed": measure(eff, model, x_design)})
+            effects.append(effect_entry(p_i, ps.frame, eff, model, before=x_in, after=x_out, designed=x_design))
             last = seq.frames_written - 1              # and what the re-simulation made of it at the end
             if eff["kind"] != "patch_distance":          # (a patch shapes its keyframe only)
-                effects.append({"pass": p_i, "frame": last, "measure": eff["label"],
-                                "before": measure(eff, model, seq.read_frame(last)["x"]),
-                                "after": measure(eff, model, new.read_frame(last)["x"])})
+                effects.append(effect_entry(p_i, last, eff, model, before=seq.read_frame(last)["x"],
+                                            after=new.read_frame(last)["x"]))
         keyframes.append((ps.frame, x_in, x_design, x_out))
         seq = new
     t2 = time.perf_counter()
@@ -311,8 +321,10 @@ def reproduce(name: str, out: Path, full: bool = False, resolution: int | None =
     atomic_write_json(root / "summary.json", summary)
     for ef in effects:
         designed = f" (designed keyframe {ef['designed']:.4g})" if "designed" in ef else ""
+        by_box = "".join(f"; by box {'/'.join(f'{v:.4g}' for v in ef['by_box'][t])} {t}"
+                         for t in ("before", "after")) if "by_box" in ef else ""
         log(f"{name} pass {ef['pass']} (frame {ef['frame']}): {ef['measure']} {ef['before']:.4g} -> "
-            f"{ef['after']:.4g}{designed}")
+            f"{ef['after']:.4g}{designed}{by_box}")
     return rows
 
 

@@ -110,6 +110,11 @@ def test_tiny_reproduction(name, tmp_path, capsys, monkeypatch):
         # it into the middle box; what the re-simulation makes of it is measured at the preview scale
         # (the README's "What the edits did", where it falls short of Fig. 18)
         assert effects[0]["designed"] > effects[0]["before"], effects
+        # each lower box on its own too (they do not overlap, so they add up to the union)
+        for e in effects:
+            assert set(e["by_box"]) == set(e) & {"before", "after", "designed"}
+            for tag, per_box in e["by_box"].items():
+                assert len(per_box) == 2 and sum(per_box) == pytest.approx(e[tag], rel=1e-12, abs=1e-15)
     else:
         assert all(e["after"] >= e["before"] for e in effects), effects
         assert all(e["after"] > e["before"] for e in effects if e["frame"] == frames - 1), effects

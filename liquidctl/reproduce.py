@@ -321,8 +321,10 @@ def reproduce(name: str, out: Path, full: bool = False, resolution: int | None =
     atomic_write_json(root / "summary.json", summary)
     for ef in effects:
         designed = f" (designed keyframe {ef['designed']:.4g})" if "designed" in ef else ""
-        by_box = "".join(f"; by box {'/'.join(f'{v:.4g}' for v in ef['by_box'][t])} {t}"
-                         for t in ("before", "after")) if "by_box" in ef else ""
+        by_box = ""
+        if "by_box" in ef:
+            boxes = {t: "/".join(f"{v:.4g}" for v in ef["by_box"][t]) for t in ("before", "after")}
+            by_box = f"; by box {boxes['before']} -> {boxes['after']}"
         log(f"{name} pass {ef['pass']} (frame {ef['frame']}): {ef['measure']} {ef['before']:.4g} -> "
             f"{ef['after']:.4g}{designed}{by_box}")
     return rows

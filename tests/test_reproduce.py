@@ -18,7 +18,7 @@ TABLE1 = {"washer": ((240, 32, 160), (240, 160, 32)), "lighthouse": ((320, 320, 
           "waterfall": ((240, 160, 400), (240, 400, 160)), "spirits": ((200, 200, 300), (200, 300, 200))}
 # a tiny run of each: resolution (cells along the longest axis) and frames (past the last keyframe; the
 # washer's five, for the arched liquid to land in the tub)
-TINY = {"washer": (40, 26), "lighthouse": (28, 44), "waterfall": (36, 48), "spirits": (30, 34)}
+TINY = {"washer": (40, 26), "lighthouse": (28, 44), "waterfall": (42, 50), "spirits": (30, 34)}
 
 
 @pytest.fixture(autouse=True)
@@ -79,11 +79,13 @@ def test_tiny_reproduction(name, tmp_path, capsys, monkeypatch):
         assert name in printed
     summary = json.loads((out / name / "summary.json").read_text())
     keyframe_of = Sequence.open(out / name / "parent")
+    # the waterfall's curtain, a cell thick, covers a few dozen of the tiny image's pixels
+    shows = 0.0003 if name == "waterfall" else 0.001
     for p_i, k in enumerate(sorted({e["frame"] for e in session["edits"]}), 1):
         before, designed, after = (read_png(out / name / f"keyframe_{k:06d}_{tag}.png")
                                    for tag in ("before", "designed", "after"))
         assert before.shape == designed.shape == after.shape and before.shape[1] == 96
-        assert (np.abs(before - designed).max(axis=2) > 50).mean() > 0.001      # the edit shows
+        assert (np.abs(before - designed).max(axis=2) > 50).mean() > shows      # the edit shows
         assert (out / name / f"before_after_{k:06d}.png").is_file()
         # ... and the pass's re-simulated keyframe is spliced in: the liquid there is not its parent's.
         # Measured on the particles, not the pixels: at these grids how much of the edit the guided
@@ -106,10 +108,11 @@ def test_tiny_reproduction(name, tmp_path, capsys, monkeypatch):
         # does not)
         assert all(e["designed"] < e["before"] for e in effects[1:]), effects
     elif name == "waterfall":
-        # at this grid (5 cm cells) the sheet is a cell thick: the first pass's designed keyframe bends
-        # it into the middle box; what the re-simulation makes of it is measured at the preview scale
-        # (the README's "What the edits did", where it falls short of Fig. 18)
-        assert effects[0]["designed"] > effects[0]["before"], effects
+        # at this grid (4.8 cm cells) the curtain is a cell thick and falls past both boxes: the first
+        # pass's designed keyframe bends it into the middle box. What the re-simulations make of it,
+        # and the second pass, are measured at the preview scale (the README's "What the edits did")
+        assert effects[0]["by_box"]["before"] == [0.0, 0.0], effects
+        assert effects[0]["by_box"]["designed"][0] > 0, effects
         # each lower box on its own too (they do not overlap, so they add up to the union)
         for e in effects:
             assert set(e["by_box"]) == set(e) & {"before", "after", "designed"}

@@ -68,16 +68,17 @@ def lighthouse() -> dict:
 
 
 def waterfall() -> dict:
-    # the water spilling from the top box falls past both lower boxes; two passes (Fig. 18): first a
-    # stroke bends the falling sheet into the middle box, then, on the result, another pulls what falls
-    # past it into the bottom box
+    # the spill falls as a curtain past both lower boxes (the lip in sim/scenes/waterfall.toml); two
+    # passes (Fig. 18): first a stroke bends the falling curtain into the middle box, then, on the
+    # result, another pulls what falls below it into the bottom box. The second pass's window (6
+    # frames) starts after the first's keyframe, so its re-simulation keeps what the first put there
     z = 0.4
     # the sheet is a cell or two thick: no opening (open_cells 0), or the stroke would find no main body
-    thin = {"window": 10, "width": 6.0, "ramp_slope": 1.5, "open_cells": 0.0, "f0": 0.3, "w_r": 0.001}
-    first = screen_stroke("waterfall", 34, [[0.66, 1.2, z], [0.72, 1.1, z], [0.82, 1.03, z], [0.92, 0.98, z]],
-                          params=thin)
-    second = screen_stroke("waterfall", 46, [[0.72, 0.62, z], [0.6, 0.5, z], [0.45, 0.42, z], [0.3, 0.33, z]],
-                           params=thin)
+    thin = {"width": 6.0, "ramp_slope": 1.5, "open_cells": 0.0, "f0": 0.3, "w_r": 0.001}
+    first = screen_stroke("waterfall", 38, [[0.64, 1.2, z], [0.75, 1.05, z], [0.88, 0.9, z], [0.97, 0.82, z]],
+                          params=dict(thin, window=10))
+    second = screen_stroke("waterfall", 48, [[0.63, 0.95, z], [0.6, 0.7, z], [0.5, 0.5, z], [0.35, 0.35, z]],
+                           params=dict(thin, window=6))
     return {"version": 1, "edits": [first, second]}
 
 

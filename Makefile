@@ -6,7 +6,7 @@ APT_PKGS := libegl1 libgl1 libglx0 libx11-6 libudev1 libusb-1.0-0 libvulkan1 \
             mesa-vulkan-drivers xvfb xauth xdotool imagemagick g++ ninja-build
 DEMO_DIR ?= demo
 
-.PHONY: all setup system test demo bench clean
+.PHONY: all setup system test demo bench reproduce-check clean
 
 all: test
 
@@ -52,6 +52,12 @@ bench: setup
 	$(PY) bench/highres_bench.py
 	xvfb-run -a -s "-screen 0 1280x800x24" $(PY) bench/gil_bench.py
 	$(PY) bench/dambreak_bench.py --cells 16 32 64 --phiflow --out bench/results/dambreak.json
+
+# the four reproductions at their preview scale (about 25 min on 2 cores): exit 1 when an edit no longer
+# does what its figure shows (summary.json's falls_short), which the suite's tiny runs are too coarse to tell
+REPRODUCE_DIR ?= reproduce
+reproduce-check: setup
+	$(PY) -m liquidctl reproduce --all --check --no-video --out $(REPRODUCE_DIR)
 
 clean:
 	rm -rf $(VENV) $(DEMO_DIR) bench/results

@@ -540,7 +540,10 @@ def cmd_reproduce(args) -> int:
         rp.write_table(out, rows)
     print(rp.format_table(rows))
     print(f"wrote {out / 'table.json'}")
-    return 0
+    short = rp.shortfall_lines(out, names) if args.check else []
+    for line in short:
+        print(f"check: {line}", file=sys.stderr)
+    return 1 if short else 0
 
 
 def cmd_gui(args) -> int:
@@ -650,6 +653,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--width", type=int, default=640, help="width of each rendered view, pixels (default 640)")
     s.add_argument("--no-video", action="store_true", help="skip the side-by-side mp4")
     s.add_argument("--gallery", help="also write a small before/after PNG per scene into this directory")
+    s.add_argument("--check", action="store_true",
+                   help="exit 1 if an edit did not change its scene's measure the way it means (summary.json's "
+                        "falls_short)")
     s.set_defaults(func=cmd_reproduce)
     s = sub.add_parser("gui", help="open the interactive editor on a sequence or a scene")
     s.add_argument("target", nargs="?", help="sequence directory, scene name or scene .toml")

@@ -51,7 +51,8 @@ class Reproduction:
     """One scene's reproduction. ``preview``: cells along the longest axis of the default run (the
     paper's grid is the built-in's own); ``camera``: the paper's viewpoint (the sessions' strokes were
     drawn in it; metres, degrees, pixels); ``effect``: what the edit is meant to change, measured by
-    :func:`measure` on the keyframe before and after (``kind``, and its region in metres)."""
+    :func:`measure` on the keyframe before and after (``kind``, and its region in metres; with
+    ``pass_boxes``, pass p is meant to fill box p)."""
 
     name: str
     figure: str
@@ -87,7 +88,7 @@ SCENES = {
         {"kind": "volume_in", "box": {"min": [0.05, 0.1, 0.15], "max": [1.15, 0.95, 0.65]},
          "boxes": [{"min": [0.85, 0.75, 0.2], "max": [1.1, 0.95, 0.6]},
                    {"min": [0.1, 0.15, 0.2], "max": [0.45, 0.4, 0.6]}],
-         "label": "liquid in the lower boxes (m^3)"}),
+         "label": "liquid in the lower boxes (m^3)", "pass_boxes": True}),
     "spirits": Reproduction(
         "spirits", "Fig. 19", 40,
         {"eye": [0.5, 1.1, 2.6], "target": [0.5, 0.45, 0.5], "up": [0.0, 1.0, 0.0], "fov_deg": 40.0,
@@ -148,17 +149,44 @@ def measure(effect: dict, model, x: np.ndarray) -> float:
     raise ValueError(f"unknown effect {kind!r}")
 
 
-def effect_entry(p_i: int, frame: int, effect: dict, model, **frames: np.ndarray) -> dict:
+def effect_entry(p_i: int, frame: int, effect: dict, model, judge: tuple[str, ...],
+                 **frames: np.ndarray) -> dict:
     """One ``summary.json`` effect: the measure on each named frame's particles (N, 3) m, and with several
     ``boxes`` each box's volume too (``by_box``, in the effect's order), since their union hides which box
-    an edit fills."""
+    an edit fills; ``falls_short``: which of the ``judge`` tags :func:`shortfalls` finds wanting."""
     entry = {"pass": p_i, "frame": frame, "measure": effect["label"]}
     entry.update({tag: measure(effect, model, x) for tag, x in frames.items()})
     boxes = effect.get("boxes", [])
     if len(boxes) > 1:
         entry["by_box"] = {tag: [measure(dict(effect, boxes=[b]), model, x) for b in boxes]
                            for tag, x in frames.items()}
+    entry["falls_short"] = shortfalls(entry, effect, judge)
     return entry
+
+
+def shortfalls(entry: dict, effect: dict, judge: tuple[str, ...]) -> list[str]:
+    """The ``judge`` tags of an effect entry (``designed``, ``after``) whose measure did not move from
+    ``before`` the way the edit means: up for a volume or a height, down for a patch distance. With the
+    effect's ``pass_boxes``, pass p is judged on box p alone (the waterfall fills its boxes in turn)."""
+    if effect.get("pass_boxes"):
+        values = {tag: v[entry["pass"] - 1] for tag, v in entry["by_box"].items()}
+    else:
+        values = {tag: entry[tag] for tag in ("before", "designed", "after") if tag in entry}
+    lower = effect["kind"] == "patch_distance"
+    b = values["before"]
+    return [tag for tag in judge if not (values[tag] < b if lower else values[tag] > b)]
+
+
+def shortfall_words(tags: list[str]) -> str:
+    return " and ".join({"designed": "the designed keyframe", "after": "the re-simulation"}[t] for t in tags)
+
+
+def shortfall_lines(out: Path, names: list[str]) -> list[str]:
+    """One line per effect entry in ``out/NAME/summary.json`` that fell short (:func:`shortfalls`)."""
+    return [f"{name} pass {e['pass']} (frame {e['frame']}): {e['measure']} falls short in "
+            f"{shortfall_words(e['falls_short'])}"
+            for name in names for e in json.loads((Path(out) / name / "summary.json").read_text())["effects"]
+            if e["falls_short"]]
 
 
 # ----------------------------------------------------------------------------- checks
@@ -302,10 +330,14 @@ def reproduce(name: str, out: Path, full: bool = False, resolution: int | None =
             eff = rep.effect
             if eff["kind"] == "patch_distance":         # this pass's patches, placed
                 eff = dict(eff, points=_patch_points([e for _, e in ps.edits]))
-            effects.append(effect_entry(p_i, ps.frame, eff, model, before=x_in, after=x_out, designed=x_design))
-            last = seq.frames_written - 1              # and what the re-simulation made of it at the end
-            if eff["kind"] != "patch_distance":          # (a patch shapes its keyframe only)
-                effects.append(effect_entry(p_i, last, eff, model, before=seq.read_frame(last)["x"],
+            # what the re-simulation made of it is judged at the end: liquid in the air at the keyframe
+            # lands after it. A patch shapes its keyframe only, and is judged there.
+            at_end = eff["kind"] != "patch_distance"
+            judge = ("designed",) if at_end else ("designed", "after")
+            effects.append(effect_entry(p_i, ps.frame, eff, model, judge, before=x_in, after=x_out, designed=x_design))
+            last = seq.frames_written - 1
+            if at_end:
+                effects.append(effect_entry(p_i, last, eff, model, ("after",), before=seq.read_frame(last)["x"],
                                             after=new.read_frame(last)["x"]))
         keyframes.append((ps.frame, x_in, x_design, x_out))
         seq = new
@@ -325,8 +357,9 @@ def reproduce(name: str, out: Path, full: bool = False, resolution: int | None =
         if "by_box" in ef:
             boxes = {t: "/".join(f"{v:.4g}" for v in ef["by_box"][t]) for t in ("before", "after")}
             by_box = f"; by box {boxes['before']} -> {boxes['after']}"
+        short = f"; falls short in {shortfall_words(ef['falls_short'])}" if ef["falls_short"] else ""
         log(f"{name} pass {ef['pass']} (frame {ef['frame']}): {ef['measure']} {ef['before']:.4g} -> "
-            f"{ef['after']:.4g}{designed}{by_box}")
+            f"{ef['after']:.4g}{designed}{by_box}{short}")
     return rows
 
 

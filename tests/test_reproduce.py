@@ -113,6 +113,7 @@ def test_tiny_reproduction(name, tmp_path, capsys, monkeypatch):
         # and the second pass, are measured at the preview scale (the README's "What the edits did")
         assert effects[0]["by_box"]["before"] == [0.0, 0.0], effects
         assert effects[0]["by_box"]["designed"][0] > 0, effects
+        assert effects[0]["falls_short"] == [], effects
         # each lower box on its own too (they do not overlap, so they add up to the union)
         for e in effects:
             assert set(e["by_box"]) == set(e) & {"before", "after", "designed"}
@@ -121,6 +122,7 @@ def test_tiny_reproduction(name, tmp_path, capsys, monkeypatch):
     else:
         assert all(e["after"] >= e["before"] for e in effects), effects
         assert all(e["after"] > e["before"] for e in effects if e["frame"] == frames - 1), effects
+        assert all(e["falls_short"] == [] for e in effects), effects
 
 
 def check_a_rerun_reuses_finished_passes(args, out, name, table, capsys):
@@ -286,3 +288,39 @@ def check_an_interrupted_pass_resumes(args, out, name, table, capsys, monkeypatc
     for k in range(whole.frames_written):
         a, b = resumed.read_frame(k), whole.read_frame(k)
         assert set(a) == set(b) and all(np.array_equal(a[f], b[f]) for f in a), k
+
+
+def test_shortfalls_follow_what_each_edit_means():
+    """Volumes and heights are meant to rise, a patch distance to fall; only the judged tags count, and
+    with ``pass_boxes`` pass p counts its own box alone."""
+    volume, distance = {"kind": "volume_in"}, {"kind": "patch_distance"}
+    assert rp.shortfalls({"before": 1.0, "designed": 2.0, "after": 1.0}, volume, ("designed",)) == []
+    assert rp.shortfalls({"before": 1.0, "designed": 2.0, "after": 1.0}, volume, ("designed", "after")) == ["after"]
+    assert rp.shortfalls({"before": 1.0, "designed": 0.5, "after": 2.0}, volume, ("designed", "after")) == \
+        ["designed"]
+    assert rp.shortfalls({"before": 1.0, "designed": 0.5, "after": 2.0}, distance, ("designed", "after")) == \
+        ["after"]
+    boxes = dict(volume, pass_boxes=True)
+    entry = {"pass": 2, "before": 1.0, "after": 1.5, "by_box": {"before": [1.0, 0.0], "after": [1.5, 0.0]}}
+    assert rp.shortfalls(entry, boxes, ("after",)) == ["after"]         # the union rose, the second box did not
+    assert rp.shortfalls(dict(entry, **{"pass": 1}), boxes, ("after",)) == []    # the first box rose
+
+
+def test_check_exits_1_naming_each_shortfall(tmp_path, capsys, monkeypatch):
+    """``reproduce --check``: every scene's summary is read after the runs; an effect that fell short is
+    one line on stderr and exit 1; without --check the same run exits 0."""
+    def fake(name, out, *a, **k):
+        short = ["after"] if name == "lighthouse" else []
+        effect = {"pass": 1, "frame": 42, "measure": "liquid height at the lighthouse (m)", "falls_short": short}
+        (out / name).mkdir(parents=True, exist_ok=True)
+        (out / name / "summary.json").write_text(json.dumps({"effects": [effect]}))
+        return []
+
+    monkeypatch.setattr(rp, "reproduce", fake)
+    out = tmp_path / "out"
+    assert main(["reproduce", "--all", "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert main(["reproduce", "--all", "--check", "--out", str(out)]) == 1
+    assert capsys.readouterr().err.splitlines() == [
+        "check: lighthouse pass 1 (frame 42): liquid height at the lighthouse (m) falls short in the re-simulation"]
+    assert main(["reproduce", "washer", "--check", "--out", str(out)]) == 0

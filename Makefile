@@ -53,7 +53,7 @@ bench: setup
 	xvfb-run -a -s "-screen 0 1280x800x24" $(PY) bench/gil_bench.py
 	$(PY) bench/dambreak_bench.py --cells 16 32 64 --phiflow --out bench/results/dambreak.json
 
-# the four reproductions at their preview scale (about 25 min on 2 cores): exit 1 when an edit no longer
+# the four reproductions at their preview scale, without videos (3.2 min here): exit 1 when an edit no longer
 # does what its figure shows (summary.json's falls_short), which the suite's tiny runs are too coarse to tell
 REPRODUCE_DIR ?= reproduce
 reproduce-check: setup

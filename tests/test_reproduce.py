@@ -303,7 +303,7 @@ def test_shortfalls_follow_what_each_edit_means():
     boxes = dict(volume, pass_boxes=True)
     entry = {"pass": 2, "before": 1.0, "after": 1.5, "by_box": {"before": [1.0, 0.0], "after": [1.5, 0.0]}}
     assert rp.shortfalls(entry, boxes, ("after",)) == ["after"]         # the union rose, the second box did not
-    assert rp.shortfalls(dict(entry, **{"pass": 1}), boxes, ("after",)) == []    # the first box rose
+    assert rp.shortfalls({**entry, "pass": 1}, boxes, ("after",)) == []    # the first box rose
 
 
 def test_check_exits_1_naming_each_shortfall(tmp_path, capsys, monkeypatch):

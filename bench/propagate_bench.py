@@ -63,7 +63,7 @@ def main(argv=None):
         targets = {j: frame_state(Sequence.open(tmp / "preview"), j).x for j in range(K - w + 1, K + 1)}
         ratios, mark = [], [time.perf_counter()]
 
-        def interleave(j, _state):
+        def interleave(j, _state, _stats):
             guided_s = time.perf_counter() - mark[0]
             t = time.perf_counter()
             advance_to(frame_state(seq, j - 1), model, j / scene.fps)

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sim.flip import State, advance_to
+from sim.flip import State, advance_to, frame_stats
 from sim.sequence import Sequence, SequenceError, atomic_write_json, frame_name
 from sim.transfer import sample_cells
 
@@ -156,7 +156,6 @@ class Frames:
     def __init__(self, parent: Sequence, new: Sequence):
         self.parent, self.new = parent, new
         self.replaced: set[int] = set()
-        self.counts: dict[int, int] = {}
         # the new sequence checks each frame read back against its own per-frame counts: its own copy of
         # the parent's stats, kept current as frames are written (a re-simulated frame of a scene with
         # sources or sinks may hold another count, and a later edit reads it)
@@ -177,23 +176,24 @@ class Frames:
         st = state_from_frame(f, 0.0)
         return st.id, st.next_id
 
-    def write(self, k: int, x: torch.Tensor, v: torch.Tensor, ids=None, next_id: int = 0) -> None:
-        """Write frame k; ``ids``/``next_id``: its particle ids (a State's), if the sequence has them."""
+    def write(self, k: int, x: torch.Tensor, v: torch.Tensor, ids=None, next_id: int = 0,
+              stats: dict | None = None) -> None:
+        """Write frame k; ``ids``/``next_id``: its particle ids (a State's), if the sequence has them;
+        ``stats``: a re-simulated frame's own (:func:`sim.flip.frame_stats`), in place of its parent's."""
         extra = {} if ids is None else id_arrays(State(x, v, 0.0, ids, next_id))
         self.new.write_frame(k, x.cpu().numpy(), v.cpu().numpy(), **extra)
         self.replaced.add(k)
-        self.counts[k] = int(x.shape[0])
-        stats = self.new.manifest["stats"]
-        if k < len(stats) and isinstance(stats[k], dict):
-            stats[k]["particles"] = int(x.shape[0])
+        st = self.new.manifest["stats"]
+        if k < len(st) and isinstance(st[k], dict):
+            st[k] = dict(stats) if stats is not None else dict(st[k], particles=int(x.shape[0]))
 
     def write_warped(self, k: int, x: torch.Tensor) -> None:
         """Frame k's own particles moved to x (same order): its velocities and ids are kept."""
         ids, next_id = self.ids(k)
         self.write(k, x, self.read(k)[1], ids, next_id)
 
-    def write_state(self, k: int, state: State) -> None:
-        self.write(k, state.x, state.v, state.id, state.next_id)
+    def write_state(self, k: int, state: State, stats: dict | None = None) -> None:
+        self.write(k, state.x, state.v, state.id, state.next_id, stats)
 
 
 def _propagate(model, scene, frames: Frames, edit: Edit, theta: torch.Tensor, x_key: torch.Tensor,
@@ -257,8 +257,9 @@ def _resume(model, scene, frames: Frames, K: int, p, state: State, parent_K: tup
         resume = min(K + p.restore, n_frames - 1) + 1
         t2 = time.perf_counter()
     for j in range(resume, n_frames):
-        state, _ = advance_to(state, model, j / fps)
-        frames.write_state(j, state)
+        t = time.perf_counter()
+        state, infos = advance_to(state, model, j / fps)
+        frames.write_state(j, state, frame_stats(infos, time.perf_counter() - t, int(state.x.shape[0])))
         if progress:
             progress("resimulate", j)
     info["resimulate_ms"] = (time.perf_counter() - t2) * 1e3
@@ -419,13 +420,9 @@ def edit_sequence(seq: Sequence, session: Session, out: Path, mode: str = "full"
         session.save(tmp / "session.json")
         report = {"mode": mode, "edits": reports}
         atomic_write_json(tmp / "report.json", report)
-        # the parent's per-frame stats, with the particle counts of the frames written here (a
-        # re-simulated frame of a scene with sources or sinks may hold more or fewer particles)
-        stats = [dict(st) if isinstance(st, dict) else st for st in seq.manifest.get("stats", [])[:n]]
-        for k, count in frames.counts.items():
-            if k < len(stats) and isinstance(stats[k], dict):
-                stats[k]["particles"] = count
-        new.manifest["stats"] = stats
+        # the parent's per-frame stats, with the particle counts of the frames written here, and a
+        # re-simulated frame's own (Frames.write keeps them)
+        new.manifest["stats"] = new.manifest["stats"][:n]
         new.finish_frame(n - 1)
         unmark(tmp)
         os.replace(tmp, out)

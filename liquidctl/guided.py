@@ -66,11 +66,12 @@ frames (the force as printed: 2.5 cells over 20).
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import torch
 
-from sim.flip import Model, State, advance_to
+from sim.flip import Model, State, advance_to, frame_stats
 from sim.grid import shifted
 from sim.levelset import band_levelset, opening, particle_levelset, redistance
 from sim.pressure import harmonic_extension
@@ -297,7 +298,8 @@ def resimulate_window(model: Model, read_parent, targets: dict, start: int, K: i
 
     ``read_parent(j) -> (x, v)`` gives the input sequence's frame j; the run
     starts from its frame ``start`` exactly (FLIP state = the stored x, v).
-    ``write(j, state)`` receives each guided frame; ``moved`` (cells) and ``open_cells`` as in
+    ``write(j, state, stats)`` receives each guided frame and its :func:`sim.flip.frame_stats`; ``moved``
+    (cells) and ``open_cells`` as in
     :func:`make_target` and :class:`GhostForce`. Returns the state at K.
 
     ``read_ids(j) -> (id (N,) int64 or None, next_id)``: the parent's particle ids, for a sequence with
@@ -317,9 +319,10 @@ def resimulate_window(model: Model, read_parent, targets: dict, start: int, K: i
             ids = ids_j
         target, disp = make_target(model, xp, vp, targets[j], disp, fps, moved)
         force = GhostForce(prev, target, (j - 1) / fps, 1.0 / fps, before=before, open_cells=open_cells)
-        state, _ = advance_to(state, model, j / fps, forces=[force])
+        t0 = time.perf_counter()
+        state, infos = advance_to(state, model, j / fps, forces=[force])
         if write:
-            write(j, state)
+            write(j, state, frame_stats(infos, time.perf_counter() - t0, int(state.x.shape[0])))
         before, prev = prev, target
         if progress:
             progress("guided", j)
@@ -424,7 +427,7 @@ def restore_window(model: Model, state: State, read_parent, K: int, r: int, last
     """Re-simulate frames K < j ≤ min(K + r, last) from ``state`` (the edited run at K) under ghost forces
     toward the parent's frames, splicing back into the parent at the first frame within ``tol``.
 
-    ``read_parent(j) -> (x, v)`` gives the parent's frame j (read before ``write(j, state)`` replaces it);
+    ``read_parent(j) -> (x, v)`` gives the parent's frame j (read before ``write(j, state, stats)`` replaces it);
     ``parent_K`` is its frame K (x, v) as it was before the edit. ``read_ids(j)`` as in
     :func:`resimulate_window`. With ``splice`` False the whole window is re-simulated (for measuring).
     Returns (state at the last re-simulated frame, report): ``splice`` (the first frame that is the
@@ -447,7 +450,9 @@ def restore_window(model: Model, state: State, read_parent, K: int, r: int, last
         force = GhostForce(replace(prev, weight=w, active=active), replace(nxt, weight=w, active=active),
                            (j - 1) / fps, 1.0 / fps, before=before, c_shape=c_shape,
                            c_velocity=2 * math.sqrt(2 * c_shape), open_cells=open_cells)
-        state, _ = advance_to(state, model, j / fps, forces=[force])
+        t0 = time.perf_counter()
+        state, infos = advance_to(state, model, j / fps, forces=[force])
+        stats = frame_stats(infos, time.perf_counter() - t0, int(state.x.shape[0]))
         dist = restore_distance(model, state, nxt.phi, xp, vp, fps)
         rep["strength"].append(lam)
         for key, value in dist.items():
@@ -458,7 +463,7 @@ def restore_window(model: Model, state: State, read_parent, K: int, r: int, last
             rep["splice"] = j
             break
         if write:
-            write(j, state)
+            write(j, state, stats)
         if progress:
             progress("restore", j)
         before, prev = prev, nxt

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sim.flip import State, advance_to
+from sim.flip import State, advance_to, frame_stats
 from sim.scene import Scene, parse_scene, seed_particles
 from sim.sequence import Sequence, SequenceError
 
@@ -88,9 +88,7 @@ def simulate(scene: Scene, out: Path, device: str = "cpu", resume: bool = False,
         if i > 0:
             state, infos = advance_to(state, model, i / scene.fps)
         seq.write_frame(i, state.x.cpu().numpy(), state.v.cpu().numpy(), **id_arrays(state))
-        stats = {"seconds": time.perf_counter() - t0, "substeps": len(infos),
-                 "pressure_iterations": [s.projection.iterations for s in infos],
-                 "particles": int(state.x.shape[0])}
+        stats = frame_stats(infos, time.perf_counter() - t0, int(state.x.shape[0]))
         seq.finish_frame(i, stats)
         if progress is not None:
             progress(i, stats)

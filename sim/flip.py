@@ -417,6 +417,13 @@ def cfl_dt(model: Model, vmax: float, remaining: float) -> float:
     return remaining / n
 
 
+def frame_stats(infos: list, seconds: float, particles: int) -> dict:
+    """A frame's record in a sequence manifest's ``stats``: wall seconds, sub-steps, each sub-step's
+    pressure CG iterations and the particle count (``infos``: :func:`advance_to`'s per-step list)."""
+    return {"seconds": seconds, "substeps": len(infos), "pressure_iterations": [s.projection.iterations for s in infos],
+            "particles": particles}
+
+
 def advance_to(state: State, model: Model, t_end: float, forces: Sequence[Force] = (),
                max_substeps: int = MAX_SUBSTEPS):
     """Sub-step until time ``t_end`` (s). Returns the state and the list of StepInfo.

@@ -71,7 +71,7 @@ def test_null_edit_reproduces_the_parent(tmp_path, name, resolution):
     for moved, start in ((0.1, 0), (-1.0, 6)):
         targets = {j: read(j)[0] for j in range(start + 1, 12)}
         got = {}
-        resimulate_window(model, read, targets, start, 11, fps, write=lambda j, st: got.__setitem__(j, st.x),
+        resimulate_window(model, read, targets, start, 11, fps, write=lambda j, st, _stats: got.__setitem__(j, st.x),
                           moved=moved)
         dist = [float((got[j] - targets[j]).norm(dim=1).mean()) / h for j in targets]
         assert max(dist) <= 0.1, (moved, dist)

@@ -100,6 +100,26 @@ def test_guided_resimulation_reaches_the_keyframe_and_the_edit_persists(tank_seq
     assert abs(v_edit / v_parent - 1) < 0.03
 
 
+def test_resimulated_frames_record_their_own_stats(tank_seq, full_edit):
+    """The edited sequence's manifest gives each frame it re-simulated its own sub-steps, pressure
+    iterations and time (the guided window 9 < j <= 18 and the resumed 18 < j <= 25), the parent's
+    elsewhere: a resumed frame's record is what advancing frame j - 1 of the edit again takes."""
+    from liquidctl.simulate import state_from_frame
+    from sim.flip import advance_to
+
+    parent, edited = Sequence.open(tank_seq), Sequence.open(full_edit / "full", require_complete=True)
+    _, model = sequence_model(edited)
+    mine, theirs = edited.manifest["stats"], parent.manifest["stats"]
+    assert mine[:9] == theirs[:9]
+    for j in range(9, 26):
+        assert set(mine[j]) == {"seconds", "substeps", "pressure_iterations", "particles"}
+        assert mine[j]["seconds"] != theirs[j]["seconds"], j
+    for j in range(19, 26):
+        _, infos = advance_to(state_from_frame(edited.read_frame(j - 1), (j - 1) / 30.0), model, j / 30.0)
+        assert mine[j]["substeps"] == len(infos) and \
+            mine[j]["pressure_iterations"] == [s.projection.iterations for s in infos], j
+
+
 def test_two_edits_replay_identically_in_any_order(tank_seq, tmp_path):
     edits = [{"frame": 12, "kind": "drag", "from": [0.2, 0.38], "to": [0.22, 0.45], "params": {"window": 6}},
              {"frame": 20, "kind": "stroke", "target": "free_surface", "points": BUMP, "params": {"window": 6}}]

@@ -116,7 +116,7 @@ def test_guided_sub_steps_on_the_window_are_the_whole_grid_s():
         got = {}
         with window.disabled() if off else contextlib.nullcontext():
             resimulate_window(model, lambda j: (frames[j].x, frames[j].v), targets, 0, 3, sc.fps,
-                              write=lambda j, st: got.__setitem__(j, st), read_ids=lambda j: (frames[j].id,
+                              write=lambda j, st, _stats: got.__setitem__(j, st), read_ids=lambda j: (frames[j].id,
                                                                                                frames[j].next_id))
         runs.append(got)
     for j in range(1, 4):

@@ -53,11 +53,13 @@ bench: setup
 	xvfb-run -a -s "-screen 0 1280x800x24" $(PY) bench/gil_bench.py
 	$(PY) bench/dambreak_bench.py --cells 16 32 64 --phiflow --out bench/results/dambreak.json
 
-# the four reproductions at their preview scale, without videos (3.2 min here): exit 1 when an edit no longer
-# does what its figure shows (summary.json's falls_short), which the suite's tiny runs are too coarse to tell
-REPRODUCE_DIR ?= reproduce
+# the four reproductions at their preview scale, from scratch in a new folder and without videos
+# (3.2 min here): exit 1 when an edit no longer does what its figure shows (summary.json's
+# falls_short), which the suite's tiny runs are too coarse to tell. A new folder, because a rerun
+# reuses finished parents and passes, which would measure the old code's frames again
 reproduce-check: setup
-	$(PY) -m liquidctl reproduce --all --check --no-video --out $(REPRODUCE_DIR)
+	d=$$(mktemp -d /tmp/liquidctl-reproduce-check.XXXXXX) && echo "reproduce-check: $$d" && \
+	  $(PY) -m liquidctl reproduce --all --check --no-video --out $$d
 
 clean:
 	rm -rf $(VENV) $(DEMO_DIR) bench/results

@@ -330,10 +330,11 @@ def reproduce(name: str, out: Path, full: bool = False, resolution: int | None =
             eff = rep.effect
             if eff["kind"] == "patch_distance":         # this pass's patches, placed
                 eff = dict(eff, points=_patch_points([e for _, e in ps.edits]))
-            # what the re-simulation made of it is judged at the end: liquid in the air at the keyframe
-            # lands after it. A patch shapes its keyframe only, and is judged there.
+            # a volume's liquid may be in the air at the keyframe and land after it: its re-simulation
+            # is judged at the end; a height (the crest at the tower) at the keyframe too, and a patch,
+            # which shapes its keyframe only, there alone
             at_end = eff["kind"] != "patch_distance"
-            judge = ("designed",) if at_end else ("designed", "after")
+            judge = ("designed",) if eff["kind"] == "volume_in" else ("designed", "after")
             effects.append(effect_entry(p_i, ps.frame, eff, model, judge, before=x_in, after=x_out, designed=x_design))
             last = seq.frames_written - 1
             if at_end:

@@ -419,7 +419,9 @@ def cfl_dt(model: Model, vmax: float, remaining: float) -> float:
 
 def frame_stats(infos: list, seconds: float, particles: int) -> dict:
     """A frame's record in a sequence manifest's ``stats``: wall seconds, sub-steps, each sub-step's
-    pressure CG iterations and the particle count (``infos``: :func:`advance_to`'s per-step list)."""
+    pressure CG iterations and the particle count (``infos``: :func:`advance_to`'s per-step list).
+    ``seconds`` is the caller's span: ``liquidctl simulate`` counts writing the frame too, an edit's
+    re-simulated frames the advance alone (not the ghost forces' targets, made before it)."""
     return {"seconds": seconds, "substeps": len(infos), "pressure_iterations": [s.projection.iterations for s in infos],
             "particles": particles}
 

@@ -7,11 +7,9 @@ particle's corners once. Also here: the quadratic B-spline splat of the shape le
 set, the velocity extrapolation, the multigrid's operator, smoother, restriction
 and coarse correction, and the operator and smoother on listed cells (sim/cells.py). They are built on first use with torch's C++ extension loader
 (g++ and ninja; cached under ``TORCH_EXTENSIONS_DIR``, by default
-``~/.cache/torch_extensions``, once per source version: the build is named after the
-source's contents and compiled from a copy of it in its build folder, so every
-checkout with the same ``native.cpp`` shares it; compiled from each checkout's own
-path, ninja rebuilt a shared one whenever another checkout loaded it, about 70 s
-each time) and used
+``~/.cache/torch_extensions``, once per checkout and source version: the build is
+named after this file's path, because ninja rebuilds a shared one whenever a
+process from another checkout loads it, about 70 s each time) and used
 for CPU tensors that need no autograd. CUDA tensors, tensors that require grad,
 a machine that cannot build them and ``LIQUIDCTL_NATIVE=0`` take the eager path;
 :func:`disabled` switches them off for a block (tests and benchmarks compare
@@ -31,7 +29,7 @@ import torch
 from .switch import Switch
 
 _SOURCE = Path(__file__).with_name("native.cpp")
-_CFLAGS = ["-O3", "-fopenmp", "-mtune=native"]
+_NAME = "liquidctl_native_" + hashlib.sha1(str(_SOURCE.resolve()).encode()).hexdigest()[:10]
 _lock = threading.Lock()
 _module = None
 _failed = False
@@ -50,33 +48,14 @@ def module():
         if _module is None and not _failed:
             try:
                 from torch.utils.cpp_extension import load
-                name, folder, source = staged_source()
-                _module = load(name, [str(source)], extra_cflags=_CFLAGS, extra_ldflags=["-fopenmp"],
-                               build_directory=str(folder), verbose=False)
+                _module = load(_NAME, [str(_SOURCE)], extra_cflags=["-O3", "-fopenmp", "-mtune=native"],
+                               extra_ldflags=["-fopenmp"], verbose=False)
             except Exception as exc:   # no compiler, no ninja, unwritable cache: the eager path still works
                 _failed = True
                 reason = str(exc).strip().splitlines()
                 print(f"liquidctl: compiled transfers unavailable ({reason[0] if reason else type(exc).__name__}); "
                       "using torch's slower ones", file=sys.stderr)
     return _module
-
-
-def staged_source(root: Path | None = None) -> tuple[str, Path, Path]:
-    """(name, build folder, source copy) of the build: named after ``native.cpp``'s bytes and the
-    compiler flags, under ``root`` (default ``TORCH_EXTENSIONS_DIR`` or torch's cache). The copy is
-    written only when missing or different: rewritten, its newer time would make ninja rebuild."""
-    from torch.utils.cpp_extension import get_default_build_root
-
-    text = _SOURCE.read_bytes()
-    name = "liquidctl_native_" + hashlib.sha1(text + " ".join(_CFLAGS).encode()).hexdigest()[:10]
-    folder = Path(root or os.environ.get("TORCH_EXTENSIONS_DIR") or get_default_build_root()) / name
-    source = folder / _SOURCE.name
-    if not source.is_file() or source.read_bytes() != text:
-        folder.mkdir(parents=True, exist_ok=True)
-        part = folder / f".{_SOURCE.name}.{os.getpid()}.part"     # another process may be writing it too
-        part.write_bytes(text)
-        os.replace(part, source)
-    return name, folder, source
 
 
 def usable(*tensors: torch.Tensor) -> bool:

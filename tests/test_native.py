@@ -234,32 +234,6 @@ def test_a_machine_that_cannot_build_them_says_so_in_one_line_and_goes_on(tmp_pa
     assert len(lines) == 1 and lines[0].startswith("liquidctl: compiled transfers unavailable"), r.stderr
 
 
-def test_another_checkout_loads_the_same_build_without_rebuilding(tmp_path):
-    """The build is named after native.cpp's bytes, not the checkout's path: a copy of sim/ elsewhere
-    loads this checkout's build as it is (the shared library untouched), and a changed source gets
-    a build of its own."""
-    import shutil
-
-    if native.module() is None:
-        pytest.skip("the compiled kernels cannot be built on this machine")
-    name, folder, _ = native.staged_source()
-    (library,) = folder.glob(f"{name}*.so")
-    stamp = library.stat().st_mtime_ns
-    other = tmp_path / "checkout"
-    shutil.copytree(ROOT / "sim", other / "sim", ignore=shutil.ignore_patterns("__pycache__"))
-    r = subprocess.run([sys.executable, "-c", "from sim import native; print(native.__file__, "
-                        "native.module() is not None, native.staged_source()[0])"],
-                       cwd=other, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
-    assert r.stdout.split() == [str(other / "sim" / "native.py"), "True", name]
-    assert library.stat().st_mtime_ns == stamp
-    (other / "sim" / "native.cpp").write_text((other / "sim" / "native.cpp").read_text() + "\n// changed\n")
-    r = subprocess.run([sys.executable, "-c", f"from sim import native; "
-                        f"print(native.staged_source({str(tmp_path / 'ext')!r})[0])"],
-                       cwd=other, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0 and r.stdout.split()[0].startswith("liquidctl_native_") and r.stdout.split()[0] != name
-
-
 def poisson_operator(shape, dtype, seed=0):
     """A ghost-fluid operator on a random liquid (about 70 % of the cells) with random θ faces."""
     from sim.pressure import build_operator, face_weights

@@ -102,7 +102,7 @@ def test_guided_resimulation_reaches_the_keyframe_and_the_edit_persists(tank_seq
 
 def test_resimulated_frames_record_their_own_stats(tank_seq, full_edit):
     """The edited sequence's manifest gives each frame it re-simulated its own sub-steps, pressure
-    iterations and time (the guided window 9 < j <= 18 and the resumed 18 < j <= 25), the parent's
+    iterations and time (the guided window 8 < j <= 18 and the resumed 18 < j <= 25), the parent's
     elsewhere: a resumed frame's record is what advancing frame j - 1 of the edit again takes."""
     from liquidctl.simulate import state_from_frame
     from sim.flip import advance_to

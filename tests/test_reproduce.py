@@ -79,7 +79,8 @@ def test_tiny_reproduction(name, tmp_path, capsys, monkeypatch):
         assert name in printed
     summary = json.loads((out / name / "summary.json").read_text())
     keyframe_of = Sequence.open(out / name / "parent")
-    # the waterfall's curtain, a cell thick, covers a few dozen of the tiny image's pixels
+    # the waterfall's curtain is a cell thick: its passes change 5 and 11 of the tiny image's 6,912
+    # pixels here (the others' edits over 7)
     shows = 0.0003 if name == "waterfall" else 0.001
     for p_i, k in enumerate(sorted({e["frame"] for e in session["edits"]}), 1):
         before, designed, after = (read_png(out / name / f"keyframe_{k:06d}_{tag}.png")
@@ -304,6 +305,10 @@ def test_shortfalls_follow_what_each_edit_means():
     entry = {"pass": 2, "before": 1.0, "after": 1.5, "by_box": {"before": [1.0, 0.0], "after": [1.5, 0.0]}}
     assert rp.shortfalls(entry, boxes, ("after",)) == ["after"]         # the union rose, the second box did not
     assert rp.shortfalls({**entry, "pass": 1}, boxes, ("after",)) == []    # the first box rose
+    # a scene judged box by box has a box for each of its passes
+    for rep in rp.SCENES.values():
+        if rep.effect.get("pass_boxes"):
+            assert len(rp.passes(rp.load(rep, False, None, None)[1])) == len(rep.effect["boxes"])
 
 
 def test_check_exits_1_naming_each_shortfall(tmp_path, capsys, monkeypatch):

@@ -54,7 +54,7 @@ bench: setup
 	$(PY) bench/dambreak_bench.py --cells 16 32 64 --phiflow --out bench/results/dambreak.json
 
 # the four reproductions at their preview scale, from scratch in a new folder and without videos
-# (3.2 min here): exit 1 when an edit no longer does what its figure shows (summary.json's
+# (about 2 min here): exit 1 when an edit no longer does what its figure shows (summary.json's
 # falls_short), which the suite's tiny runs are too coarse to tell. A new folder, because a rerun
 # reuses finished parents and passes, which would measure the old code's frames again
 reproduce-check: setup

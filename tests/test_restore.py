@@ -140,6 +140,11 @@ def test_restore_splices_back_into_the_parent(tank, restored_a):
         assert (tmp / "a" / "frames" / f"{k:06d}.npz").read_bytes() == (seq.path / "frames" / f"{k:06d}.npz").read_bytes()
     for k in range(DRAG_A["frame"], s):
         assert not np.array_equal(frames[k]["x"], seq.read_frame(k)["x"])
+    # the guided and the restored frames record their own stats, the spliced ones keep the parent's
+    mine = json.loads((tmp / "a" / "manifest.json").read_text())["stats"]
+    theirs = seq.manifest["stats"]
+    assert all(mine[k]["seconds"] != theirs[k]["seconds"] for k in range(DRAG_A["frame"] - 1, s)), mine
+    assert mine[s:] == theirs[s:N]
 
 
 def test_restore_tolerance_is_a_parameter(tank, restored_a):

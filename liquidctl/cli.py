@@ -140,12 +140,19 @@ def cmd_info(args) -> int:
     def number(v):
         return isinstance(v, (int, float)) and not isinstance(v, bool)
 
-    stats = [s for s in m.get("stats", [])[1:] if s and number(s.get("seconds"))]
+    stats = [(k, s) for k, s in enumerate(m.get("stats", [])) if k and s and number(s.get("seconds"))]
     if stats:
-        spf = sum(s["seconds"] for s in stats) / len(stats)
-        its = [i for s in stats if isinstance(s.get("pressure_iterations"), list)
+        spf = sum(s["seconds"] for _, s in stats) / len(stats)
+        its = [i for _, s in stats if isinstance(s.get("pressure_iterations"), list)
                for i in s["pressure_iterations"] if number(i)]
-        print(f"simulation: {spf:.2f} s/frame, pressure iterations mean {sum(its) / max(len(its), 1):.1f}")
+        # the most sub-steps a frame took, and where: a fast splash (or a violent edit's re-simulated
+        # frames, which record their own) is where a sequence's time goes
+        steps = [(s["substeps"], k) for k, s in stats if number(s.get("substeps"))]
+        most = ""
+        if steps:
+            n, k = max(steps, key=lambda nk: (nk[0], -nk[1]))          # the first frame with the most
+            most = f", sub-steps mean {sum(c for c, _ in steps) / len(steps):.1f} (most {n}, frame {k})"
+        print(f"simulation: {spf:.2f} s/frame{most}, pressure iterations mean {sum(its) / max(len(its), 1):.1f}")
     if m["dim"] == 3:                # what a hand-written screen stroke needs (docs/formats.md)
         print("camera (render's default; a session's screen edits take it): "
               + json.dumps(default_camera(3, scene.size).to_json()))

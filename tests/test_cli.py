@@ -39,6 +39,11 @@ def test_simulate_info_round_trip(tmp_path):
     assert f["x"].dtype == np.float32 and f["x"].shape[1] == 2 and f["v"].shape == f["x"].shape
     rc, stdout, _ = cli("info", out)
     assert rc == 0 and "4/4 frames" in stdout and "camera" not in stdout     # 2D is drawn straight on
+    # frames 1-3's sub-steps (frame 0 is the seeding): their mean, and the first frame with the most
+    steps = [s["substeps"] for s in m["stats"][1:]]
+    most = max(steps)
+    line = next(ln for ln in stdout.splitlines() if ln.startswith("simulation:"))
+    assert f"sub-steps mean {sum(steps) / 3:.1f} (most {most}, frame {steps.index(most) + 1})" in line, line
 
 
 def test_info_of_a_3d_sequence_gives_the_default_camera_a_screen_stroke_takes(tmp_path):

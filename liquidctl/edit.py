@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sim.flip import State, advance_to, frame_stats
+from sim.flip import State, advance_frame
 from sim.sequence import Sequence, SequenceError, atomic_write_json, frame_name
 from sim.transfer import sample_cells
 
@@ -257,9 +257,8 @@ def _resume(model, scene, frames: Frames, K: int, p, state: State, parent_K: tup
         resume = min(K + p.restore, n_frames - 1) + 1
         t2 = time.perf_counter()
     for j in range(resume, n_frames):
-        t = time.perf_counter()
-        state, infos = advance_to(state, model, j / fps)
-        frames.write_state(j, state, frame_stats(infos, time.perf_counter() - t, int(state.x.shape[0])))
+        state, stats = advance_frame(state, model, j / fps)
+        frames.write_state(j, state, stats)
         if progress:
             progress("resimulate", j)
     info["resimulate_ms"] = (time.perf_counter() - t2) * 1e3

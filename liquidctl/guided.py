@@ -66,12 +66,11 @@ frames (the force as printed: 2.5 cells over 20).
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 
 import torch
 
-from sim.flip import Model, State, advance_to, frame_stats
+from sim.flip import Model, State, advance_frame
 from sim.grid import shifted
 from sim.levelset import band_levelset, opening, particle_levelset, redistance
 from sim.pressure import harmonic_extension
@@ -319,10 +318,9 @@ def resimulate_window(model: Model, read_parent, targets: dict, start: int, K: i
             ids = ids_j
         target, disp = make_target(model, xp, vp, targets[j], disp, fps, moved)
         force = GhostForce(prev, target, (j - 1) / fps, 1.0 / fps, before=before, open_cells=open_cells)
-        t0 = time.perf_counter()
-        state, infos = advance_to(state, model, j / fps, forces=[force])
+        state, stats = advance_frame(state, model, j / fps, forces=[force])
         if write:
-            write(j, state, frame_stats(infos, time.perf_counter() - t0, int(state.x.shape[0])))
+            write(j, state, stats)
         before, prev = prev, target
         if progress:
             progress("guided", j)
@@ -450,9 +448,7 @@ def restore_window(model: Model, state: State, read_parent, K: int, r: int, last
         force = GhostForce(replace(prev, weight=w, active=active), replace(nxt, weight=w, active=active),
                            (j - 1) / fps, 1.0 / fps, before=before, c_shape=c_shape,
                            c_velocity=2 * math.sqrt(2 * c_shape), open_cells=open_cells)
-        t0 = time.perf_counter()
-        state, infos = advance_to(state, model, j / fps, forces=[force])
-        stats = frame_stats(infos, time.perf_counter() - t0, int(state.x.shape[0]))
+        state, stats = advance_frame(state, model, j / fps, forces=[force])
         dist = restore_distance(model, state, nxt.phi, xp, vp, fps)
         rep["strength"].append(lam)
         for key, value in dist.items():

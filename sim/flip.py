@@ -426,6 +426,14 @@ def frame_stats(infos: list, seconds: float, particles: int) -> dict:
             "particles": particles}
 
 
+def advance_frame(state: State, model: Model, t_end: float, forces: Sequence[Force] = ()) -> tuple[State, dict]:
+    """:func:`advance_to` ``t_end`` (s), timed: the state there and its :func:`frame_stats` (the seconds
+    of the advance alone), for the frames an edit re-simulates."""
+    t0 = time.perf_counter()
+    state, infos = advance_to(state, model, t_end, forces)
+    return state, frame_stats(infos, time.perf_counter() - t0, int(state.x.shape[0]))
+
+
 def advance_to(state: State, model: Model, t_end: float, forces: Sequence[Force] = (),
                max_substeps: int = MAX_SUBSTEPS):
     """Sub-step until time ``t_end`` (s). Returns the state and the list of StepInfo.

@@ -12,6 +12,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <limits>
 #include <type_traits>
 #include <vector>
 
@@ -1058,6 +1059,193 @@ torch::Tensor map_take(torch::Tensor x, torch::Tensor y, torch::Tensor rows, tor
   return left.narrow(0, 0, n);
 }
 
+// ------------------------------------------------------------------ CSG signed distance (sim/solids.py)
+// A solid's R-function CSG tree (sim/solids.py's Shape, §6) as a postfix program evaluated per point
+// with a small stack: ops (K, 3) int64 rows (code, first parameter, count), parameters in the points'
+// dtype. Eager torch makes a few dozen passes over memory per shape (and, on the few hundred points
+// an edit's Jacobian asks about at a time, pays each op's fixed cost); here each point is one pass
+// in registers. The arithmetic is sim/solids.py's, in the same order, so the two agree to rounding.
+namespace {
+enum CsgOp : int64_t {
+  kBox = 0,          // params: centre[D], half extent[D]
+  kSphere = 1,       // centre[D], radius
+  kCylinder = 2,     // centre[D], radius, half height, has height (1/0); count: the axis
+  kHalfspace = 3,    // unit normal[D], point[D]
+  kWalls = 4,        // the domain's size[D]: the distance to its nearest face, positive inside
+  kUnion = 5,        // pops count values, folds them in order; params: -2(1 + alpha), 1/(1 + alpha)
+  kIntersection = 6,
+  kDifference = 7,   // the first value intersected with the negation of each later one
+  kPose = 8,         // pushes the point's body coordinates (x - c - s) R + c: params R[D*D], c[D], s[D]
+  kUnpose = 9,       // pops the body coordinates
+  kField = 10,       // pushes fields[count][p], a value given per point
+};
+constexpr int kCsgStack = 64;
+constexpr int kCsgPoses = 4;
+
+// The R-function of §6 on a and b: (a + b -+ sqrt((a + b)^2 - 2(1 + alpha)ab)) / (1 + alpha), union -, intersection +.
+template <typename T>
+inline T r_function(T a, T b, T k, T inv, bool intersection) {
+  const T s = a + b;
+  T disc = s * s + k * a * b;
+  if (disc < T(0)) disc = T(0);
+  const T r = std::sqrt(disc);
+  return (intersection ? s + r : s - r) * inv;
+}
+
+template <typename T>
+inline T box_distance(const T* q, int n) {
+  T outside = T(0), largest = q[0];
+  for (int i = 0; i < n; ++i) {
+    const T c = q[i] > T(0) ? q[i] : T(0);
+    outside += c * c;
+    if (q[i] > largest) largest = q[i];
+  }
+  return std::sqrt(outside) + (largest < T(0) ? largest : T(0));
+}
+
+// The number of values a program leaves; throws if it would underflow or overflow its stacks.
+int64_t csg_check(const int64_t* ops, int64_t K, int64_t n_params, int64_t n_fields, int64_t d) {
+  int64_t depth = 0, poses = 0;
+  for (int64_t k = 0; k < K; ++k) {
+    const int64_t code = ops[3 * k], off = ops[3 * k + 1], count = ops[3 * k + 2];
+    TORCH_CHECK(off >= 0 && off <= n_params, "csg: parameter offset out of range");
+    switch (code) {
+      case kBox: case kSphere: case kCylinder: case kHalfspace: case kWalls:
+        if (code == kCylinder) TORCH_CHECK(count >= 0 && count < d, "csg: cylinder axis");
+        ++depth; break;
+      case kField:
+        TORCH_CHECK(count >= 0 && count < n_fields, "csg: no such field");
+        ++depth; break;
+      case kUnion: case kIntersection: case kDifference:
+        TORCH_CHECK(count >= 1 && count <= depth, "csg: combine of more values than the stack holds");
+        depth -= count - 1; break;
+      case kPose:
+        TORCH_CHECK(++poses < kCsgPoses, "csg: poses nested too deep"); break;
+      case kUnpose:
+        TORCH_CHECK(--poses >= 0, "csg: unpose without a pose"); break;
+      default:
+        TORCH_CHECK(false, "csg: unknown op ", code);
+    }
+    TORCH_CHECK(depth <= kCsgStack, "csg: program too deep");
+  }
+  TORCH_CHECK(poses == 0, "csg: pose left open");
+  return depth;
+}
+
+template <typename T, int D>
+void csg_kernel(const T* x, int64_t N, const int64_t* ops, int64_t K, const T* prm, const T* fields, T* out) {
+  at::parallel_for(0, N, 2048, [&](int64_t lo, int64_t hi) {
+    T vals[kCsgStack];
+    T pts[kCsgPoses][D];
+    for (int64_t p = lo; p < hi; ++p) {
+      int top = 0, pose = 0;
+      for (int a = 0; a < D; ++a) pts[0][a] = x[p * D + a];
+      for (int64_t k = 0; k < K; ++k) {
+        const int64_t code = ops[3 * k], count = ops[3 * k + 2];
+        const T* q = prm + ops[3 * k + 1];
+        const T* y = pts[pose];
+        switch (code) {
+          case kBox: {
+            T e[D];
+            for (int a = 0; a < D; ++a) e[a] = std::abs(y[a] - q[a]) - q[D + a];
+            vals[top++] = box_distance(e, D);
+            break;
+          }
+          case kSphere: {
+            T s = T(0);
+            for (int a = 0; a < D; ++a) { const T r = y[a] - q[a]; s += r * r; }
+            vals[top++] = std::sqrt(s) - q[D];
+            break;
+          }
+          case kCylinder: {
+            T s = T(0);
+            for (int a = 0; a < D; ++a) if (a != count) { const T r = y[a] - q[a]; s += r * r; }
+            const T radial = std::sqrt(s) - q[D];
+            if (q[D + 2] != T(0)) {
+              const T e[2] = {radial, std::abs(y[count] - q[count]) - q[D + 1]};
+              vals[top++] = box_distance(e, 2);
+            } else {
+              vals[top++] = radial;
+            }
+            break;
+          }
+          case kHalfspace: {
+            T s = T(0);
+            for (int a = 0; a < D; ++a) s += (y[a] - q[D + a]) * q[a];
+            vals[top++] = s;
+            break;
+          }
+          case kWalls: {
+            T m = std::numeric_limits<T>::infinity();
+            for (int a = 0; a < D; ++a) {
+              const T w = std::min(y[a], q[a] - y[a]);
+              if (w < m || std::isnan(w)) m = w;
+            }
+            vals[top++] = m;
+            break;
+          }
+          case kField:
+            vals[top++] = fields[count * N + p];
+            break;
+          case kUnion: case kIntersection: case kDifference: {
+            const int first = top - static_cast<int>(count);
+            T acc = vals[first];
+            for (int i = first + 1; i < top; ++i)
+              acc = r_function(acc, code == kDifference ? -vals[i] : vals[i], q[0], q[1], code != kUnion);
+            vals[first] = acc;
+            top = first + 1;
+            break;
+          }
+          case kPose: {
+            T z[D];
+            for (int a = 0; a < D; ++a) z[a] = (y[a] - q[D * D + a]) - q[D * D + D + a];
+            T* b = pts[pose + 1];
+            for (int j = 0; j < D; ++j) {
+              T s = T(0);
+              for (int i = 0; i < D; ++i) s += z[i] * q[i * D + j];
+              b[j] = s + q[D * D + j];
+            }
+            ++pose;
+            break;
+          }
+          case kUnpose:
+            --pose;
+            break;
+        }
+      }
+      for (int i = 0; i < top; ++i) out[i * N + p] = vals[i];
+    }
+  });
+}
+}  // namespace
+
+// The signed distance of a CSG program at points x (N, d) metres: (values it leaves, N), metres.
+// fields (F, N) in x's dtype: per-point values the program's kField ops read (may be empty).
+torch::Tensor csg(torch::Tensor x, torch::Tensor ops, torch::Tensor params, torch::Tensor fields) {
+  const int64_t d = x.size(1);
+  TORCH_CHECK(d == 2 || d == 3, "csg: 2D or 3D points");
+  check(x, d);
+  x = x.contiguous();
+  ops = ops.to(torch::kInt64).contiguous();
+  TORCH_CHECK(ops.dim() == 2 && ops.size(1) == 3, "csg: ops must be (K, 3)");
+  params = params.to(x.scalar_type()).contiguous();
+  fields = fields.to(x.scalar_type()).contiguous();
+  const int64_t N = x.size(0);
+  TORCH_CHECK(fields.numel() == 0 || (fields.dim() == 2 && fields.size(1) == N), "csg: fields must be (F, N)");
+  const int64_t n_fields = fields.numel() ? fields.size(0) : 0;
+  const int64_t n_out = csg_check(ops.data_ptr<int64_t>(), ops.size(0), params.numel(), n_fields, d);
+  auto out = torch::empty({n_out, N}, x.options());
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "csg", [&] {
+    using T = scalar_t;
+    with_dim(d, [&](auto dim) {
+      constexpr int D = decltype(dim)::value;
+      csg_kernel<T, D>(x.data_ptr<T>(), N, ops.data_ptr<int64_t>(), ops.size(0), params.data_ptr<T>(),
+                       n_fields ? fields.data_ptr<T>() : nullptr, out.data_ptr<T>());
+    });
+  });
+  return out;
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("splat", &splat, "multilinear splat of values and weights onto a lattice");
   m.def("sample", &sample, "multilinear interpolation of lattice fields at points");
@@ -1072,5 +1260,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("integrate_faces", &integrate_faces, "RK4 of points through a MAC velocity's face lattices");
   m.def("lattice_index", &lattice_index, "fractional indices and cells of points in a rectilinear lattice");
   m.def("map_take", &map_take, "points mapped through a node displacement lattice where its error bound allows");
+  m.def("csg", &csg, "signed distance of a postfix CSG program at points, (values it leaves, N)");
   m.def("prolong_add", &prolong_add, "x + omega * the piecewise-constant prolongation of a coarse field");
 }

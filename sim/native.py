@@ -5,7 +5,8 @@ stencil's (2^d, N) index and weight tensors in a dozen passes over memory and
 ``grid_sample`` works one channel stack at a time; the kernels here compute each
 particle's corners once. Also here: the quadratic B-spline splat of the shape level
 set, the velocity extrapolation, the multigrid's operator, smoother, restriction
-and coarse correction, and the operator and smoother on listed cells (sim/cells.py). They are built on first use with torch's C++ extension loader
+and coarse correction, the operator and smoother on listed cells (sim/cells.py), and the solids' CSG
+distance (sim/solids.py). They are built on first use with torch's C++ extension loader
 (g++ and ninja; cached under ``TORCH_EXTENSIONS_DIR``, by default
 ``~/.cache/torch_extensions``, once per checkout and source version: the build is
 named after this file's path, because ninja rebuilds a shared one whenever a
@@ -14,7 +15,8 @@ for CPU tensors that need no autograd. CUDA tensors, tensors that require grad,
 a machine that cannot build them and ``LIQUIDCTL_NATIVE=0`` take the eager path;
 :func:`disabled` switches them off for a block (tests and benchmarks compare
 both paths). The transfers agree with it to float rounding, the grid kernels bit
-for bit (tests/test_native.py), the listed cells' kernels to float rounding (tests/test_cells.py).
+for bit (tests/test_native.py), the listed cells' kernels and the CSG to float rounding (tests/test_cells.py,
+tests/test_solids.py).
 """
 from __future__ import annotations
 
@@ -114,6 +116,15 @@ def poisson_apply(p: torch.Tensor, diag: torch.Tensor, up: list[torch.Tensor]) -
 def poisson_smooth(x: torch.Tensor, b: torch.Tensor, inv_diag: torch.Tensor, up: list[torch.Tensor], colour: int):
     """One Gauss–Seidel half-sweep in place on the cells whose index sum has parity ``colour`` (x contiguous)."""
     module().poisson_smooth(x, b, inv_diag, up, int(colour))
+
+
+def csg(x: torch.Tensor, ops: torch.Tensor, params: torch.Tensor, fields: torch.Tensor | None = None) -> torch.Tensor:
+    """The values (V, N) m a postfix CSG program (sim/solids.py's :class:`~sim.solids.Program`: ``ops``
+    (K, 3) int64, ``params`` in x's dtype) leaves at points x (N, d) m; ``fields`` (F, N): the
+    per-point values its field ops read."""
+    if fields is None:
+        fields = x.new_empty((0, x.shape[0]))
+    return module().csg(x, ops, params, fields)
 
 
 def cell_values(field: torch.Tensor, x: torch.Tensor, dx: float) -> torch.Tensor:

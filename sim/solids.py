@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 
 import torch
 
+from . import native
+
 
 def r_union(a: torch.Tensor, b: torch.Tensor, alpha: float) -> torch.Tensor:
     """φ_{A∪B} of §6: (a + b − √(a² + b² − 2αab)) / (1 + α), with a² + b² − 2αab written as
@@ -38,6 +40,61 @@ def _box_distance(q: torch.Tensor) -> torch.Tensor:
 PRIMITIVES = ("box", "sphere", "cylinder", "halfspace")
 OPERATORS = ("union", "intersection", "difference")
 
+# the op codes of sim/native.cpp's CSG program
+BOX, SPHERE, CYLINDER, HALFSPACE, WALLS, UNION, INTERSECTION, DIFFERENCE, POSE, UNPOSE, FIELD = range(11)
+
+
+class Program:
+    """A CSG tree in postfix for the compiled :func:`sim.native.csg`: rows (code, first parameter,
+    count) and the parameters (metres). Built once per tree; :meth:`tensors` per dtype and device."""
+
+    def __init__(self):
+        self.ops: list[tuple[int, int, int]] = []
+        self.params: list[float] = []
+        self._tensors: dict = {}
+
+    def op(self, code: int, params=(), count: int = 0) -> "Program":
+        self.ops.append((code, len(self.params), count))
+        self.params.extend(float(v) for v in params)
+        return self
+
+    def combine(self, code: int, count: int, alpha: float) -> "Program":
+        """Fold the last ``count`` values with the R-function of §6 (the constants as r_union uses them)."""
+        return self.op(code, (-2.0 * (1.0 + alpha), 1.0 / (1.0 + alpha)), count)
+
+    def shape(self, s: "Shape", alpha: float) -> "Program":
+        """Append the program of ``s``: one value more on the stack."""
+        p = s.params
+        if s.kind == "box":
+            return self.op(BOX, [(a + b) / 2 for a, b in zip(p["min"], p["max"])]
+                           + [(b - a) / 2 for a, b in zip(p["min"], p["max"])])
+        if s.kind == "sphere":
+            return self.op(SPHERE, list(p["center"]) + [p["radius"]])
+        if s.kind == "cylinder":
+            h = p.get("height")
+            return self.op(CYLINDER, list(p["center"]) + [p["radius"], 0.0 if h is None else h / 2,
+                                                          0.0 if h is None else 1.0], p["axis"])
+        if s.kind == "halfspace":
+            norm = math.sqrt(sum(v * v for v in p["normal"]))
+            return self.op(HALFSPACE, [v / norm for v in p["normal"]] + list(p["point"]))
+        if s.kind not in OPERATORS:
+            raise ValueError(f"unknown shape kind {s.kind!r}")
+        for ch in s.children:
+            self.shape(ch, alpha)
+        code = {"union": UNION, "intersection": INTERSECTION, "difference": DIFFERENCE}[s.kind]
+        return self.combine(code, len(s.children), alpha)
+
+    def tensors(self, dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
+        key = (dtype, torch.device(device))
+        if key not in self._tensors:
+            self._tensors[key] = (torch.tensor(self.ops, dtype=torch.int64, device=device).view(-1, 3),
+                                  torch.tensor(self.params, dtype=dtype, device=device))
+        return self._tensors[key]
+
+    def __call__(self, x: torch.Tensor, fields: torch.Tensor | None = None) -> torch.Tensor:
+        """The program's values (V, N) at points x (N, d) m (CPU, no autograd: :func:`sim.native.usable`)."""
+        return native.csg(x, *self.tensors(x.dtype, x.device), fields)
+
 
 @dataclass
 class Shape:
@@ -57,7 +114,16 @@ class Shape:
 
     def sdf(self, x: torch.Tensor, alpha: float = 0.6) -> torch.Tensor:
         """Signed distance (N,) metres at points x (N, d) metres."""
+        if native.usable(x):
+            return self.program(alpha)(x)[0]
         return self.sdf_fn(x.dtype, x.device, alpha)(x)
+
+    def program(self, alpha: float = 0.6) -> Program:
+        """This tree's compiled :class:`Program` (the same arithmetic as :meth:`sdf`'s eager path)."""
+        key = ("program", alpha)
+        if key not in self._compiled:
+            self._compiled[key] = Program().shape(self, alpha)
+        return self._compiled[key]
 
     def __getstate__(self):
         # the compiled closures stay behind (plain pickle cannot take them); the copy compiles its own
@@ -220,10 +286,11 @@ class Solids:
         self._cells: dict = {} if _cells is None else _cells
         self.keep = keep                           # False: every pose evaluates every obstacle afresh
         self._pose_fields: dict = {}               # moving solids: this pose's fields, per grid
+        self._programs: dict = {}                  # this pose's compiled CSG programs (:meth:`_program`)
 
     def __getstate__(self):
         # a copy sent to another process recomputes its cell fields (tens of MB at the paper's grids)
-        return self.__dict__ | {"_cells": {}, "_pose_fields": {}}
+        return self.__dict__ | {"_cells": {}, "_pose_fields": {}, "_programs": {}}
 
     @property
     def moving(self) -> bool:
@@ -236,22 +303,64 @@ class Solids:
             return self
         return Solids(self.shapes, self.size, self.alpha, self.motions, t, self._cells, self.keep)
 
+    def _program(self, what) -> Program:
+        """The compiled CSG of this pose: ``("shape", i)`` obstacle i, ``"obstacles"`` their union,
+        ``"all"`` that with the walls, ``("fields", n, walls)`` the union of n given fields (and the
+        walls'). The ops are :meth:`obstacles_sdf`'s and :meth:`sdf`'s eager ones in the same order, so
+        a field made by one program and folded by another is bit for bit the one program's value."""
+        prog = self._programs.get(what)
+        if prog is not None:
+            return prog
+        prog = Program()
+        d = len(self.size)
+        if what in ("obstacles", "all"):
+            for i in range(len(self.shapes)):
+                self._append_shape(prog, i, d)
+            prog.combine(UNION, len(self.shapes), self.alpha)
+        elif what[0] == "shape":
+            self._append_shape(prog, what[1], d)
+        else:
+            for i in range(what[1]):
+                prog.op(FIELD, count=i)
+            prog.combine(UNION, what[1], self.alpha)
+        if what == "all" or (what[0] == "fields" and what[2]):
+            prog.op(WALLS, self.size).combine(UNION, 2, self.alpha)
+        self._programs[what] = prog
+        return prog
+
+    def _append_shape(self, prog: Program, i: int, d: int) -> None:
+        m = self.motions[i]
+        if m is None:
+            prog.shape(self.shapes[i], self.alpha)
+            return
+        R = [v for row in m.rotation(self.t, d) for v in row]
+        prog.op(POSE, R + list(m.centre(d)) + list(m.offset(self.t, d)))
+        prog.shape(self.shapes[i], self.alpha).op(UNPOSE)
+
     def _shape_sdf(self, i: int, x: torch.Tensor) -> torch.Tensor:
+        if native.usable(x):
+            return self._program(("shape", i))(x)[0]
         m = self.motions[i]
         return self.shapes[i].sdf(x if m is None else m.to_body(x, self.t), self.alpha)
 
     def obstacles_sdf(self, x: torch.Tensor) -> torch.Tensor:
         """Distance to the user's obstacles only (+inf where there are none)."""
+        if self.shapes and native.usable(x):
+            return self._program("obstacles")(x)[0]
         return self._union(x, [self._shape_sdf(i, x) for i in range(len(self.shapes))])
 
-    def _union(self, x: torch.Tensor, fields: list[torch.Tensor]) -> torch.Tensor:
-        """The obstacles' R-function union of their fields (N,) at x (N, d), in the shapes' order."""
+    def _union(self, x: torch.Tensor, fields: list[torch.Tensor], walls: bool = False) -> torch.Tensor:
+        """The obstacles' R-function union of their fields (N,) at x (N, d), in the shapes' order
+        (``walls``: and then with the walls' distance, as :meth:`sdf`)."""
         if not fields:
-            return torch.full(x.shape[:1], float("inf"), dtype=x.dtype, device=x.device)
+            out = torch.full(x.shape[:1], float("inf"), dtype=x.dtype, device=x.device)
+            return self.walls_sdf(x) if walls else out
+        if native.usable(x):
+            return self._program(("fields", len(fields), walls))(x, torch.stack(fields))[0]
         out = fields[0]
         for f in fields[1:]:
             out = r_union(out, f, self.alpha)
-        return out
+        return r_union(out, self.walls_sdf(x), self.alpha) if walls else out
 
     #: grids whose cell fields are kept (a sequence's grid and an edit's design grid)
     CELL_GRIDS = 2
@@ -274,9 +383,7 @@ class Solids:
             if self.moving:
                 entry["centres"] = pts             # every pose evaluates the moving obstacles on them
         if walls:
-            out = self.walls_sdf(pts)
-            if self.shapes:
-                out = r_union(self.cells_sdf(grid, device, dtype), out, self.alpha)
+            out = self._union(pts, [self.cells_sdf(grid, device, dtype)] if self.shapes else [], walls=True)
         else:
             fields = []
             for i, m in enumerate(self.motions):
@@ -364,10 +471,11 @@ class Solids:
 
     def sdf(self, x: torch.Tensor) -> torch.Tensor:
         """Signed distance (N,) to all solids, walls included, negative inside."""
-        walls = self.walls_sdf(x)
         if not self.shapes:
-            return walls
-        return r_union(self.obstacles_sdf(x), walls, self.alpha)
+            return self.walls_sdf(x)
+        if native.usable(x):
+            return self._program("all")(x)[0]
+        return r_union(self.obstacles_sdf(x), self.walls_sdf(x), self.alpha)
 
     def normal(self, x: torch.Tensor, h: float) -> torch.Tensor:
         """Unit outward normal (N, d) of the solid field by central differences at spacing h."""

@@ -17,8 +17,10 @@ from sim.sequence import Sequence
 TABLE1 = {"washer": ((240, 32, 160), (240, 160, 32)), "lighthouse": ((320, 320, 64), (320, 64, 320)),
           "waterfall": ((240, 160, 400), (240, 400, 160)), "spirits": ((200, 200, 300), (200, 300, 200))}
 # a tiny run of each: resolution (cells along the longest axis) and frames (past the last keyframe; the
-# washer's five, for the arched liquid to land in the tub)
-TINY = {"washer": (40, 26), "lighthouse": (28, 44), "waterfall": (42, 50), "spirits": (30, 34)}
+# washer's five, for the arched liquid to land in the tub). The washer at 44: at 40 its designed keyframe
+# put 1e-5 m³ over the partition with the eager CSG and none with the compiled one or all-eager kernels
+# (rounding changes where its solve stops); at 44 all three put 1e-4 to 4e-4 m³ there, and more at the end
+TINY = {"washer": (44, 26), "lighthouse": (28, 44), "waterfall": (42, 50), "spirits": (30, 34)}
 
 
 @pytest.fixture(autouse=True)

@@ -182,3 +182,65 @@ def test_inside_agrees_with_sdf_an_ulp_either_side_of_every_face_in_float32():
                 pts.append(q)
         x = torch.cat(pts)
         assert torch.equal(shape.inside(x), shape.sdf(x) < 0)
+
+
+def _trees3():
+    """3D trees of every primitive and operator, cylinders with and without a height among them."""
+    box = lambda lo, hi: Shape("box", {"min": lo, "max": hi})
+    tub = Shape("difference", {}, [box([0.1, 0.1, 0.1], [0.9, 0.6, 0.9]), box([0.2, 0.2, 0.2], [0.8, 0.9, 0.8]),
+                                   Shape("cylinder", {"center": [0.5, 0.5, 0.5], "radius": 0.1, "axis": 0})])
+    tower = Shape("union", {}, [Shape("cylinder", {"center": [0.3, 0.4, 0.6], "radius": 0.12, "axis": 1,
+                                                   "height": 0.5}),
+                                Shape("intersection", {}, [Shape("sphere", {"center": [0.3, 0.7, 0.6], "radius": 0.15}),
+                                                           Shape("halfspace", {"normal": [0.0, -1.0, 0.2],
+                                                                               "point": [0.0, 0.7, 0.0]})])])
+    return [tub, tower]
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_compiled_csg_agrees_with_the_eager_trees_to_rounding(dtype):
+    """sim/native.cpp's CSG program gives each tree's, each pose's and the walls' distance as the eager torch
+    path does (to rounding), for every primitive and operator, 2D and 3D, static and moving solids."""
+    from sim import native
+    from sim.motion import Motion
+
+    if native.module() is None:
+        pytest.skip("no compiled kernels on this machine")
+    torch.manual_seed(5)
+    tol = 1e-12 if dtype == torch.float64 else 2e-6
+    cases = [(2, _trees(), [None, Motion("rotate", {"center": [0.5, 0.4], "omega": -2.0}), None,
+                         Motion("oscillate", {"direction": [0.6, 0.8], "amplitude": 0.1, "period": 0.7})]),
+             (3, _trees3(), [Motion("rotate", {"center": [0.5, 0.5, 0.5], "axis": [0.0, 0.6, 0.8], "omega": 1.5}),
+                          Motion("translate", {"velocity": [0.1, -0.2, 0.3]})])]
+    for d, trees, motions in cases:
+        x = torch.rand(3000, d, dtype=dtype) * 1.2 - 0.1
+        for moving in (None, motions):
+            solids = Solids(trees, [1.0] * d, motions=moving, t=0.3)
+            with native.disabled():
+                want = [solids.sdf(x), solids.obstacles_sdf(x)] + [solids._shape_sdf(i, x) for i in range(len(trees))]
+            got = [solids.sdf(x), solids.obstacles_sdf(x)] + [solids._shape_sdf(i, x) for i in range(len(trees))]
+            for g, w in zip(got, want):
+                assert g.dtype == dtype and (g - w).abs().max() <= tol
+            for tree in trees:
+                with native.disabled():
+                    w = tree.sdf(x)
+                assert (tree.sdf(x) - w).abs().max() <= tol
+
+
+def test_compiled_csg_folds_given_fields_as_the_whole_program_bit_for_bit_and_refuses_bad_programs():
+    """The union of per-obstacle fields (sim/solids.py's cell fields) is the whole program's value bit for bit;
+    a program that would read past its stack is refused with an error, not run."""
+    from sim import native
+    from sim.solids import BOX, UNION, Program
+
+    if native.module() is None:
+        pytest.skip("no compiled kernels on this machine")
+    torch.manual_seed(6)
+    solids = Solids(_trees3(), [1.0, 1.0, 1.0])
+    x = torch.rand(4000, 3, dtype=torch.float32)
+    fields = [solids._shape_sdf(i, x) for i in range(len(solids.shapes))]
+    assert torch.equal(solids._union(x, fields), solids.obstacles_sdf(x))
+    assert torch.equal(solids._union(x, [solids.obstacles_sdf(x)], walls=True), solids.sdf(x))
+    bad = Program().op(BOX, [0.5] * 6).combine(UNION, 2, 0.6)
+    with pytest.raises(RuntimeError, match="stack"):
+        bad(x)

@@ -227,17 +227,19 @@ def carry(model, x_old: torch.Tensor, x: torch.Tensor, v: torch.Tensor, dt: floa
     sub-step's start (x_old (N, d) m) end at x_old + v·dt with velocity v, instead of the advected
     ``x`` (N, d) (which near the region's edges blends the flow outside it), unless that would put
     them in a solid or out of the domain. Keeping them on the moving bins is what makes the inflow
-    exactly the seeding's density (see :func:`emit`). Returns new ``(x, v)``."""
+    exactly the seeding's density (see :func:`emit`). ``x`` and ``v`` are the caller's own and are
+    written in place (the source's particles only: at the paper's waterfall two N×d selects a sub-step
+    were most of this). Returns ``(x, v)``."""
     for src in model.sources:
         if not src.active(model.t):
             continue
-        vel = torch.tensor(src.velocity, dtype=x.dtype, device=x.device)
-        inside = src.inside(x_old)
-        if not bool(inside.any()):
+        at = src.inside(x_old).nonzero().squeeze(1)
+        if not at.numel():
             continue
-        moved = x_old + dt * vel
-        at = inside.nonzero().squeeze(1)           # the CSG on the source's particles only, not all
-        inside[at] = model.solids.sdf(moved[at]) > model.margin
-        x = torch.where(inside[:, None], moved, x)
-        v = torch.where(inside[:, None], vel.expand_as(v), v)
+        vel = torch.tensor(src.velocity, dtype=x.dtype, device=x.device)
+        moved = x_old[at] + dt * vel
+        ok = model.solids.sdf(moved) > model.margin
+        at, moved = at[ok], moved[ok]
+        x[at] = moved
+        v[at] = vel
     return x, v

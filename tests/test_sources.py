@@ -57,6 +57,26 @@ def test_inflow_rate_3d_and_velocity_of_the_jet():
     assert jet.any() and torch.allclose(s.v[jet].mean(0), torch.tensor([1.5, 0.0, 0.0]), atol=0.05)
 
 
+def test_carry_moves_the_source_particles_at_its_velocity_and_leaves_the_others_and_solid_bound_ones():
+    """sim.sources.carry: a particle inside an active source at the sub-step's start ends at x_old + v·dt with
+    the source's velocity, exactly; one outside, or one the move would put into a solid, keeps its advected
+    position and velocity; the caller's tensors are the ones returned."""
+    from sim.sources import carry
+
+    sc = scene2d(source=[{"box": {"min": [0.1, 0.5], "max": [0.3, 0.7]}, "velocity": [0.5, -1.0]}],
+                 solid=[{"box": {"min": [0.31, 0.0], "max": [0.5, 1.0]}}])
+    model = sc.model()
+    x_old = torch.tensor([[0.2, 0.6], [0.299, 0.6], [0.6, 0.6], [0.05, 0.6]])
+    x_adv, v_adv = x_old + 0.01, torch.full((4, 2), 7.0)
+    want_x, want_v = x_adv.clone(), v_adv.clone()
+    dt = 0.02
+    x, v = carry(model.at(0.0), x_old, x_adv, v_adv, dt)
+    want_x[0] = x_old[0] + dt * torch.tensor([0.5, -1.0])       # inside, moved at the source's velocity
+    want_v[0] = torch.tensor([0.5, -1.0])
+    # the second is inside too, but x + v·dt lands in the solid at x ≥ 0.31: advected as it was
+    assert x is x_adv and v is v_adv and torch.equal(x, want_x) and torch.equal(v, want_v)
+
+
 def test_source_runs_only_between_start_and_end_and_is_full_at_frame_0():
     box = {"min": [0.4, 0.5], "max": [0.6, 0.6]}
     sc = scene2d(gravity=[0.0, 0.0], source=[{"box": box, "velocity": [0.0, -0.5], "start": 0.1, "end": 0.2}])

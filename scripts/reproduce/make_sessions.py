@@ -70,15 +70,17 @@ def lighthouse() -> dict:
 def waterfall() -> dict:
     # the spill falls as a curtain past both lower boxes (the lip in sim/scenes/waterfall.toml); two
     # passes (Fig. 18): first a stroke bends the falling curtain into the middle box, then, on the
-    # result, another pulls what falls below it into the bottom box. The second pass's window (6
-    # frames) starts after the first's keyframe, so its re-simulation keeps what the first put there
+    # result, another pulls what falls below it into the bottom box. The second pass's window (4
+    # frames) starts after the first's keyframe, so its re-simulation keeps what the first put there.
+    # Whether a re-simulation carries a bend of this thin sheet turns on rounding (README, "What the
+    # edits did"): these strokes were chosen in session 27, with the compiled CSG, among nine and three
     z = 0.4
     # the sheet is a cell or two thick: no opening (open_cells 0), or the stroke would find no main body
     thin = {"width": 6.0, "ramp_slope": 1.5, "open_cells": 0.0, "f0": 0.3, "w_r": 0.001}
-    first = screen_stroke("waterfall", 38, [[0.64, 1.2, z], [0.75, 1.05, z], [0.88, 0.9, z], [0.97, 0.82, z]],
+    first = screen_stroke("waterfall", 38, [[0.63, 1.12, z], [0.74, 1.0, z], [0.87, 0.88, z], [0.97, 0.82, z]],
                           params=dict(thin, window=10))
     second = screen_stroke("waterfall", 48, [[0.63, 0.95, z], [0.6, 0.7, z], [0.5, 0.5, z], [0.35, 0.35, z]],
-                           params=dict(thin, window=6))
+                           params=dict(thin, window=4))
     return {"version": 1, "edits": [first, second]}
 
 

@@ -57,6 +57,9 @@ class Params:
     pressure_max_iter: int = 500
     preconditioner: str = "mg"
     extrapolate_layers: int = 3   # past the fluid after projection: cfl + 2 covers the RK2 midpoints
+    # the fastest particles, at most this many, that do not set the sub-step (0: every particle does); each
+    # is advected in up to MAX_SUBCYCLES RK2 cycles of the sub-step's field instead (:func:`_speed`, :func:`advect`)
+    cfl_exempt: int = 0
     # volume correction (sim/density.py): push over-dense particles apart so the liquid keeps its volume
     volume_correction: bool = True
     particles_per_cell: int | None = None   # rest density n₀, particles per cell as seeded; None: 2^dim
@@ -275,6 +278,8 @@ def advect(model: Model, u: list[torch.Tensor], x: torch.Tensor, v: torch.Tensor
     # fused multiply-adds and in-place clamps: a 751k-particle step spent 12 ms on these N×d passes
     mid = torch.add(x, u_at_x, alpha=0.5 * dt)
     x_new = torch.add(x, g2p(grid, u, mid, origin), alpha=dt)
+    if model.params.cfl_exempt:
+        _subcycle(model, u, x, u_at_x, x_new, dt, origin)
     if shift is not None:
         x_new += shift
     hi = torch.tensor(grid.size, dtype=x.dtype, device=x.device) - model.margin
@@ -284,6 +289,30 @@ def advect(model: Model, u: list[torch.Tensor], x: torch.Tensor, v: torch.Tensor
         return x_new, v
     return model.solids.push_out(x_new, v, x, model.margin, 0.5 * grid.dx,
                                  candidates=model.near_solids(x_new, model.margin), in_place=True)
+
+
+def _subcycle(model: Model, u: list[torch.Tensor], x: torch.Tensor, u_at_x: torch.Tensor, x_new: torch.Tensor,
+              dt: float, origin) -> None:
+    """Advect again the particles x (N, d) m whose grid velocity u_at_x (N, d) m/s would carry them more
+    than ``cfl`` cells in ``dt`` (those :func:`_speed` exempted): n = 2 … MAX_SUBCYCLES midpoint cycles of
+    dt/n each through the same field u, each ending out of the solids, written into x_new in place."""
+    grid, p = model.grid, model.params
+    n = (u_at_x.abs().amax(1) * (dt / (p.cfl * grid.dx))).ceil_().clamp_(1, MAX_SUBCYCLES)
+    for cycles in range(2, MAX_SUBCYCLES + 1):
+        at = (n == cycles).nonzero().squeeze(1)
+        if not at.numel():
+            continue
+        h = dt / cycles
+        xi, ui = x[at], u_at_x[at]
+        vi = torch.zeros_like(xi)                     # the push-out's velocity change is the caller's, at the end
+        for c in range(cycles):
+            if c:
+                ui = g2p(grid, u, xi, origin)
+            xe = torch.add(xi, g2p(grid, u, torch.add(xi, ui, alpha=0.5 * h), origin), alpha=h)
+            if model.solids.shapes:                   # a thin solid is not crossed between two cycles
+                xe, _ = model.solids.push_out(xe, vi, xi, model.margin, 0.5 * grid.dx, in_place=True)
+            xi = xe
+        x_new[at] = xi
 
 
 def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) -> tuple[State, StepInfo]:
@@ -311,7 +340,7 @@ def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) ->
     if all(getattr(f, "takes_window", False) for f in forces):
         # a hook's alignment (the high-res guide's scale) is also how far its filter reads past a face
         extra = max((getattr(f, "window_align", 0) for f in forces), default=0)
-        win = liquid_window(model.grid, state.x, margin_cells(p.extrapolate_layers, p.cfl) + extra,
+        win = liquid_window(model.grid, state.x, margin_cells(_layers(p), _reach(p)) + extra,
                             math.lcm(ALIGN, extra or 1))
     if win is None:
         grid, origin, box = model.grid, None, None
@@ -355,7 +384,7 @@ def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) ->
     # three is hundreds of MB)
     stacks = [torch.stack([ua, ua - uo] + ([disp[a]] if disp is not None else []))
               for a, (ua, uo) in enumerate(zip(u, u_old))]
-    fields = extrapolate_faces(stacks, _faces_touching(fluid), p.extrapolate_layers)
+    fields = extrapolate_faces(stacks, _faces_touching(fluid), _layers(p))
     if disp is not None:                           # never push a particle through a wall or into a solid
         for f, c in zip(fields, closed):
             f[2].masked_fill_(c, 0.0)
@@ -395,12 +424,34 @@ def _faces_touching(fluid: torch.Tensor) -> list[torch.Tensor]:
 
 
 def _speed(model: Model, state: State) -> float:
-    """The fastest thing a sub-step must follow (m/s): the particles, and moving solids and active sources."""
-    vmax = float(state.v.abs().max()) if state.v.numel() else 0.0
+    """The fastest thing a sub-step must follow (m/s): the particles, and moving solids and active sources.
+    With ``Params.cfl_exempt`` = k the k fastest particles are left out, down to a 1/MAX_SUBCYCLES of the
+    fastest (a splash throws a few dozen particles at two or three times the flow's speed, and they
+    would set every sub-step: :func:`advect` sub-cycles them). Not finite when any velocity is not."""
+    v = state.v
+    vmax = float(v.abs().max()) if v.numel() else 0.0
+    k = model.params.cfl_exempt
+    if k and v.shape[0] > k and math.isfinite(vmax):
+        kth = float(torch.topk(v.abs().amax(1), k + 1).values[-1])
+        vmax = max(kth, vmax / MAX_SUBCYCLES)
     if model.time_dependent:      # a moving solid or a source's inflow must not cross a cell in a sub-step either
         posed = model.at(state.t)
         vmax = max(vmax, posed.boundary_speed, *(s.speed for s in posed.sources if s.active(state.t)))
     return vmax
+
+
+#: The most RK2 cycles a sub-step advects an exempt particle in (``Params.cfl_exempt``).
+MAX_SUBCYCLES = 3
+
+
+def _reach(p: Params) -> float:
+    """The most cells a particle moves in a sub-step: ``cfl``, or MAX_SUBCYCLES × it for exempt ones."""
+    return p.cfl * (MAX_SUBCYCLES if p.cfl_exempt else 1)
+
+
+def _layers(p: Params) -> int:
+    """Layers the velocity is extrapolated past the fluid: enough for the midpoints of :func:`_reach`."""
+    return max(p.extrapolate_layers, math.ceil(_reach(p)))
 
 
 def cfl_dt(model: Model, vmax: float, remaining: float) -> float:

@@ -259,7 +259,7 @@ def parse_source(src: str, name: str, node, dim: int, alpha: float, seed: int, i
 
 
 KNOWN_KEYS = {"dim", "size", "dx", "resolution", "fps", "frames", "gravity", "flip_ratio", "particles_per_cell",
-              "liquid", "solid", "source", "sink", "cfl", "pressure_tol", "alpha", "seed", "name", "preconditioner",
+              "liquid", "solid", "source", "sink", "cfl", "cfl_exempt", "pressure_tol", "alpha", "seed", "name", "preconditioner",
               "volume_correction"}
 
 
@@ -311,10 +311,14 @@ def parse_scene(raw: dict, source: str) -> Scene:
     cfl = _num(src, "cfl", raw.get("cfl", 1.0), positive=True)
     if not CFL_RANGE[0] <= cfl <= CFL_RANGE[1]:
         raise SceneError(src, "cfl", f"must be in [{CFL_RANGE[0]:g}, {CFL_RANGE[1]:g}], got {cfl:g}")
+    exempt = _num(src, "cfl_exempt", raw.get("cfl_exempt", 0), integer=True)
+    if exempt < 0:
+        raise SceneError(src, "cfl_exempt", f"must be 0 or more (particles), got {exempt}")
     tol = _num(src, "pressure_tol", raw.get("pressure_tol", 1e-5), positive=True)
     if not 1e-12 <= tol < 1:
         raise SceneError(src, "pressure_tol", f"must be in [1e-12, 1), got {tol:g}")
-    params = Params(gravity=tuple(gravity), flip_ratio=flip, cfl=cfl, pressure_tol=tol, preconditioner=precond,
+    params = Params(gravity=tuple(gravity), flip_ratio=flip, cfl=cfl, cfl_exempt=exempt, pressure_tol=tol,
+                    preconditioner=precond,
                     particles_per_cell=ppc,
                     volume_correction=_bool(src, "volume_correction", raw.get("volume_correction", True)))
     substeps = substeps_per_frame(size, dx, fps, cfl, gravity)

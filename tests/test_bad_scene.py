@@ -20,6 +20,8 @@ CASES = {
     "fps tiny": (HEAD2.replace("fps = 30", "fps = 1e-9") + LIQ2, "fps"),
     "fps huge": (HEAD2.replace("fps = 30", "fps = 1e9") + LIQ2, "fps"),
     "cfl tiny": (HEAD2 + "cfl = 1e-9\n" + LIQ2, "cfl"),
+    "cfl_exempt negative": (HEAD2 + "cfl_exempt = -1\n" + LIQ2, "cfl_exempt"),
+    "cfl_exempt not whole": (HEAD2 + "cfl_exempt = 2.5\n" + LIQ2, "cfl_exempt"),
     "volume_correction not a bool": (HEAD2 + "volume_correction = \"yes\"\n" + LIQ2, "volume_correction"),
     "gravity huge": (HEAD2 + "gravity = [0.0, -1e30]\n" + LIQ2, "gravity"),
     "substeps": (HEAD2.replace("fps = 30", "fps = 1") + "cfl = 0.01\ngravity = [0.0, -900.0]\n" + LIQ2, "sub-steps"),

@@ -1,0 +1,87 @@
+"""Sub-steps set by all but the fastest few particles (``cfl_exempt``, sim/flip.py): which speed sets the
+sub-step, the exempt particles' sub-cycled advection against the exact answer, and a splashing jet."""
+import math
+
+import pytest
+import torch
+
+from sim.flip import MAX_SUBCYCLES, Params, _speed, advance_to, advect
+from sim.scene import parse_scene, seed_particles
+
+
+def test_the_k_fastest_particles_do_not_set_the_speed_down_to_a_third_of_the_fastest():
+    sc = parse_scene({"dim": 2, "size": [1.0, 1.0], "resolution": 16, "fps": 30, "frames": 2,
+                      "liquid": [{"box": {"min": [0.0, 0.0], "max": [1.0, 0.5]}}]}, "t")
+    model, s = sc.model(), seed_particles(sc)
+    v = torch.zeros_like(s.v)
+    v[:5, 0] = torch.tensor([9.0, -8.0, 7.0, 2.0, 1.5])       # speed is the largest |component|
+    v[5, 1] = 2.5
+    s.v = v
+    assert _speed(model, s) == 9.0                              # cfl_exempt 0: the fastest
+    model.params.cfl_exempt = 2
+    assert _speed(model, s) == 7.0                              # the third fastest
+    model.params.cfl_exempt = 3
+    assert _speed(model, s) == 3.0                              # 2.5, but not under 9 / MAX_SUBCYCLES
+    assert MAX_SUBCYCLES == 3
+    s.v[7, 0] = math.nan
+    assert not math.isfinite(_speed(model, s))                  # the caller's instability check still sees it
+
+
+def test_exempt_particles_advect_in_cycles_of_the_midpoint_rule_exactly():
+    """Solid-body rotation u = ω(−(y − c), x − c) is linear, so the MAC field's interpolation is exact: a
+    particle whose speed would carry it over 2 cells in dt moves as n = 3 midpoint steps of dt/3,
+    (I + hA + h²A²/2)³ about the centre; a slow one as one step of dt (float64, to rounding)."""
+    from sim.grid import Grid
+    from sim.flip import Model
+    from sim.solids import Solids
+
+    n, dx, omega = 32, 1.0 / 32, 4.0
+    grid = Grid((n, n), dx)
+    model = Model(grid, Solids([], grid.size), Params(gravity=(0.0, 0.0), cfl_exempt=1), torch.device("cpu"),
+                  torch.float64)
+    u = []
+    for a in range(2):
+        fc = grid.face_centers(a, "cpu", torch.float64)
+        u.append(omega * (-(fc[..., 1] - 0.5) if a == 0 else fc[..., 0] - 0.5))
+    x = torch.tensor([[0.5, 0.52], [0.5, 0.75]], dtype=torch.float64)    # 0.02 m and 0.25 m from the centre
+    dt = 2.2 * dx / (omega * 0.25)                                         # the far one: 2.2 cells
+    A = torch.tensor([[0.0, -omega], [omega, 0.0]], dtype=torch.float64)
+    I = torch.eye(2, dtype=torch.float64)
+
+    def midpoint(h):
+        return I + h * A + 0.5 * h * h * A @ A
+
+    x_new, _ = advect(model, u, x, torch.zeros_like(x), dt)
+    want_far = torch.linalg.matrix_power(midpoint(dt / 3), 3) @ (x[1] - 0.5) + 0.5
+    want_near = midpoint(dt) @ (x[0] - 0.5) + 0.5
+    assert torch.allclose(x_new[1], want_far, atol=1e-12) and torch.allclose(x_new[0], want_near, atol=1e-12)
+    # the sub-cycles are closer to the circle than one step of dt would be
+    r = lambda p: float((p - 0.5).norm())
+    one_step = midpoint(dt) @ (x[1] - 0.5) + 0.5
+    assert abs(r(x_new[1]) - 0.25) < abs(r(one_step) - 0.25) / 4
+
+
+def jet(**extra):
+    raw = {"dim": 2, "size": [1.0, 1.0], "resolution": 48, "fps": 30, "frames": 20, "gravity": [0.0, -9.81],
+           "solid": [{"box": {"min": [0.7, 0.0], "max": [0.75, 0.3]}}],
+           "source": [{"box": {"min": [0.45, 0.8], "max": [0.55, 0.85]}, "velocity": [0.0, -4.0]}]}
+    raw.update(extra)
+    return parse_scene(raw, "jet")
+
+
+def test_a_jet_splashing_on_the_floor_takes_fewer_sub_steps_and_stays_out_of_solids():
+    """A jet falls 0.8 m onto the floor, its splash thrown against a wall: with the 16 fastest particles
+    exempt it takes fewer sub-steps, no particle enters the solid or leaves the domain, and the same liquid
+    flows in (particle counts within 2 %)."""
+    runs = {}
+    for k in (0, 16):
+        sc = jet(cfl_exempt=k)
+        model, s = sc.model(), seed_particles(sc)
+        steps = 0
+        for i in range(1, 19):
+            s, infos = advance_to(s, model, i / sc.fps)
+            steps += len(infos)
+            assert float(model.solids.sdf(s.x).min()) > 0, (k, i)
+        runs[k] = (steps, s.x.shape[0])
+    assert runs[16][0] < 0.9 * runs[0][0], runs
+    assert runs[16][1] == pytest.approx(runs[0][1], rel=0.02), runs

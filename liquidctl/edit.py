@@ -184,8 +184,12 @@ class Frames:
         self.new.write_frame(k, x.cpu().numpy(), v.cpu().numpy(), **extra)
         self.replaced.add(k)
         st = self.new.manifest["stats"]
-        if k < len(st) and isinstance(st[k], dict):
-            st[k] = dict(stats) if stats is not None else dict(st[k], particles=int(x.shape[0]))
+        if stats is not None:
+            # a parent's list may stop short (a hand-made sequence): the frames between have no record
+            st.extend([None] * (k + 1 - len(st)))
+            st[k] = dict(stats)
+        elif k < len(st) and isinstance(st[k], dict):
+            st[k] = dict(st[k], particles=int(x.shape[0]))
 
     def write_warped(self, k: int, x: torch.Tensor) -> None:
         """Frame k's own particles moved to x (same order): its velocities and ids are kept."""

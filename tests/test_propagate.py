@@ -120,6 +120,26 @@ def test_resimulated_frames_record_their_own_stats(tank_seq, full_edit):
             mine[j]["pressure_iterations"] == [s.projection.iterations for s in infos], j
 
 
+def test_a_parent_whose_stats_stop_short_still_gets_the_resimulated_frames_records(tmp_path):
+    """liquidctl.edit.Frames: a frame re-simulated past the end of the parent's stats list (allowed for a
+    hand-made sequence) gets its own record there, the frames between none; a warped frame past it none."""
+    from liquidctl.edit import Frames
+    from sim.sequence import Sequence
+
+    x, v = np.zeros((3, 2), np.float32), np.zeros((3, 2), np.float32)
+    m = {"frames": 6, "scene": {"dim": 2}, "stats": [{"particles": 3}, {"particles": 3}]}
+    parent = Sequence.create(tmp_path / "p", m)
+    for k in range(6):
+        parent.write_frame(k, x, v)
+    new = Sequence.create(tmp_path / "n", dict(m, stats=[]))
+    frames = Frames(parent, new)
+    frames.write(1, torch.from_numpy(x), torch.from_numpy(v))              # warped: its parent's, kept current
+    frames.write(3, torch.from_numpy(x), torch.from_numpy(v))              # warped, past the list: none
+    own = {"seconds": 0.5, "substeps": 2, "pressure_iterations": [4, 5], "particles": 3}
+    frames.write(4, torch.from_numpy(x), torch.from_numpy(v), stats=own)
+    assert new.manifest["stats"] == [{"particles": 3}, {"particles": 3}, None, None, own]
+
+
 def test_two_edits_replay_identically_in_any_order(tank_seq, tmp_path):
     edits = [{"frame": 12, "kind": "drag", "from": [0.2, 0.38], "to": [0.22, 0.45], "params": {"window": 6}},
              {"frame": 20, "kind": "stroke", "target": "free_surface", "points": BUMP, "params": {"window": 6}}]

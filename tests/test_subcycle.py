@@ -85,3 +85,38 @@ def test_a_jet_splashing_on_the_floor_takes_fewer_sub_steps_and_stays_out_of_sol
         runs[k] = (steps, s.x.shape[0])
     assert runs[16][0] < 0.9 * runs[0][0], runs
     assert runs[16][1] == pytest.approx(runs[0][1], rel=0.02), runs
+
+
+def test_sub_cycled_steps_on_the_window_are_the_whole_grid_s(monkeypatch):
+    """The sub-cycles stay inside the window's wider margin: the frames of the splashing jet with the window
+    (a third of the grid) and without are the same arrays (frames 6–8, as the jet lands, where some
+    particles are sub-cycled)."""
+    import contextlib
+
+    import sim.flip as flip
+    from sim import window
+
+    cycled = []
+    original = flip._subcycle
+
+    def counting(model, u, x, u_at_x, x_new, dt, origin):
+        cycled.append(int((u_at_x.abs().amax(1) * dt > model.params.cfl * model.grid.dx).sum()))
+        original(model, u, x, u_at_x, x_new, dt, origin)
+
+    monkeypatch.setattr(flip, "_subcycle", counting)
+    sc = jet(cfl_exempt=16, size=[2.0, 1.0], resolution=96)          # room beside it for a window
+    model, s0 = sc.model(), seed_particles(sc)
+    s0, _ = advance_to(s0, model, 5 / sc.fps)
+    p = model.params
+    assert window.liquid_window(model.grid, s0.x, window.margin_cells(flip._layers(p), flip._reach(p))) is not None
+    runs = []
+    for off in (False, True):
+        s, frames = s0, []
+        with window.disabled() if off else contextlib.nullcontext():
+            for i in range(6, 9):
+                s, _ = advance_to(s, model, i / sc.fps)
+                frames.append(s)
+        runs.append(frames)
+    assert sum(cycled) > 0
+    for a, b in zip(*runs):
+        assert torch.equal(a.x, b.x) and torch.equal(a.v, b.v) and torch.equal(a.id, b.id)

@@ -1,12 +1,13 @@
 """Solid CSG benchmark: the compiled CSG program (sim/native.cpp's ``csg``) against the eager torch trees,
 timed in the same run.
 
-``Solids.sdf`` (obstacles and walls) of each built-in scene with solids, at random points of its domain:
+``Solids.sdf`` (obstacles and walls) of each built-in scene with solids, at uniform random points of its
+domain, in three sizes:
 
-- ``jet``: 9 × 400 points in float64, about one ramp-jet query of an edit's Jacobian (the solve asks
-  thousands of these, where each eager op's fixed cost is the time);
+- ``jet``: 9 × 400 points in float64, the size of one ramp-jet query of an edit's Jacobian (the solve
+  asks thousands of these, where each eager op's fixed cost is the time);
 - ``design``: 25,000 points in float64;
-- ``particles``: 300,000 points in float32, the particles near the solids in a push-out.
+- ``particles``: 300,000 points in float32, about the candidates of a push-out at the paper's grids.
 
 Each case: the median of ``--repeat`` timings of each path, their ratio, and the largest difference of
 the two (rounding). Writes bench/results/csg.json. Usage: python bench/csg_bench.py [--repeat 7]

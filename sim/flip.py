@@ -294,8 +294,14 @@ def advect(model: Model, u: list[torch.Tensor], x: torch.Tensor, v: torch.Tensor
 def _subcycle(model: Model, u: list[torch.Tensor], x: torch.Tensor, u_at_x: torch.Tensor, x_new: torch.Tensor,
               dt: float, origin) -> None:
     """Advect again the particles x (N, d) m whose grid velocity u_at_x (N, d) m/s would carry them more
-    than ``cfl`` cells in ``dt`` (those :func:`_speed` exempted): n = 2 … MAX_SUBCYCLES midpoint cycles of
-    dt/n each through the same field u, each ending out of the solids, written into x_new in place."""
+    than ``cfl`` cells in ``dt`` (with :func:`_speed`'s exemption the sub-step may be longer than the
+    fastest particle's ``cfl`` cells): n = 2 … MAX_SUBCYCLES midpoint cycles of dt/n each through the
+    same field u, each ending out of the solids at the sub-step's end pose (the model advect is given),
+    written into x_new in place. Few particles need them: an exempt particle's own FLIP velocity is
+    mostly faster than the grid's at it, which is what advects it. The field is extrapolated
+    ``extrapolate_layers`` faces along each axis past the fluid, so a particle whose later cycles
+    reach farther (leaving a liquid's corner diagonally) reads a slower field there and lags: it is
+    never carried faster than the flow it left (tests/test_subcycle.py)."""
     grid, p = model.grid, model.params
     n = (u_at_x.abs().amax(1) * (dt / (p.cfl * grid.dx))).ceil_().clamp_(1, MAX_SUBCYCLES)
     for cycles in range(2, MAX_SUBCYCLES + 1):
@@ -340,7 +346,7 @@ def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) ->
     if all(getattr(f, "takes_window", False) for f in forces):
         # a hook's alignment (the high-res guide's scale) is also how far its filter reads past a face
         extra = max((getattr(f, "window_align", 0) for f in forces), default=0)
-        win = liquid_window(model.grid, state.x, margin_cells(_layers(p), _reach(p)) + extra,
+        win = liquid_window(model.grid, state.x, margin_cells(p.extrapolate_layers, _reach(p)) + extra,
                             math.lcm(ALIGN, extra or 1))
     if win is None:
         grid, origin, box = model.grid, None, None
@@ -384,7 +390,7 @@ def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) ->
     # three is hundreds of MB)
     stacks = [torch.stack([ua, ua - uo] + ([disp[a]] if disp is not None else []))
               for a, (ua, uo) in enumerate(zip(u, u_old))]
-    fields = extrapolate_faces(stacks, _faces_touching(fluid), _layers(p))
+    fields = extrapolate_faces(stacks, _faces_touching(fluid), p.extrapolate_layers)
     if disp is not None:                           # never push a particle through a wall or into a solid
         for f, c in zip(fields, closed):
             f[2].masked_fill_(c, 0.0)
@@ -448,10 +454,6 @@ def _reach(p: Params) -> float:
     """The most cells a particle moves in a sub-step: ``cfl``, or MAX_SUBCYCLES × it for exempt ones."""
     return p.cfl * (MAX_SUBCYCLES if p.cfl_exempt else 1)
 
-
-def _layers(p: Params) -> int:
-    """Layers the velocity is extrapolated past the fluid: enough for the midpoints of :func:`_reach`."""
-    return max(p.extrapolate_layers, math.ceil(_reach(p)))
 
 
 def cfl_dt(model: Model, vmax: float, remaining: float) -> float:

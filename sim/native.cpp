@@ -1079,7 +1079,7 @@ enum CsgOp : int64_t {
   kUnpose = 9,       // pops the body coordinates
   kField = 10,       // pushes fields[count][p], a value given per point
 };
-constexpr int kCsgStack = 64;
+constexpr int kCsgStack = 64;        // sim/solids.py combines as it goes: the depth is the tree's height
 constexpr int kCsgPoses = 4;
 
 // The R-function of §6 on a and b: (a + b -+ sqrt((a + b)^2 - 2(1 + alpha)ab)) / (1 + alpha), union -, intersection +.
@@ -1096,19 +1096,33 @@ template <typename T>
 inline T box_distance(const T* q, int n) {
   T outside = T(0), largest = q[0];
   for (int i = 0; i < n; ++i) {
-    const T c = q[i] > T(0) ? q[i] : T(0);
+    const T c = q[i] < T(0) ? T(0) : q[i];      // a NaN stays NaN, as in the eager clamp
     outside += c * c;
     if (q[i] > largest) largest = q[i];
   }
   return std::sqrt(outside) + (largest < T(0) ? largest : T(0));
 }
 
-// The number of values a program leaves; throws if it would underflow or overflow its stacks.
+// The parameters op ``code`` reads in d dimensions.
+int64_t csg_params(int64_t code, int64_t d) {
+  switch (code) {
+    case kBox: case kHalfspace: return 2 * d;
+    case kSphere: return d + 1;
+    case kCylinder: return d + 3;
+    case kWalls: return d;
+    case kUnion: case kIntersection: case kDifference: return 2;
+    case kPose: return d * d + 2 * d;
+    default: return 0;
+  }
+}
+
+// The number of values a program leaves; throws if it would read past its parameters or its fields, or
+// underflow or overflow its stacks.
 int64_t csg_check(const int64_t* ops, int64_t K, int64_t n_params, int64_t n_fields, int64_t d) {
   int64_t depth = 0, poses = 0;
   for (int64_t k = 0; k < K; ++k) {
     const int64_t code = ops[3 * k], off = ops[3 * k + 1], count = ops[3 * k + 2];
-    TORCH_CHECK(off >= 0 && off <= n_params, "csg: parameter offset out of range");
+    TORCH_CHECK(off >= 0 && off + csg_params(code, d) <= n_params, "csg: op ", k, " reads past the parameters");
     switch (code) {
       case kBox: case kSphere: case kCylinder: case kHalfspace: case kWalls:
         if (code == kCylinder) TORCH_CHECK(count >= 0 && count < d, "csg: cylinder axis");
@@ -1231,8 +1245,8 @@ torch::Tensor csg(torch::Tensor x, torch::Tensor ops, torch::Tensor params, torc
   params = params.to(x.scalar_type()).contiguous();
   fields = fields.to(x.scalar_type()).contiguous();
   const int64_t N = x.size(0);
-  TORCH_CHECK(fields.numel() == 0 || (fields.dim() == 2 && fields.size(1) == N), "csg: fields must be (F, N)");
-  const int64_t n_fields = fields.numel() ? fields.size(0) : 0;
+  TORCH_CHECK(fields.dim() == 2 && fields.size(1) == N, "csg: fields must be (F, N)");
+  const int64_t n_fields = fields.size(0);
   const int64_t n_out = csg_check(ops.data_ptr<int64_t>(), ops.size(0), params.numel(), n_fields, d);
   auto out = torch::empty({n_out, N}, x.options());
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "csg", [&] {
@@ -1240,7 +1254,7 @@ torch::Tensor csg(torch::Tensor x, torch::Tensor ops, torch::Tensor params, torc
     with_dim(d, [&](auto dim) {
       constexpr int D = decltype(dim)::value;
       csg_kernel<T, D>(x.data_ptr<T>(), N, ops.data_ptr<int64_t>(), ops.size(0), params.data_ptr<T>(),
-                       n_fields ? fields.data_ptr<T>() : nullptr, out.data_ptr<T>());
+                       fields.numel() ? fields.data_ptr<T>() : nullptr, out.data_ptr<T>());
     });
   });
   return out;

@@ -79,10 +79,12 @@ class Program:
             return self.op(HALFSPACE, [v / norm for v in p["normal"]] + list(p["point"]))
         if s.kind not in OPERATORS:
             raise ValueError(f"unknown shape kind {s.kind!r}")
-        for ch in s.children:
-            self.shape(ch, alpha)
+        # each child combined as it comes (the eager fold's order), so the stack holds the tree's height
         code = {"union": UNION, "intersection": INTERSECTION, "difference": DIFFERENCE}[s.kind]
-        return self.combine(code, len(s.children), alpha)
+        self.shape(s.children[0], alpha)
+        for ch in s.children[1:]:
+            self.shape(ch, alpha).combine(code, 2, alpha)
+        return self
 
     def tensors(self, dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
         key = (dtype, torch.device(device))
@@ -100,11 +102,11 @@ class Program:
 class Shape:
     """A CSG node: ``kind`` is a primitive or an operator, ``params`` its data.
 
-    :meth:`sdf` evaluates a tree compiled once per dtype, device and alpha
-    (constants as tensors, sibling boxes in one batched evaluation): the
-    solids are queried thousands of times per edit on a few hundred points,
-    where each torch op's fixed cost, not the arithmetic, is the time. The
-    tree and its params are not to be changed after the first query.
+    :meth:`sdf` evaluates the tree as a compiled :class:`Program` where :func:`sim.native.usable`
+    allows (CPU, no autograd), else as eager torch closures compiled once per dtype, device and
+    alpha (constants as tensors, sibling boxes in one batched evaluation): the solids are queried
+    thousands of times per edit on a few hundred points, where each torch op's fixed cost, not the
+    arithmetic, is the time. The tree and its params are not to be changed after the first query.
     """
 
     kind: str
@@ -316,13 +318,15 @@ class Solids:
         if what in ("obstacles", "all"):
             for i in range(len(self.shapes)):
                 self._append_shape(prog, i, d)
-            prog.combine(UNION, len(self.shapes), self.alpha)
+                if i:
+                    prog.combine(UNION, 2, self.alpha)
         elif what[0] == "shape":
             self._append_shape(prog, what[1], d)
         else:
             for i in range(what[1]):
                 prog.op(FIELD, count=i)
-            prog.combine(UNION, what[1], self.alpha)
+                if i:
+                    prog.combine(UNION, 2, self.alpha)
         if what == "all" or (what[0] == "fields" and what[2]):
             prog.op(WALLS, self.size).combine(UNION, 2, self.alpha)
         self._programs[what] = prog
@@ -355,7 +359,7 @@ class Solids:
         if not fields:
             out = torch.full(x.shape[:1], float("inf"), dtype=x.dtype, device=x.device)
             return self.walls_sdf(x) if walls else out
-        if native.usable(x):
+        if native.usable(x, *fields):
             return self._program(("fields", len(fields), walls))(x, torch.stack(fields))[0]
         out = fields[0]
         for f in fields[1:]:

@@ -244,3 +244,27 @@ def test_compiled_csg_folds_given_fields_as_the_whole_program_bit_for_bit_and_re
     bad = Program().op(BOX, [0.5] * 6).combine(UNION, 2, 0.6)
     with pytest.raises(RuntimeError, match="stack"):
         bad(x)
+    with pytest.raises(RuntimeError, match="past the parameters"):
+        Program().op(BOX, [0.5] * 4)(x)                         # a 2D box's parameters for 3D points
+    assert solids._union(x[:0], [f[:0] for f in fields]).shape == (0,)
+
+
+def test_compiled_csg_takes_wide_trees_and_many_obstacles_and_keeps_nan():
+    """A union of 100 boxes and 70 obstacles (each combined as it comes, so the stack holds the tree's
+    height) agree with the eager trees; a point that is not finite reads NaN on both paths."""
+    from sim import native
+
+    if native.module() is None:
+        pytest.skip("no compiled kernels on this machine")
+    torch.manual_seed(7)
+    boxes = [Shape("box", {"min": [0.01 * k, 0.1, 0.2], "max": [0.01 * k + 0.05, 0.3, 0.4]}) for k in range(100)]
+    wide = Solids([Shape("union", {}, boxes)] + boxes[:69], [1.0, 1.0, 1.0])
+    x = torch.rand(500, 3, dtype=torch.float64)
+    x[0, 1] = math.nan
+    with native.disabled():
+        want = wide.sdf(x)
+    got = wide.sdf(x)
+    assert torch.isnan(got[0]) and torch.isnan(want[0])
+    # relative: the R-union of a hundred overlapping boxes reaches -4e7 m deep inside (each fold scales
+    # a negative pair by up to 1.81, Shape.lipschitz)
+    assert ((got[1:] - want[1:]).abs() <= 1e-12 * want[1:].abs().clamp_min(1)).all()

@@ -73,7 +73,8 @@ def test_carry_moves_the_source_particles_at_its_velocity_and_leaves_the_others_
     x, v = carry(model.at(0.0), x_old, x_adv, v_adv, dt)
     want_x[0] = x_old[0] + dt * torch.tensor([0.5, -1.0])       # inside, moved at the source's velocity
     want_v[0] = torch.tensor([0.5, -1.0])
-    # the second is inside too, but x + v·dt lands in the solid at x ≥ 0.31: advected as it was
+    # the second is inside too, but x + v·dt = 0.309 lands within the margin of the solid at x ≥ 0.31:
+    # advected as it was
     assert x is x_adv and v is v_adv and torch.equal(x, want_x) and torch.equal(v, want_v)
 
 

@@ -108,7 +108,7 @@ def test_sub_cycled_steps_on_the_window_are_the_whole_grid_s(monkeypatch):
     model, s0 = sc.model(), seed_particles(sc)
     s0, _ = advance_to(s0, model, 5 / sc.fps)
     p = model.params
-    assert window.liquid_window(model.grid, s0.x, window.margin_cells(flip._layers(p), flip._reach(p))) is not None
+    assert window.liquid_window(model.grid, s0.x, window.margin_cells(p.extrapolate_layers, flip._reach(p))) is not None
     runs = []
     for off in (False, True):
         s, frames = s0, []
@@ -120,3 +120,35 @@ def test_sub_cycled_steps_on_the_window_are_the_whole_grid_s(monkeypatch):
     assert sum(cycled) > 0
     for a, b in zip(*runs):
         assert torch.equal(a.x, b.x) and torch.equal(a.v, b.v) and torch.equal(a.id, b.id)
+
+
+def test_a_sub_cycled_particle_reads_the_extrapolated_field_and_lags_where_it_ends():
+    """A uniform flow c in a block of fluid cells, extrapolated as a sub-step does: a particle leaving the
+    block straight out along x at 2.9 cells in dt (three cycles) ends exactly dt·c on; one leaving its
+    corner diagonally at (2.9, 2.9) cells reads the slower field past the three layers' reach in its
+    last cycles and lags behind the flow, never past it."""
+    import sim.flip as flip
+    from sim.extrapolate import extrapolate_faces
+    from sim.grid import Grid
+    from sim.flip import Model
+    from sim.solids import Solids
+
+    n, dx, c = 32, 1.0 / 32, 2.0
+    grid = Grid((n, n), dx)
+    model = Model(grid, Solids([], grid.size), Params(gravity=(0.0, 0.0), cfl_exempt=1), torch.device("cpu"),
+                  torch.float64)
+    fluid = torch.zeros(n, n, dtype=torch.bool)
+    fluid[8:16, 8:16] = True
+    touching = flip._faces_touching(fluid)
+    dt = 2.9 * dx / c
+    for direction, start in (((1.0, 0.0), (15.9, 12.0)), ((1.0, 1.0), (15.9, 15.9))):
+        u = [torch.where(t, torch.full(t.shape, c * direction[a], dtype=torch.float64), torch.zeros(t.shape, dtype=torch.float64))
+             for a, t in enumerate(touching)]
+        u = extrapolate_faces(u, touching, model.params.extrapolate_layers)
+        x = torch.tensor([start], dtype=torch.float64) * dx
+        moved = (advect(model, u, x, torch.zeros_like(x), dt)[0] - x) / dx                # cells
+        want = torch.tensor([direction], dtype=torch.float64) * 2.9
+        if direction[1] == 0.0:
+            assert torch.allclose(moved, want, atol=1e-9), moved
+        else:
+            assert torch.allclose(moved[0, 0], moved[0, 1]) and 1.0 < float(moved[0, 0]) < 2.9, moved

@@ -57,8 +57,9 @@ class Params:
     pressure_max_iter: int = 500
     preconditioner: str = "mg"
     extrapolate_layers: int = 3   # past the fluid after projection: cfl + 2 covers the RK2 midpoints
-    # the fastest particles, at most this many, that do not set the sub-step (0: every particle does); each
-    # is advected in up to MAX_SUBCYCLES RK2 cycles of the sub-step's field instead (:func:`_speed`, :func:`advect`)
+    # the fastest particles, at most this many, that do not set the sub-step (0: every particle does); a
+    # particle the sub-step's field carries more than cfl cells is advected in up to MAX_SUBCYCLES midpoint
+    # cycles of it instead (:func:`_speed`, :func:`_subcycle`)
     cfl_exempt: int = 0
     # volume correction (sim/density.py): push over-dense particles apart so the liquid keeps its volume
     volume_correction: bool = True
@@ -431,8 +432,8 @@ def _faces_touching(fluid: torch.Tensor) -> list[torch.Tensor]:
 
 def _speed(model: Model, state: State) -> float:
     """The fastest thing a sub-step must follow (m/s): the particles, and moving solids and active sources.
-    With ``Params.cfl_exempt`` = k the k fastest particles are left out, down to a 1/MAX_SUBCYCLES of the
-    fastest (a splash throws a few dozen particles at two or three times the flow's speed, and they
+    With ``Params.cfl_exempt`` = k the k fastest particles are left out, but the speed is never under
+    1/MAX_SUBCYCLES of the fastest (a splash throws a few dozen particles at two or three times the flow's speed, and they
     would set every sub-step: :func:`advect` sub-cycles them). Not finite when any velocity is not."""
     v = state.v
     vmax = float(v.abs().max()) if v.numel() else 0.0
@@ -453,7 +454,6 @@ MAX_SUBCYCLES = 3
 def _reach(p: Params) -> float:
     """The most cells a particle moves in a sub-step: ``cfl``, or MAX_SUBCYCLES × it for exempt ones."""
     return p.cfl * (MAX_SUBCYCLES if p.cfl_exempt else 1)
-
 
 
 def cfl_dt(model: Model, vmax: float, remaining: float) -> float:

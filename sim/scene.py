@@ -259,8 +259,8 @@ def parse_source(src: str, name: str, node, dim: int, alpha: float, seed: int, i
 
 
 KNOWN_KEYS = {"dim", "size", "dx", "resolution", "fps", "frames", "gravity", "flip_ratio", "particles_per_cell",
-              "liquid", "solid", "source", "sink", "cfl", "cfl_exempt", "pressure_tol", "alpha", "seed", "name", "preconditioner",
-              "volume_correction"}
+              "liquid", "solid", "source", "sink", "cfl", "cfl_exempt", "pressure_tol", "alpha", "seed", "name",
+              "preconditioner", "volume_correction"}
 
 
 def parse_scene(raw: dict, source: str) -> Scene:
@@ -318,8 +318,7 @@ def parse_scene(raw: dict, source: str) -> Scene:
     if not 1e-12 <= tol < 1:
         raise SceneError(src, "pressure_tol", f"must be in [1e-12, 1), got {tol:g}")
     params = Params(gravity=tuple(gravity), flip_ratio=flip, cfl=cfl, cfl_exempt=exempt, pressure_tol=tol,
-                    preconditioner=precond,
-                    particles_per_cell=ppc,
+                    preconditioner=precond, particles_per_cell=ppc,
                     volume_correction=_bool(src, "volume_correction", raw.get("volume_correction", True)))
     substeps = substeps_per_frame(size, dx, fps, cfl, gravity)
     if substeps > MAX_SUBSTEPS:

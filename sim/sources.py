@@ -228,8 +228,7 @@ def carry(model, x_old: torch.Tensor, x: torch.Tensor, v: torch.Tensor, dt: floa
     ``x`` (N, d) (which near the region's edges blends the flow outside it), unless that would put
     them in a solid or out of the domain. Keeping them on the moving bins is what makes the inflow
     exactly the seeding's density (see :func:`emit`). ``x`` and ``v`` are the caller's own and are
-    written in place (the source's particles only: at the paper's waterfall two N×d selects a sub-step
-    were most of this). Returns ``(x, v)``."""
+    written in place, at the source's particles only (not two N×d selects a sub-step). Returns ``(x, v)``."""
     for src in model.sources:
         if not src.active(model.t):
             continue

@@ -316,7 +316,7 @@ def _subcycle(model: Model, u: list[torch.Tensor], x: torch.Tensor, u_at_x: torc
             if c:
                 ui = g2p(grid, u, xi, origin)
             xe = torch.add(xi, g2p(grid, u, torch.add(xi, ui, alpha=0.5 * h), origin), alpha=h)
-            if model.solids.shapes:                   # a thin solid is not crossed between two cycles
+            if model.solids.shapes:                   # each cycle out of the solids, as a sub-step's end
                 xe, _ = model.solids.push_out(xe, vi, xi, model.margin, 0.5 * grid.dx, in_place=True)
             xi = xe
         x_new[at] = xi

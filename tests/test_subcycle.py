@@ -152,3 +152,25 @@ def test_a_sub_cycled_particle_reads_the_extrapolated_field_and_lags_where_it_en
             assert torch.allclose(moved, want, atol=1e-9), moved
         else:
             assert torch.allclose(moved[0, 0], moved[0, 1]) and 1.0 < float(moved[0, 0]) < 2.9, moved
+
+
+def test_sub_cycles_end_out_of_the_solids_each_so_a_fast_particle_does_not_tunnel_through_a_plate():
+    """A uniform flow c along x carries a particle 2.9 cells in dt towards a plate two cells thick. In one
+    step it would end 0.6 cells short of the plate's far face and the push-out would take it there, through
+    the plate; in three cycles, each pushed out, it stays on the near side."""
+    from sim.grid import Grid
+    from sim.flip import Model
+    from sim.solids import Shape, Solids
+
+    n, dx, c = 32, 1.0 / 32, 2.0
+    grid = Grid((n, n), dx)
+    plate = Shape("box", {"min": [0.55, 0.0], "max": [0.55 + 2 * dx, 1.0]})
+    x = torch.tensor([[0.5, 0.5]], dtype=torch.float64)
+    dt = 2.9 * dx / c
+    u = [torch.full(grid.face_shape(0), c, dtype=torch.float64), torch.zeros(grid.face_shape(1), dtype=torch.float64)]
+    ends = {}
+    for k in (0, 1):
+        model = Model(grid, Solids([plate], grid.size), Params(gravity=(0.0, 0.0), cfl_exempt=k), torch.device("cpu"),
+                      torch.float64)
+        ends[k] = float(advect(model, u, x, torch.zeros_like(x), dt)[0][0, 0])
+    assert ends[0] > 0.55 + 2 * dx and ends[1] < 0.55, ends

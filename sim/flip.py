@@ -435,11 +435,11 @@ def _speed(model: Model, state: State) -> float:
     With ``Params.cfl_exempt`` = k the k fastest particles are left out, but the speed is never under
     1/MAX_SUBCYCLES of the fastest (a splash throws a few dozen particles at two or three times the flow's speed, and they
     would set every sub-step: :func:`advect` sub-cycles them). Not finite when any velocity is not."""
-    v = state.v
-    vmax = float(v.abs().max()) if v.numel() else 0.0
+    speeds = state.v.abs().amax(1) if state.v.numel() else None
+    vmax = float(speeds.max()) if speeds is not None else 0.0
     k = model.params.cfl_exempt
-    if k and v.shape[0] > k and math.isfinite(vmax):
-        kth = float(torch.topk(v.abs().amax(1), k + 1).values[-1])
+    if k and speeds is not None and speeds.shape[0] > k and math.isfinite(vmax):
+        kth = float(torch.topk(speeds, k + 1).values[-1])
         vmax = max(kth, vmax / MAX_SUBCYCLES)
     if model.time_dependent:      # a moving solid or a source's inflow must not cross a cell in a sub-step either
         posed = model.at(state.t)

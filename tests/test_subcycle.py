@@ -91,10 +91,9 @@ def test_sub_cycled_steps_on_the_window_are_the_whole_grid_s(monkeypatch):
     """The sub-cycles stay inside the window's wider margin: the frames of the splashing jet with the window
     (a third of the grid) and without are the same arrays (frames 6–8, as the jet lands, where some
     particles are sub-cycled)."""
-    import contextlib
-
     import sim.flip as flip
     from sim import window
+    from test_window import with_and_without_window
 
     cycled = []
     original = flip._subcycle
@@ -109,14 +108,7 @@ def test_sub_cycled_steps_on_the_window_are_the_whole_grid_s(monkeypatch):
     s0, _ = advance_to(s0, model, 5 / sc.fps)
     p = model.params
     assert window.liquid_window(model.grid, s0.x, window.margin_cells(p.extrapolate_layers, flip._reach(p))) is not None
-    runs = []
-    for off in (False, True):
-        s, frames = s0, []
-        with window.disabled() if off else contextlib.nullcontext():
-            for i in range(6, 9):
-                s, _ = advance_to(s, model, i / sc.fps)
-                frames.append(s)
-        runs.append(frames)
+    runs = with_and_without_window(model, s0, [i / sc.fps for i in range(6, 9)])
     assert sum(cycled) > 0
     for a, b in zip(*runs):
         assert torch.equal(a.x, b.x) and torch.equal(a.v, b.v) and torch.equal(a.id, b.id)

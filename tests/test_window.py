@@ -42,6 +42,19 @@ def test_window_is_the_particles_cells_and_margin_aligned_and_clamped():
     assert margin_cells(3, 1.0) == 9 and margin_cells(3, 1.5) == 11
 
 
+def with_and_without_window(model, s0, times):
+    """The states at ``times`` (s) advanced from s0 with the liquid's window and on the whole grid."""
+    runs = []
+    for off in (False, True):
+        s, frames = s0, []
+        with window.disabled() if off else contextlib.nullcontext():
+            for t in times:
+                s, _ = advance_to(s, model, t)
+                frames.append(s)
+        runs.append(frames)
+    return runs
+
+
 @pytest.mark.parametrize("name", ["dam3d", "waterfall", "moving"])
 def test_sub_steps_on_the_window_are_the_whole_grid_s(name):
     """Frames with the window and without are the same arrays: no boundary, no source, no sink, no
@@ -51,14 +64,7 @@ def test_sub_steps_on_the_window_are_the_whole_grid_s(name):
     s0 = seed_particles(sc)
     w = liquid_window(model.grid, s0.x, margin_cells(3, sc.params.cfl))
     assert w is not None and (name == "dam3d" or max(w.lo) > 0)       # the window's origin shifted too
-    runs = []
-    for off in (False, True):
-        s, frames = s0, []
-        with window.disabled() if off else contextlib.nullcontext():
-            for i in range(1, 4):
-                s, _ = advance_to(s, model, i / sc.fps)
-                frames.append(s)
-        runs.append(frames)
+    runs = with_and_without_window(model, s0, [i / sc.fps for i in range(1, 4)])
     for a, b in zip(*runs):
         assert torch.equal(a.x, b.x) and torch.equal(a.v, b.v)
         assert (a.id is None and b.id is None) or torch.equal(a.id, b.id)

@@ -19,9 +19,14 @@ median over ``--repeat``, each checked bit for bit against its baseline:
   8-cell band (an edit's target level set, every guided frame), on the particles' box;
   ``band_whole``, the baseline: the particle level set and its redistancing on every cell.
 
+- ``extrapolate_native`` (session 28): ``sim.extrapolate.extrapolate_faces`` as the sub-step calls it
+  after the projection, in place on (3, *face shape) stacks of the seeded liquid's transferred
+  velocity, 3 layers, on the compiled kernel; ``extrapolate_eager``, the baseline: the torch path
+  (``sim.native.disabled``), which copies the stacks and tests every face every layer.
+
 (Tried and not kept: the velocity extrapolation on the valid faces' reach only, 723 against 743 ms
 at the paper's waterfall grid: its cost is allocating and writing the whole face grids, which a crop
-does as well.)
+does as well. Session 28's kernel writes them in place instead.)
 
 Writes bench/results/large_grid.json. Usage: python bench/large_grid_bench.py [--scene waterfall]
 [--resolution R] [--repeat 3] [--threads 2]; no ``--resolution``: the scene's own (the paper's) grid.
@@ -39,13 +44,15 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pose_bench import _ms, scene_args, write_result  # noqa: E402
-from sim import window  # noqa: E402
+from sim import native, window  # noqa: E402
+from sim.extrapolate import extrapolate_faces  # noqa: E402
 from sim.flip import _speed, cfl_dt, step  # noqa: E402
 from sim.sources import emit  # noqa: E402
 from sim.levelset import band_levelset, fill_enclosed_air, redistance, particle_levelset  # noqa: E402
 from sim.pressure import _inner_weights, face_weights  # noqa: E402
 from sim.scene import seed_particles  # noqa: E402
 from sim.solids import Solids  # noqa: E402
+from sim.transfer import p2g  # noqa: E402
 
 
 def afresh(model, t: float):
@@ -123,6 +130,18 @@ def main(argv=None) -> dict:
         times["band_whole"].append(ms)
         if not torch.equal(banded, whole):
             raise SystemExit("the banded level set on the particles' box differs from the whole grid's")
+    u, wsum = p2g(model.grid, x, torch.cos(7 * x))        # a velocity that varies across the liquid
+    valid = [w > 0 for w in wsum]
+    times["extrapolate_native"], times["extrapolate_eager"] = [], []
+    for _ in range(args.repeat):
+        stacks = [torch.stack([ua, 2 * ua, -ua]) for ua in u]
+        ms, fast = _ms(lambda: extrapolate_faces(stacks, valid, 3, in_place=True))
+        times["extrapolate_native"].append(ms)
+        with native.disabled():
+            ms, ref = _ms(lambda: extrapolate_faces([torch.stack([ua, 2 * ua, -ua]) for ua in u], valid, 3))
+        times["extrapolate_eager"].append(ms)
+        if not all(torch.equal(a, b) for a, b in zip(fast, ref)):
+            raise SystemExit("the compiled extrapolation differs from the eager one")
     med = {k: statistics.median(v) for k, v in times.items()}
     result = {"scene": args.scene, "grid": list(scene.shape), "cells": int(fluid.numel()),
               "fluid_cells": int(fluid.sum()), "particles": len(x), "threads": args.threads,
@@ -131,7 +150,8 @@ def main(argv=None) -> dict:
               "weights_whole_over_box": med["weights_whole"] / med["weights_box"],
               "window": None if win is None else {"lo": list(win.lo), "hi": list(win.hi)},
               "step_whole_over_window": med["step_whole"] / med["step_window"] if win is not None else None,
-              "band_whole_over_box": med["band_whole"] / med["band_box"]}
+              "band_whole_over_box": med["band_whole"] / med["band_box"],
+              "extrapolate_eager_over_native": med["extrapolate_eager"] / med["extrapolate_native"]}
     print(f"{args.scene} {'x'.join(map(str, scene.shape))}: a pose {med['pose_kept']:.0f} ms with its static parts "
           f"kept, {med['pose_afresh']:.0f} ms afresh ({result['pose_afresh_over_kept']:.1f}x), bit for bit the same")
     print(f"face weights of {result['fluid_cells']} fluid cells: {med['weights_box']:.0f} ms on their box, "
@@ -146,6 +166,9 @@ def main(argv=None) -> dict:
               "bit for bit the same")
     print(f"an 8-cell band level set: {med['band_box']:.0f} ms on the particles' box, {med['band_whole']:.0f} ms on "
           f"the whole grid ({result['band_whole_over_box']:.1f}x), bit for bit the same")
+    print(f"the sub-step's 3-layer extrapolation of 3 face stacks: {med['extrapolate_native']:.0f} ms compiled, in "
+          f"place, {med['extrapolate_eager']:.0f} ms eager ({result['extrapolate_eager_over_native']:.1f}x), bit for "
+          "bit the same")
     return write_result(args.out, result)
 
 

@@ -222,7 +222,7 @@ class Guide:
             x, v = self._particles(j)
             g, d = self.coarse.grid, self.coarse.grid.dim
             u, wsum = p2g(g, x, v)
-            u = apply_boundaries(self.coarse, extrapolate_faces(u, [w > 0 for w in wsum], 2))
+            u = apply_boundaries(self.coarse, extrapolate_faces(u, [w > 0 for w in wsum], 2, in_place=True))
             phi = self.coarse_distance(x)
             phi_faces = [interpolate(phi, self.face_points[a], g.dx, [0.5] * d).view(self.fine.grid.face_shape(a))
                          for a in range(d)]

@@ -23,7 +23,7 @@ def fade(t: float, slope: float) -> float:
 def fluid_velocity(model: Model, x: torch.Tensor, v: torch.Tensor) -> list[torch.Tensor]:
     """A frame's grid velocity (faces, m/s), extrapolated to the whole domain (§5.1)."""
     u, w = p2g(model.grid, x, v)
-    return extrapolate_faces(u, [wa > 0 for wa in w], layers=None)
+    return extrapolate_faces(u, [wa > 0 for wa in w], layers=None, in_place=True)
 
 
 def advect_centres(model: Model, theta: torch.Tensor, x: torch.Tensor, v: torch.Tensor, frame_dt: float,

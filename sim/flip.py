@@ -358,7 +358,7 @@ def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) ->
     # p2g builds and drops one face stencil at a time: holding all d through the step kept 16 N×3 float32
     # tensors live in 3D (issue 12; the transfer is bit for bit the same, tests/test_sim_bench.py)
     u, wsum = p2g(grid, state.x, state.v, origin=origin)
-    u = extrapolate_faces(u, [w > 0 for w in wsum], 2)          # faces next to fluid that no particle reached
+    u = extrapolate_faces(u, [w > 0 for w in wsum], 2, in_place=True)  # faces next to fluid that no particle reached
     u_old = [ua.clone() for ua in u]
     # every hook sees the velocity transferred from the particles at the sub-step's start, so a hook
     # that compares it with a target at that time is not thrown off by the other forces' increments
@@ -391,7 +391,7 @@ def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) ->
     # three is hundreds of MB)
     stacks = [torch.stack([ua, ua - uo] + ([disp[a]] if disp is not None else []))
               for a, (ua, uo) in enumerate(zip(u, u_old))]
-    fields = extrapolate_faces(stacks, _faces_touching(fluid), p.extrapolate_layers)
+    fields = extrapolate_faces(stacks, _faces_touching(fluid), p.extrapolate_layers, in_place=True)
     if disp is not None:                           # never push a particle through a wall or into a solid
         for f, c in zip(fields, closed):
             f[2].masked_fill_(c, 0.0)

@@ -12,6 +12,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstring>
 #include <limits>
 #include <type_traits>
 #include <vector>
@@ -290,9 +291,9 @@ struct Extrapolation : Lattice3 {
     }
   }
 
-  // The new values of the invalid sample at lattice index c (flat ``at``) into out[B]; false when it
-  // has no valid neighbour.
-  bool mean_of_valid(int64_t at, const int64_t* c, T* out) const {
+  // The new values of the invalid sample at lattice index c (flat ``at``) into out[B], read from the
+  // field ``from`` (B, size); false when it has no valid neighbour.
+  bool mean_of_valid(const T* from, int64_t at, const int64_t* c, T* out) const {
     bool ok[3][2];
     for (int a = 0; a < 3; ++a) {
       ok[a][0] = c[a] > 0 && valid[at - st[a]];
@@ -302,7 +303,7 @@ struct Extrapolation : Lattice3 {
     for (int a = 0; a < 3; ++a) count += T(ok[a][0]) + T(ok[a][1]);
     if (!(count > 0)) return false;
     for (int64_t b = 0; b < B; ++b) {
-      const T* fb = f + b * size + at;
+      const T* fb = from + b * size + at;
       T total = 0;
       for (int a = 0; a < 3; ++a) total += (ok[a][0] ? fb[-st[a]] : T(0)) + (ok[a][1] ? fb[st[a]] : T(0));
       out[b] = total / count;
@@ -318,9 +319,17 @@ struct Extrapolation : Lattice3 {
     }
   }
 
-  // The first layer: a scan of the whole lattice, rows in parallel, the rows' lists joined in order.
-  std::vector<int64_t> first_layer() {
+  // The first layer (none when not ``add``), which also writes the field f from ``src`` (B, size; f
+  // itself when in place): valid samples copied, the others 0 until a layer reaches them. Rows (i, j) in parallel, their lists
+  // joined in order. A row with no valid sample in it or in its four neighbour rows has nothing to add
+  // and is zeroed whole: at the paper's grids the liquid's shell is a few per cent of the rows, and
+  // testing every sample's six neighbours was most of the extrapolation's time.
+  std::vector<int64_t> first_layer(const T* src, bool add) {
     const int64_t rows = n[0] * n[1];
+    std::vector<char> any(rows);
+    at::parallel_for(0, rows, 256, [&](int64_t lo, int64_t hi) {
+      for (int64_t r = lo; r < hi; ++r) any[r] = std::memchr(valid + r * n[2], 1, n[2]) != nullptr;
+    });
     const int threads = std::max(1, at::get_num_threads());
     std::vector<std::vector<int64_t>> part_at(threads);
     std::vector<std::vector<T>> part_val(threads);
@@ -328,14 +337,29 @@ struct Extrapolation : Lattice3 {
     at::parallel_for(0, threads, 1, [&](int64_t t0, int64_t t1) {
       std::vector<T> tmp(B);
       for (int64_t t = t0; t < t1; ++t)
-        for (int64_t row = t * chunk; row < std::min(rows, (t + 1) * chunk); ++row)
-          for (int64_t k = 0; k < n[2]; ++k) {
-            const int64_t c[3] = {row / n[1], row % n[1], k};
-            const int64_t at = c[0] * st[0] + c[1] * st[1] + k * st[2];
-            if (valid[at] || !mean_of_valid(at, c, tmp.data())) continue;
-            part_at[t].push_back(at);
-            part_val[t].insert(part_val[t].end(), tmp.begin(), tmp.end());
+        for (int64_t row = t * chunk; row < std::min(rows, (t + 1) * chunk); ++row) {
+          const int64_t i = row / n[1], j = row % n[1], start = row * n[2];
+          const bool near = any[row] || (j > 0 && any[row - 1]) || (j + 1 < n[1] && any[row + 1]) ||
+                            (i > 0 && any[row - n[1]]) || (i + 1 < n[0] && any[row + n[1]]);
+          if (!near) {
+            for (int64_t b = 0; b < B; ++b) std::fill_n(f + b * size + start, n[2], T(0));
+            continue;
           }
+          for (int64_t k = 0; k < n[2]; ++k) {
+            const int64_t c[3] = {i, j, k};
+            const int64_t at = start + k;
+            if (valid[at]) {
+              if (src != f)
+                for (int64_t b = 0; b < B; ++b) f[b * size + at] = src[b * size + at];
+              continue;
+            }
+            if (add && mean_of_valid(src, at, c, tmp.data())) {
+              part_at[t].push_back(at);
+              part_val[t].insert(part_val[t].end(), tmp.begin(), tmp.end());
+            }
+            for (int64_t b = 0; b < B; ++b) f[b * size + at] = T(0);   // only valid samples are read
+          }
+        }
     });
     std::vector<int64_t> added;
     std::vector<T> values;
@@ -347,26 +371,34 @@ struct Extrapolation : Lattice3 {
     return added;
   }
 
-  // A later layer: the invalid neighbours of the samples the last layer added.
+  // A later layer: the invalid neighbours of the samples the last layer added, each listed once
+  // (``queued`` marks them; a listed sample is valid once its layer is committed, so the marks never
+  // need clearing: sorting the list to drop repeats took most of a layer at the paper's grids).
+  std::vector<char> queued;
   std::vector<int64_t> next_layer(const std::vector<int64_t>& last) {
+    if (queued.empty()) queued.assign(size, 0);
     std::vector<int64_t> cand;
     cand.reserve(last.size() * 2);
     for (const int64_t at : last) {
       int64_t c[3];
       coords(at, c);
       for (int a = 0; a < 3; ++a) {
-        if (c[a] > 0 && !valid[at - st[a]]) cand.push_back(at - st[a]);
-        if (c[a] + 1 < n[a] && !valid[at + st[a]]) cand.push_back(at + st[a]);
+        if (c[a] > 0 && !valid[at - st[a]] && !queued[at - st[a]]) {
+          queued[at - st[a]] = 1;
+          cand.push_back(at - st[a]);
+        }
+        if (c[a] + 1 < n[a] && !valid[at + st[a]] && !queued[at + st[a]]) {
+          queued[at + st[a]] = 1;
+          cand.push_back(at + st[a]);
+        }
       }
     }
-    std::sort(cand.begin(), cand.end());
-    cand.erase(std::unique(cand.begin(), cand.end()), cand.end());
     std::vector<T> values(cand.size() * B);
     at::parallel_for(0, static_cast<int64_t>(cand.size()), 4096, [&](int64_t lo, int64_t hi) {
       for (int64_t i = lo; i < hi; ++i) {   // each has a valid neighbour: the one that put it on the list
         int64_t c[3];
         coords(cand[i], c);
-        mean_of_valid(cand[i], c, values.data() + i * B);
+        mean_of_valid(f, cand[i], c, values.data() + i * B);
       }
     });
     commit(cand, values);
@@ -650,26 +682,27 @@ torch::Tensor sample_faces(std::vector<torch::Tensor> faces, torch::Tensor x, do
 
 // sim/extrapolate.py's extrapolate: field (B, *shape) with valid (*shape) bool, ``layers`` passes
 // (negative: until nothing is added). Returns the field (invalid samples left unreached are 0) and
-// the grown mask.
-std::vector<torch::Tensor> extrapolate(torch::Tensor field, torch::Tensor valid, int64_t layers) {
+// the grown mask. ``in_place``: the result is written into ``field`` (contiguous), which saves
+// allocating and writing a copy of the whole lattice.
+std::vector<torch::Tensor> extrapolate(torch::Tensor field, torch::Tensor valid, int64_t layers, bool in_place) {
   TORCH_CHECK(field.device().is_cpu() && valid.device().is_cpu(), "native extrapolation takes CPU tensors");
   TORCH_CHECK(valid.scalar_type() == torch::kBool, "valid must be bool");
   const int64_t d = valid.dim();
-  TORCH_CHECK(d >= 1 && d <= 3 && field.dim() == d + 1, "field (B, *shape) over a 1D to 3D mask");
+  TORCH_CHECK(d >= 1 && d <= 3 && field.dim() == d + 1 && field.sizes().slice(1) == valid.sizes(),
+              "field (B, *shape) over a 1D to 3D mask of that shape");
+  TORCH_CHECK(!in_place || field.is_contiguous(), "in-place extrapolation takes a contiguous field");
   std::vector<int64_t> shape(valid.sizes().begin(), valid.sizes().end());
   const Lattice L(shape);
   auto v = valid.contiguous().clone();
-  auto f = torch::where(v, field, torch::zeros({}, field.options())).contiguous();
+  auto src = field.contiguous();
+  auto f = in_place ? field : torch::empty_like(src);
   int64_t n = layers;
   if (n < 0) n = 2 * *std::max_element(shape.begin(), shape.end());
   const int64_t B = f.size(0);
   AT_DISPATCH_FLOATING_TYPES(f.scalar_type(), "extrapolate", [&] {
     Extrapolation<scalar_t> ex(f.data_ptr<scalar_t>(), v.data_ptr<bool>(), B, L);
-    std::vector<int64_t> last;
-    for (int64_t layer = 0; layer < n; ++layer) {
-      last = layer == 0 ? ex.first_layer() : ex.next_layer(last);
-      if (last.empty()) break;
-    }
+    std::vector<int64_t> last = ex.first_layer(src.data_ptr<scalar_t>(), n > 0);
+    for (int64_t layer = 1; layer < n && !last.empty(); ++layer) last = ex.next_layer(last);
   });
   return {f, v};
 }

@@ -102,9 +102,11 @@ def sample_faces(faces: list[torch.Tensor], x: torch.Tensor, dx: float, offsets)
     return module().sample_faces(faces, x, float(dx), [[float(o) for o in off] for off in offsets])
 
 
-def extrapolate(field: torch.Tensor, valid: torch.Tensor, layers: int | None) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`sim.extrapolate.extrapolate` of a stack field (B, *shape) over valid (*shape) bool."""
-    f, v = module().extrapolate(field, valid, -1 if layers is None else int(layers))
+def extrapolate(field: torch.Tensor, valid: torch.Tensor, layers: int | None,
+                in_place: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`sim.extrapolate.extrapolate` of a stack field (B, *shape) over valid (*shape) bool;
+    ``in_place``: written into ``field`` (contiguous)."""
+    f, v = module().extrapolate(field, valid, -1 if layers is None else int(layers), bool(in_place))
     return f, v
 
 

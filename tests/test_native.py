@@ -156,6 +156,34 @@ def test_extrapolation_is_the_eager_one_bit_for_bit(dtype, shape, layers):
     assert torch.equal(one, ref[0]) and torch.equal(one_grown, ref_grown)
 
 
+@pytest.mark.parametrize("shape", [(40,), (23, 31), (14, 19, 26)])
+@pytest.mark.parametrize("layers", [0, 2, 5])
+def test_extrapolation_of_sparse_liquid_in_place_and_not(shape, layers):
+    # a small blob and a lone sample in a large lattice, as at the paper's grids: most rows have no
+    # valid sample near them, and the kernel zeroes those whole; the invalid samples hold NaN, which no
+    # result may keep, and the in-place result must be the copying one bit for bit
+    g = torch.Generator().manual_seed(3)
+    valid = torch.zeros(shape, dtype=torch.bool)
+    valid[tuple(slice(2, 5) for _ in shape)] = torch.rand((3,) * len(shape), generator=g) < 0.7
+    valid[tuple(k - 2 for k in shape)] = True
+    field = torch.randn((3,) + shape, generator=g, dtype=torch.float64).masked_fill_(~valid, float("nan"))
+    with native.disabled():
+        ref, ref_grown = extrapolate(field, valid, layers)
+    assert not bool(ref.isnan().any()) and int(ref_grown.sum()) > int(valid.sum()) * (layers > 0)
+    fast, grown = extrapolate(field, valid, layers)
+    assert torch.equal(fast, ref) and torch.equal(grown, ref_grown)
+    inplace = field.clone()
+    out, grown = extrapolate(inplace, valid, layers, in_place=True)
+    assert out.data_ptr() == inplace.data_ptr() and torch.equal(inplace, ref) and torch.equal(grown, ref_grown)
+    strided = field.transpose(0, -1).clone().transpose(0, -1)     # not contiguous: written back through a copy
+    out, _ = extrapolate(strided, valid, layers, in_place=True)
+    assert out.data_ptr() == strided.data_ptr() and torch.equal(strided, ref)
+    with native.disabled():
+        eager = field.clone()
+        extrapolate(eager, valid, layers, in_place=True)
+    assert torch.equal(eager, ref)
+
+
 def test_extrapolation_of_a_known_layer():
     # one valid sample in 2D: its four neighbours take its value, the diagonal ones the next layer
     field = torch.zeros(5, 5, dtype=torch.float64)

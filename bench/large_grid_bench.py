@@ -109,7 +109,7 @@ def main(argv=None) -> dict:
             raise SystemExit("the fluid box's face weights differ from the whole grid's")
     state = emit(model, seeded) if model.sources else seeded            # what step sees
     dt = cfl_dt(model, _speed(model, state), 1 / scene.fps)
-    win = window.liquid_window(model.grid, state.x, window.margin_cells(model.params.extrapolate_layers,
+    win = window.liquid_window(model.grid, state.x, window.margin_cells(model.params.layers(),
                                                                         model.params.cfl))
     if win is not None:
         times["step_window"], times["step_whole"] = [], []

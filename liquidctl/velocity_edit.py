@@ -191,7 +191,7 @@ def velocity_edit(model: Model, x: torch.Tensor, v: torch.Tensor, region: torch.
 
 def _to_particles(model: Model, du: list, fluid: torch.Tensor) -> list:
     """The projected change, valid on faces touching liquid, extrapolated as far as the step's own
-    (``Params.extrapolate_layers``) so particles just outside the fluid cells move with the liquid next
+    (``Params.layers()``) so particles just outside the fluid cells move with the liquid next
     to them, and zero on closed faces."""
-    out = extrapolate_faces(du, _faces_touching(fluid), model.params.extrapolate_layers)
+    out = extrapolate_faces(du, _faces_touching(fluid), model.params.layers())
     return [torch.where(c, torch.zeros_like(da), da) for da, c in zip(out, model.closed_faces)]

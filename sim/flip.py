@@ -56,7 +56,9 @@ class Params:
     pressure_tol: float = 1e-5    # relative max-norm residual of the Poisson solve
     pressure_max_iter: int = 500
     preconditioner: str = "mg"
-    extrapolate_layers: int = 3   # past the fluid after projection: cfl + 2 covers the RK2 midpoints
+    # faces past the fluid the velocity is extrapolated to after the projection; None: as far as a
+    # particle's RK2 midpoint reads (:meth:`layers`)
+    extrapolate_layers: int | None = None
     # the fastest particles, at most this many, that do not set the sub-step (0: every particle does); a
     # particle the sub-step's field carries more than cfl cells is advected in up to MAX_SUBCYCLES midpoint
     # cycles of it instead (:func:`_speed`, :func:`_subcycle`)
@@ -68,6 +70,17 @@ class Params:
     volume_tol: float = 1e-2      # relative residual of the correction's Poisson solve
     volume_max_iter: int = 1      # CG iterations: the smooth part of ψ is enough; the next step corrects the rest
     volume_max_shift: float = 0.5  # cells a particle may be moved by the correction in one sub-step
+
+    def layers(self) -> int:
+        """``extrapolate_layers``, or where None ⌈cfl⌉ + 2, at least 3 (the default ``cfl`` 1's): the
+        faces past the fluid that a sub-step's RK2 midpoint may read, counted in axis steps, which a
+        diagonal move takes up to d of per cell. Fewer, and the liquid's leading particles at a large
+        ``cfl`` read the zero velocity beyond and lag (a block thrown diagonally at ``cfl`` 8 in 2D: 48 %
+        behind with 3 layers, within 0.5 % with 10; tests/test_subcycle.py). An exempt particle's
+        sub-cycles (``cfl_exempt``) reach farther and may lag (:func:`_subcycle`)."""
+        if self.extrapolate_layers is not None:
+            return int(self.extrapolate_layers)
+        return max(3, math.ceil(self.cfl) + 2)
 
     def rest_particles_per_cell(self) -> float:
         return float(self.particles_per_cell or 2 ** len(self.gravity))
@@ -300,7 +313,7 @@ def _subcycle(model: Model, u: list[torch.Tensor], x: torch.Tensor, u_at_x: torc
     same field u, each ending out of the solids at the sub-step's end pose (the model advect is given),
     written into x_new in place. Few particles need them: an exempt particle's own FLIP velocity is
     mostly faster than the grid's at it, which is what advects it. The field is extrapolated
-    ``extrapolate_layers`` faces along each axis past the fluid, so a particle whose later cycles
+    ``Params.layers()`` faces along each axis past the fluid, so a particle whose later cycles
     reach farther (leaving a liquid's corner diagonally) reads a slower field there and lags: it is
     never carried faster than the flow it left (tests/test_subcycle.py)."""
     grid, p = model.grid, model.params
@@ -347,7 +360,7 @@ def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) ->
     if all(getattr(f, "takes_window", False) for f in forces):
         # a hook's alignment (the high-res guide's scale) is also how far its filter reads past a face
         extra = max((getattr(f, "window_align", 0) for f in forces), default=0)
-        win = liquid_window(model.grid, state.x, margin_cells(p.extrapolate_layers, _reach(p)) + extra,
+        win = liquid_window(model.grid, state.x, margin_cells(p.layers(), _reach(p)) + extra,
                             math.lcm(ALIGN, extra or 1))
     if win is None:
         grid, origin, box = model.grid, None, None
@@ -391,7 +404,7 @@ def step(state: State, model: Model, dt: float, forces: Sequence[Force] = ()) ->
     # three is hundreds of MB)
     stacks = [torch.stack([ua, ua - uo] + ([disp[a]] if disp is not None else []))
               for a, (ua, uo) in enumerate(zip(u, u_old))]
-    fields = extrapolate_faces(stacks, _faces_touching(fluid), p.extrapolate_layers, in_place=True)
+    fields = extrapolate_faces(stacks, _faces_touching(fluid), p.layers(), in_place=True)
     if disp is not None:                           # never push a particle through a wall or into a solid
         for f, c in zip(fields, closed):
             f[2].masked_fill_(c, 0.0)

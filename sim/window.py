@@ -11,7 +11,7 @@ Why the answer is the whole grid's, bit for bit (tests/test_window.py): every
 grid quantity of a sub-step is local (a splat reaches one cell from a
 particle, an extrapolation layer one face, the pressure solve runs on the
 fluid's bounding box already), and beyond that reach the whole grid holds
-values no particle reads. A margin of ``extrapolate_layers`` + 2·⌈cfl⌉ + 4
+values no particle reads. A margin of ``Params.layers()`` + 2·⌈cfl⌉ + 4
 cells (9 at the defaults; a force hook's ``window_align`` more) keeps both
 the extrapolations' reach and the advection's midpoint lookups inside the
 window, so the edge of the window is never seen. (A midpoint would have to

@@ -1,6 +1,8 @@
 """Sub-steps set by all but the fastest few particles (``cfl_exempt``, sim/flip.py): which speed sets the
-sub-step, the exempt particles' sub-cycled advection against the exact answer, and a splashing jet."""
+sub-step, the exempt particles' sub-cycled advection against the exact answer, a splashing jet, and how far
+the velocity is extrapolated for a large cfl."""
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -107,7 +109,7 @@ def test_sub_cycled_steps_on_the_window_are_the_whole_grid_s(monkeypatch):
     model, s0 = sc.model(), seed_particles(sc)
     s0, _ = advance_to(s0, model, 5 / sc.fps)
     p = model.params
-    assert window.liquid_window(model.grid, s0.x, window.margin_cells(p.extrapolate_layers, flip._reach(p))) is not None
+    assert window.liquid_window(model.grid, s0.x, window.margin_cells(p.layers(), flip._reach(p))) is not None
     runs = with_and_without_window(model, s0, [i / sc.fps for i in range(6, 9)])
     assert sum(cycled) > 0
     for a, b in zip(*runs):
@@ -136,7 +138,7 @@ def test_a_sub_cycled_particle_reads_the_extrapolated_field_and_lags_where_it_en
     for direction, start in (((1.0, 0.0), (15.9, 12.0)), ((1.0, 1.0), (15.9, 15.9))):
         u = [torch.where(t, torch.full(t.shape, c * direction[a], dtype=torch.float64), torch.zeros(t.shape, dtype=torch.float64))
              for a, t in enumerate(touching)]
-        u = extrapolate_faces(u, touching, model.params.extrapolate_layers)
+        u = extrapolate_faces(u, touching, model.params.layers())
         x = torch.tensor([start], dtype=torch.float64) * dx
         moved = (advect(model, u, x, torch.zeros_like(x), dt)[0] - x) / dx                # cells
         want = torch.tensor([direction], dtype=torch.float64) * 2.9
@@ -166,3 +168,26 @@ def test_sub_cycles_end_out_of_the_solids_each_so_a_fast_particle_does_not_tunne
                       torch.float64)
         ends[k] = float(advect(model, u, x, torch.zeros_like(x), dt)[0][0, 0])
     assert ends[0] > 0.55 + 2 * dx and ends[1] < 0.55, ends
+
+
+def thrown_block(cfl: float, layers: int | None = None) -> float:
+    """A block of liquid thrown diagonally at 3 m/s per axis in zero gravity for 0.1 s at ``cfl``: the
+    slowest particle's mean move per axis over the 0.3 m it should go."""
+    raw = dict(dim=2, size=[1.5, 1.5], resolution=96, fps=30, frames=3, gravity=[0.0, 0.0], particles_per_cell=4,
+               cfl=cfl, liquid=[dict(box=dict(min=[0.2, 0.2], max=[0.4, 0.4]))])
+    scene = parse_scene(raw, "thrown.toml")
+    model = scene.model()
+    model = replace(model, params=replace(model.params, extrapolate_layers=layers))
+    s = seed_particles(scene)
+    s = replace(s, v=torch.full_like(s.v, 3.0))
+    end, _ = advance_to(s, model, 0.1)
+    return float((end.x - s.x).mean(1).min()) / 0.3
+
+
+def test_the_velocity_reaches_as_far_as_a_large_cfl_s_midpoints_read():
+    # at cfl 1 the extrapolation keeps its 3 layers; at cfl 8 a particle's midpoint reads 4 cells ahead on
+    # each axis, past 3 layers, where the field is 0: the block's leading particles lagged by half
+    assert Params().layers() == Params(cfl=0.5).layers() == 3 and Params(cfl=8.0).layers() == 10
+    assert Params(cfl=8.0, extrapolate_layers=5).layers() == 5
+    assert thrown_block(8.0) > 0.99
+    assert thrown_block(8.0, layers=3) < 0.6

@@ -56,11 +56,15 @@ def particle_levelset(grid: Grid, x: torch.Tensor, kernel: str = "quadratic", re
         st = quadratic_stencil(x, grid.dx, shape, offset) if kernel == "quadratic" else stencil(x, grid.dx, shape, offset)
         wsum = splat(st, None)
         mean = torch.stack([splat(st, x[:, a]) for a in range(grid.dim)], dim=-1)
-    centers = grid._lattice(shape, offset, x.device, x.dtype)      # grid.cell_centers() without a box
-    has = wsum > 0
-    mean = mean / wsum.clamp_min(1e-12)[..., None]
-    phi = (centers - mean).norm(dim=-1) - radius * grid.dx
-    phi = torch.where(has, phi, torch.full_like(phi, FAR * grid.dx))
+    # |c − x̄| − r on the cells particles reach only (a few per cent of a paper-sized grid's), by the same
+    # operations on those cells' values as over the whole lattice: bit for bit that (tests/test_levelset.py)
+    at = (wsum > 0).view(-1).nonzero().squeeze(1)
+    idx = torch.unravel_index(at, shape)
+    centers = torch.stack([((torch.arange(n, device=x.device, dtype=x.dtype) + o) * grid.dx)[i]
+                           for n, o, i in zip(shape, offset, idx)], dim=-1)   # grid.cell_centers() at those cells
+    m = mean.reshape(-1, grid.dim)[at] / wsum.reshape(-1)[at].clamp_min(1e-12)[:, None]
+    phi = torch.full(shape, FAR * grid.dx, dtype=x.dtype, device=x.device)
+    phi.view(-1)[at] = (centers - m).norm(dim=-1) - radius * grid.dx
     return (phi, wsum) if return_weights else phi
 
 
@@ -87,6 +91,8 @@ def fill_enclosed_air(phi: torch.Tensor, weights: torch.Tensor, solid: torch.Ten
     the volume lost by 8 s; tests/test_volume.py). Counted as liquid, its pressure pushes back and the
     volume correction spreads the particles out again.
     """
+    if native.usable(phi, weights) and phi.dim() <= 3:
+        return native.fill_enclosed_air(phi, weights, solid, full)
     air = (phi >= 0) & ~solid
     touches_air = None
     for lo, hi in neighbour_views(air.to(phi.dtype)):        # outside the domain reads 0: a wall, not air

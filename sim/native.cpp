@@ -613,8 +613,29 @@ void check(const torch::Tensor& x, int64_t d) {
 
 // Sum over particles of w * values and of w per lattice sample: (C + 1, *shape), the weight sums last.
 // x (N, d) metres; values (N, C), C >= 0.
+// The weighted means of splat's sums acc (*shape, C + 1) channels-last: (C + 1, *shape), channel c < C
+// acc_c / max(w, 1e-12) where the weight sum w > 0 and 0 elsewhere, channel C the weight sums; what
+// sim/transfer.py's p2g made of them with torch.where (bit for bit: the same division), in one pass.
+template <typename T>
+torch::Tensor weighted_means(const torch::Tensor& acc, int64_t C) {
+  std::vector<int64_t> shape(acc.sizes().begin(), acc.sizes().end() - 1);
+  shape.insert(shape.begin(), C + 1);
+  auto res = torch::empty(shape, acc.options());
+  const int64_t size = acc.numel() / (C + 1);
+  const T* a = acc.data_ptr<T>();
+  T* r = res.data_ptr<T>();
+  at::parallel_for(0, size, 1 << 14, [&](int64_t lo, int64_t hi) {
+    for (int64_t k = lo; k < hi; ++k) {
+      const T w = a[k * (C + 1) + C];
+      for (int64_t c = 0; c < C; ++c) r[c * size + k] = w > 0 ? a[k * (C + 1) + c] / std::max(w, T(1e-12)) : T(0);
+      r[C * size + k] = w;
+    }
+  });
+  return res;
+}
+
 torch::Tensor splat(torch::Tensor x, torch::Tensor values, double dx, std::vector<double> offset,
-                    std::vector<int64_t> shape, bool quadratic) {
+                    std::vector<int64_t> shape, bool quadratic, bool means) {
   const int64_t d = static_cast<int64_t>(shape.size());
   TORCH_CHECK(d == 2 || d == 3, "2D or 3D lattices");
   TORCH_CHECK(static_cast<int64_t>(offset.size()) == d, "one offset per axis");
@@ -632,8 +653,9 @@ torch::Tensor splat(torch::Tensor x, torch::Tensor values, double dx, std::vecto
     auto fn = quadratic ? pick<scalar_t, SplatQuadraticKernel>(d, values.size(1)) : pick<scalar_t, SplatKernel>(d, values.size(1));
     fn(x.data_ptr<scalar_t>(), values.data_ptr<scalar_t>(), x.size(0), values.size(1), static_cast<scalar_t>(dx),
        offset.data(), L, out.data_ptr<scalar_t>());
+    if (means) out = weighted_means<scalar_t>(out, values.size(1));
   });
-  return out.movedim(-1, 0);
+  return means ? out : out.movedim(-1, 0);
 }
 
 // Multilinear interpolation of fields (C, *shape) at x (N, d) metres: (C, N).
@@ -705,6 +727,53 @@ std::vector<torch::Tensor> extrapolate(torch::Tensor field, torch::Tensor valid,
     for (int64_t layer = 1; layer < n && !last.empty(); ++layer) last = ex.next_layer(last);
   });
   return {f, v};
+}
+
+// sim/levelset.py's fill_enclosed_air: phi (*shape) with the splat's weight sums and the solid cells;
+// an air cell (phi >= 0, not solid) with particles and no air axis neighbour in the lattice, or with
+// weights >= full (full < 0: no such test), takes -max(|phi|, tiny). The same comparisons and values
+// as the eager path: bit for bit it, in one pass instead of a dozen over the grid.
+torch::Tensor fill_enclosed_air(torch::Tensor phi, torch::Tensor weights, torch::Tensor solid, double full) {
+  TORCH_CHECK(phi.device().is_cpu() && weights.device().is_cpu() && solid.device().is_cpu(), "CPU tensors");
+  TORCH_CHECK(solid.scalar_type() == torch::kBool, "solid must be bool");
+  TORCH_CHECK(phi.dim() >= 1 && phi.dim() <= 3 && phi.sizes() == weights.sizes() && phi.sizes() == solid.sizes(),
+              "phi, weights and solid: one 1D to 3D shape");
+  phi = phi.contiguous();
+  weights = weights.to(phi.scalar_type()).contiguous();
+  solid = solid.contiguous();
+  const Lattice3 L{Lattice(phi)};
+  auto out = torch::empty_like(phi);
+  AT_DISPATCH_FLOATING_TYPES(phi.scalar_type(), "fill_enclosed_air", [&] {
+    const scalar_t* p = phi.data_ptr<scalar_t>();
+    const scalar_t* w = weights.data_ptr<scalar_t>();
+    const bool* sol = solid.data_ptr<bool>();
+    scalar_t* o = out.data_ptr<scalar_t>();
+    const scalar_t tiny = std::numeric_limits<scalar_t>::min();
+    const bool test_full = full >= 0;
+    const scalar_t cap = static_cast<scalar_t>(full);
+    auto air = [&](int64_t at) { return p[at] >= 0 && !sol[at]; };
+    at::parallel_for(0, L.n[0] * L.n[1], 64, [&](int64_t lo, int64_t hi) {
+      for (int64_t row = lo; row < hi; ++row) {
+        const int64_t c0[2] = {row / L.n[1], row % L.n[1]};
+        for (int64_t k = 0; k < L.n[2]; ++k) {
+          const int64_t at = row * L.n[2] + k;
+          bool hole = false;
+          if (air(at)) {
+            hole = test_full && w[at] >= cap;
+            if (!hole && w[at] > 0) {
+              const int64_t c[3] = {c0[0], c0[1], k};
+              bool touches = false;
+              for (int a = 0; a < 3 && !touches; ++a)
+                touches = (c[a] > 0 && air(at - L.st[a])) || (c[a] + 1 < L.n[a] && air(at + L.st[a]));
+              hole = !touches;
+            }
+          }
+          o[at] = hole ? -std::max(std::abs(p[at]), tiny) : p[at];
+        }
+      }
+    });
+  });
+  return out;
 }
 
 // ------------------------------------------------------------------ Poisson operator (sim/pressure.py)
@@ -1302,6 +1371,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("poisson_smooth", &poisson_smooth, "one red-black Gauss-Seidel half-sweep in place");
   m.def("cell_apply", &cell_apply, "the Poisson operator of one level of listed cells applied to a vector");
   m.def("cell_smooth", &cell_smooth, "one red-black Gauss-Seidel half-sweep in place on listed cells");
+  m.def("fill_enclosed_air", &fill_enclosed_air, "air cells with particles and no air neighbour made liquid");
   m.def("cell_values", &cell_values, "a cell field at the cell holding each point");
   m.def("restrict_sum", &restrict_sum, "sum over blocks of 2^d children: the multigrid's restriction");
   m.def("integrate_faces", &integrate_faces, "RK4 of points through a MAC velocity's face lattices");

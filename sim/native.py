@@ -78,9 +78,10 @@ def disabled():
 
 
 def splat(x: torch.Tensor, values: torch.Tensor | None, dx: float, offset, shape,
-          quadratic: bool = False) -> torch.Tensor:
+          quadratic: bool = False, means: bool = False) -> torch.Tensor:
     """Σ_p w_pk · values_p (C channels) and Σ_p w_pk per sample k: (C + 1, *shape), weight sums last
-    (a view of channels-last memory).
+    (a view of channels-last memory). ``means``: the C channels divided by the weight sums where those
+    are positive and 0 elsewhere (contiguous; the weight sums still last).
 
     x (N, d) m; values (N, C) or None (weights only); ``offset`` cells of the first sample per axis.
     ``quadratic``: the weights of :func:`sim.transfer.quadratic_stencil` (3^d samples, 0 off the
@@ -88,7 +89,8 @@ def splat(x: torch.Tensor, values: torch.Tensor | None, dx: float, offset, shape
     """
     if values is None:
         values = x.new_zeros((x.shape[0], 0))
-    return module().splat(x, values, float(dx), [float(o) for o in offset], [int(s) for s in shape], bool(quadratic))
+    return module().splat(x, values, float(dx), [float(o) for o in offset], [int(s) for s in shape], bool(quadratic),
+                          bool(means))
 
 
 def sample(fields: torch.Tensor, x: torch.Tensor, dx: float, offset) -> torch.Tensor:
@@ -108,6 +110,11 @@ def extrapolate(field: torch.Tensor, valid: torch.Tensor, layers: int | None,
     ``in_place``: written into ``field`` (contiguous)."""
     f, v = module().extrapolate(field, valid, -1 if layers is None else int(layers), bool(in_place))
     return f, v
+
+
+def fill_enclosed_air(phi: torch.Tensor, weights: torch.Tensor, solid: torch.Tensor, full: float | None) -> torch.Tensor:
+    """:func:`sim.levelset.fill_enclosed_air` (bit for bit): phi, weights (*shape), solid (*shape) bool."""
+    return module().fill_enclosed_air(phi, weights, solid, -1.0 if full is None else float(full))
 
 
 def poisson_apply(p: torch.Tensor, diag: torch.Tensor, up: list[torch.Tensor]) -> torch.Tensor:

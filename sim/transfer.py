@@ -163,11 +163,11 @@ def p2g(grid: Grid, x: torch.Tensor, v: torch.Tensor, stencils: list[Stencil] | 
 
     def axis(a):
         off = face_offset(grid.dim, a, origin)
-        if fast:
-            num, den = native.splat(x, v[:, a:a + 1], grid.dx, off, grid.face_shape(a))
-        else:
-            st = stencils[a] if stencils else stencil(x, grid.dx, grid.face_shape(a), off)
-            num, den = splat(st, v[:, a]), splat(st, None)
+        if fast:                       # the same means, in one pass over the faces
+            mean, den = native.splat(x, v[:, a:a + 1], grid.dx, off, grid.face_shape(a), means=True)
+            return mean, den
+        st = stencils[a] if stencils else stencil(x, grid.dx, grid.face_shape(a), off)
+        num, den = splat(st, v[:, a]), splat(st, None)
         return torch.where(den > 0, num / den.clamp_min(1e-12), torch.zeros_like(num)), den
 
     out = [axis(a) for a in range(grid.dim)]

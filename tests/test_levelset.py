@@ -3,6 +3,7 @@ import math
 import pytest
 import torch
 
+from sim import native
 from sim.grid import Grid
 from sim.levelset import FAR, dilate, erode, fill_enclosed_air, opening, particle_levelset, redistance, volume
 
@@ -107,6 +108,42 @@ def test_fill_enclosed_air_makes_a_full_cell_liquid_even_next_to_air():
     out = fill_enclosed_air(phi, w, solid, full=8.0)
     assert out[0, 0] == -0.3 and out[0, 1] == 0.3 and out[4, 0] == 0.2
     assert int((out != phi).sum()) == 1
+
+
+@pytest.mark.parametrize("shape", [(30,), (17, 23), (9, 14, 11)])
+@pytest.mark.parametrize("full", [None, 3.0, 0.0])
+def test_fill_enclosed_air_compiled_is_the_eager_one_bit_for_bit(shape, full):
+    # random liquid, air, solid and weights, with NaN and signed zeros among phi: every case of the rule
+    g = torch.Generator().manual_seed(11)
+    phi = torch.randn(shape, generator=g, dtype=torch.float64)
+    phi[torch.rand(shape, generator=g) < 0.05] = float("nan")
+    phi[torch.rand(shape, generator=g) < 0.05] = 0.0
+    phi[torch.rand(shape, generator=g) < 0.05] = -0.0
+    w = torch.rand(shape, generator=g, dtype=torch.float64) * 5 * (torch.rand(shape, generator=g) < 0.7)
+    solid = torch.rand(shape, generator=g) < 0.15
+    for dtype in (torch.float32, torch.float64):
+        fast = fill_enclosed_air(phi.to(dtype), w.to(dtype), solid, full)
+        with native.disabled():
+            ref = fill_enclosed_air(phi.to(dtype), w.to(dtype), solid, full)
+        assert torch.equal(fast.isnan(), ref.isnan()) and torch.equal(fast.nan_to_num(), ref.nan_to_num())
+        assert torch.equal(fast.signbit(), ref.signbit()) and bool((fast != phi.to(dtype)).any())
+
+
+def test_particle_levelset_is_the_whole_lattice_formula_bit_for_bit():
+    # the level set takes |c − x̄| − r on the cells particles reach only; the same operations over every cell
+    # (as before session 28) give the same bits
+    g = Grid((21, 17, 13), 0.05)
+    gen = torch.Generator().manual_seed(4)
+    for dtype in (torch.float32, torch.float64):
+        x = (torch.rand(3000, 3, generator=gen, dtype=dtype) * 0.6 + 0.1) * torch.tensor([1.05, 0.85, 0.65], dtype=dtype)
+        for kernel, radius in (("quadratic", 0.5), ("linear", 0.38)):
+            phi, wsum = particle_levelset(g, x, kernel=kernel, return_weights=True)
+            sums = native.splat(x, x, g.dx, [0.5] * 3, g.shape, quadratic=kernel == "quadratic")
+            mean = torch.movedim(sums[:-1], 0, -1) / sums[-1].clamp_min(1e-12)[..., None]
+            whole = (g._lattice(g.shape, [0.5] * 3, x.device, dtype) - mean).norm(dim=-1) - radius * g.dx
+            whole = torch.where(sums[-1] > 0, whole, torch.full_like(whole, FAR * g.dx))
+            assert torch.equal(phi, whole) and torch.equal(wsum, sums[-1])
+            assert 0 < int((phi < FAR * g.dx).sum()) < phi.numel()
 
 
 @pytest.mark.parametrize("compiled", [True, False])

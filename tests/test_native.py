@@ -14,7 +14,7 @@ from sim.extrapolate import extrapolate
 from sim.grid import Grid
 from sim.levelset import FAR, particle_levelset
 from sim.scene import load_scene, seed_particles
-from sim.transfer import g2p, interpolate, p2g, splat, stencil
+from sim.transfer import face_offset, g2p, interpolate, p2g, splat, stencil
 
 ROOT = Path(__file__).resolve().parents[1]
 TOL = {torch.float32: 1e-5, torch.float64: 1e-13}     # relative to the largest value compared (or 1)
@@ -194,6 +194,22 @@ def test_extrapolation_of_a_known_layer():
     assert int(grown.sum()) == 5 and float(out[1, 2]) == float(out[2, 3]) == 3.0 and float(out[1, 1]) == 0.0
     out, grown = extrapolate(field, valid, 2)
     assert int(grown.sum()) == 13 and float(out[1, 1]) == 3.0
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_p2g_means_are_the_splat_sums_divided_as_before_bit_for_bit(dtype):
+    # the kernel divides the splat's sums by their weights itself; torch.where over the same sums (p2g's
+    # code before session 28) gives the same bits, signed zeros included, and the faces are contiguous
+    scene = load_scene("dam3d").with_resolution(20)
+    grid = scene.model().grid
+    x = seed_particles(scene).x.to(dtype)
+    v = torch.randn(x.shape, generator=torch.Generator().manual_seed(2), dtype=dtype)
+    u, w = p2g(grid, x, v)
+    for a in range(grid.dim):
+        num, den = native.splat(x, v[:, a:a + 1], grid.dx, face_offset(3, a), grid.face_shape(a))
+        ref = torch.where(den > 0, num / den.clamp_min(1e-12), torch.zeros_like(num))
+        assert torch.equal(u[a], ref) and torch.equal(u[a].signbit(), ref.signbit()) and torch.equal(w[a], den)
+        assert u[a].is_contiguous() and bool((den == 0).any()) and bool((den > 0).any())
 
 
 @pytest.mark.parametrize("name", ["dam2d", "dam3d"])

@@ -19,10 +19,12 @@ median over ``--repeat``, each checked bit for bit against its baseline:
   8-cell band (an edit's target level set, every guided frame), on the particles' box;
   ``band_whole``, the baseline: the particle level set and its redistancing on every cell.
 
-- ``extrapolate_native`` (session 28): ``sim.extrapolate.extrapolate_faces`` as the sub-step calls it
-  after the projection, in place on (3, *face shape) stacks of the seeded liquid's transferred
-  velocity, 3 layers, on the compiled kernel; ``extrapolate_eager``, the baseline: the torch path
-  (``sim.native.disabled``), which copies the stacks and tests every face every layer.
+- session 28's sub-step work against the code it replaced (``PAIRS``; ``K_now`` / ``K_before``):
+  ``p2g`` (the face means divided in the splat kernel / by torch.where over its sums), ``levelset``
+  (the linear particle level set finished on the cells particles reach / on every cell), ``fill``
+  (``fill_enclosed_air`` compiled / eager) and ``extrapolate`` (the 3-layer extrapolation of (3, *face
+  shape) stacks compiled in place / eager, which copies them and tests every face every layer), all on
+  the seeded liquid over the whole grid.
 
 (Tried and not kept: the velocity extrapolation on the valid faces' reach only, 723 against 743 ms
 at the paper's waterfall grid: its cost is allocating and writing the whole face grids, which a crop
@@ -48,11 +50,11 @@ from sim import native, window  # noqa: E402
 from sim.extrapolate import extrapolate_faces  # noqa: E402
 from sim.flip import _speed, cfl_dt, step  # noqa: E402
 from sim.sources import emit  # noqa: E402
-from sim.levelset import band_levelset, fill_enclosed_air, redistance, particle_levelset  # noqa: E402
+from sim.levelset import FAR, band_levelset, fill_enclosed_air, redistance, particle_levelset  # noqa: E402
 from sim.pressure import _inner_weights, face_weights  # noqa: E402
 from sim.scene import seed_particles  # noqa: E402
 from sim.solids import Solids  # noqa: E402
-from sim.transfer import p2g  # noqa: E402
+from sim.transfer import face_offset, p2g  # noqa: E402
 
 
 def afresh(model, t: float):
@@ -79,6 +81,50 @@ def whole_grid_weights(grid, phi, solid) -> list[torch.Tensor]:
         wa.narrow(a, 1, grid.shape[a] - 1).copy_(_inner_weights(phi, fluid, solid, a))
         out.append(wa)
     return out
+
+
+#: Session 28's cases: what each times (``K_now`` against ``K_before``).
+PAIRS = {"p2g": "p2g's face means, divided in the splat kernel (before: torch.where over the sums)",
+         "levelset": "the linear particle level set finished on the cells particles reach (before: every cell)",
+         "fill": "fill_enclosed_air compiled (before: eager)",
+         "extrapolate": "the 3-layer extrapolation of 3 face stacks (built in both), compiled in place (before: eager)"}
+
+
+def eager(fn, *args):
+    """``fn(*args)`` on the torch path (``sim.native.disabled``)."""
+    with native.disabled():
+        return fn(*args)
+
+
+def p2g_where(grid, x, v) -> list[torch.Tensor]:
+    """The baseline of ``p2g``: the compiled splat's sums divided by torch.where, as p2g did before."""
+    out = []
+    for a in range(grid.dim):
+        num, den = native.splat(x, v[:, a:a + 1], grid.dx, face_offset(grid.dim, a), grid.face_shape(a))
+        out.append(torch.where(den > 0, num / den.clamp_min(1e-12), torch.zeros_like(num)))
+    return out
+
+
+def levelset_whole(grid, x) -> torch.Tensor:
+    """The baseline of ``levelset``: the linear particle level set's |c − x̄| − r over every cell."""
+    sums = native.splat(x, x, grid.dx, [0.5] * grid.dim, grid.shape)
+    mean = torch.movedim(sums[:-1], 0, -1) / sums[-1].clamp_min(1e-12)[..., None]
+    phi = (grid._lattice(grid.shape, [0.5] * grid.dim, x.device, x.dtype) - mean).norm(dim=-1) - 0.38 * grid.dx
+    return torch.where(sums[-1] > 0, phi, torch.full_like(phi, FAR * grid.dx))
+
+
+def pair(times: dict, repeat: int, key: str, now, before) -> None:
+    """Time ``now()`` and ``before()`` ``repeat`` times each into times[key_now], times[key_before];
+    exit when their results (tensors or lists of them) differ by a bit."""
+    times[key + "_now"], times[key + "_before"] = [], []
+    for _ in range(repeat):
+        ms, a = _ms(now)
+        times[key + "_now"].append(ms)
+        ms, b = _ms(before)
+        times[key + "_before"].append(ms)
+        a, b = (a, b) if isinstance(a, list) else ([a], [b])
+        if not all(torch.equal(p, q) for p, q in zip(a, b)):
+            raise SystemExit(f"{key}: the new code's result differs from the code it replaced")
 
 
 def main(argv=None) -> dict:
@@ -130,18 +176,20 @@ def main(argv=None) -> dict:
         times["band_whole"].append(ms)
         if not torch.equal(banded, whole):
             raise SystemExit("the banded level set on the particles' box differs from the whole grid's")
-    u, wsum = p2g(model.grid, x, torch.cos(7 * x))        # a velocity that varies across the liquid
+    # session 28's compiled or narrowed sub-step work, each against the code it replaced
+    v = torch.cos(7 * x)                                 # a velocity that varies across the liquid
+    u, wsum = p2g(model.grid, x, v)
     valid = [w > 0 for w in wsum]
-    times["extrapolate_native"], times["extrapolate_eager"] = [], []
-    for _ in range(args.repeat):
-        stacks = [torch.stack([ua, 2 * ua, -ua]) for ua in u]
-        ms, fast = _ms(lambda: extrapolate_faces(stacks, valid, 3, in_place=True))
-        times["extrapolate_native"].append(ms)
-        with native.disabled():
-            ms, ref = _ms(lambda: extrapolate_faces([torch.stack([ua, 2 * ua, -ua]) for ua in u], valid, 3))
-        times["extrapolate_eager"].append(ms)
-        if not all(torch.equal(a, b) for a, b in zip(fast, ref)):
-            raise SystemExit("the compiled extrapolation differs from the eager one")
+    pair(times, args.repeat, "p2g", lambda: p2g(model.grid, x, v)[0], lambda: p2g_where(model.grid, x, v))
+    pair(times, args.repeat, "levelset", lambda: particle_levelset(model.grid, x, kernel="linear"),
+         lambda: levelset_whole(model.grid, x))
+    lin, w_cells = particle_levelset(model.grid, x, kernel="linear", return_weights=True)
+    full = model.params.rest_particles_per_cell()
+    pair(times, args.repeat, "fill", lambda: fill_enclosed_air(lin, w_cells, model.solid_cells, full),
+         lambda: eager(fill_enclosed_air, lin, w_cells, model.solid_cells, full))
+    pair(times, args.repeat, "extrapolate",
+         lambda: extrapolate_faces([torch.stack([ua, 2 * ua, -ua]) for ua in u], valid, 3, in_place=True),
+         lambda: eager(extrapolate_faces, [torch.stack([ua, 2 * ua, -ua]) for ua in u], valid, 3))
     med = {k: statistics.median(v) for k, v in times.items()}
     result = {"scene": args.scene, "grid": list(scene.shape), "cells": int(fluid.numel()),
               "fluid_cells": int(fluid.sum()), "particles": len(x), "threads": args.threads,
@@ -151,7 +199,7 @@ def main(argv=None) -> dict:
               "window": None if win is None else {"lo": list(win.lo), "hi": list(win.hi)},
               "step_whole_over_window": med["step_whole"] / med["step_window"] if win is not None else None,
               "band_whole_over_box": med["band_whole"] / med["band_box"],
-              "extrapolate_eager_over_native": med["extrapolate_eager"] / med["extrapolate_native"]}
+              **{f"{k}_before_over_now": med[f"{k}_before"] / med[f"{k}_now"] for k in PAIRS}}
     print(f"{args.scene} {'x'.join(map(str, scene.shape))}: a pose {med['pose_kept']:.0f} ms with its static parts "
           f"kept, {med['pose_afresh']:.0f} ms afresh ({result['pose_afresh_over_kept']:.1f}x), bit for bit the same")
     print(f"face weights of {result['fluid_cells']} fluid cells: {med['weights_box']:.0f} ms on their box, "
@@ -166,9 +214,9 @@ def main(argv=None) -> dict:
               "bit for bit the same")
     print(f"an 8-cell band level set: {med['band_box']:.0f} ms on the particles' box, {med['band_whole']:.0f} ms on "
           f"the whole grid ({result['band_whole_over_box']:.1f}x), bit for bit the same")
-    print(f"the sub-step's 3-layer extrapolation of 3 face stacks: {med['extrapolate_native']:.0f} ms compiled, in "
-          f"place, {med['extrapolate_eager']:.0f} ms eager ({result['extrapolate_eager_over_native']:.1f}x), bit for "
-          "bit the same")
+    for k, what in PAIRS.items():
+        print(f"{what}: {med[k + '_now']:.0f} ms, {med[k + '_before']:.0f} ms before "
+              f"({result[k + '_before_over_now']:.1f}x), bit for bit the same")
     return write_result(args.out, result)
 
 

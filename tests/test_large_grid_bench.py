@@ -18,7 +18,7 @@ def test_large_grid_bench_runs_on_small_grids(tmp_path, scene, grid):
                              "--out", str(out)])
     assert json.loads(out.read_text())["grid"] == r["grid"] == grid
     assert len(r["ms"]["pose_afresh"]) == 2 and 0 < r["fluid_cells"] < r["cells"] and r["particles"] > 0
-    assert len(r["ms"]["extrapolate_native"]) == 2 and r["extrapolate_eager_over_native"] > 0
+    assert all(len(r["ms"][f"{k}_now"]) == 2 and r[f"{k}_before_over_now"] > 0 for k in large_grid_bench.PAIRS)
     # the waterfall's liquid sits in the top box and takes a window, the washer's fills its grid
     assert (r["window"] is not None) == (scene == "waterfall") == (len(r["ms"].get("step_window", [])) == 2)
 

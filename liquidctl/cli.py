@@ -542,7 +542,7 @@ def cmd_reproduce(args) -> int:
     for name in names:
         t0 = time.perf_counter()
         rows += rp.reproduce(name, out, args.full, args.resolution, args.frames, args.width,
-                             video=not args.no_video, gallery=args.gallery)
+                             video=not args.no_video, gallery=args.gallery, progress=args.progress or args.full)
         print(f"{name}: done in {time.perf_counter() - t0:.1f} s ({out / name})", flush=True)
         rp.write_table(out, rows)
     print(rp.format_table(rows))
@@ -660,6 +660,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--width", type=int, default=640, help="width of each rendered view, pixels (default 640)")
     s.add_argument("--no-video", action="store_true", help="skip the side-by-side mp4")
     s.add_argument("--gallery", help="also write a small before/after PNG per scene into this directory")
+    s.add_argument("--progress", action="store_true",
+                   help="a line per frame simulated or edited, with its seconds (on with --full: hours of frames)")
     s.add_argument("--check", action="store_true",
                    help="exit 1 if an edit did not change its scene's measure the way it means (summary.json's "
                         "falls_short)")

@@ -276,9 +276,34 @@ def at_grid(session, scale: float, preview: int):
 
 
 # ----------------------------------------------------------------------------- running
+def frame_lines(log, last: int):
+    """What ``--progress`` prints, through ``log``: a simulation's ``progress(i, stats)`` callback, one
+    line per frame written (its sub-steps and seconds), and an edit's ``progress(stage, j)`` one (the
+    frames it blends, guides, restores or re-simulates, with the seconds since the line before)."""
+    since, first = [time.perf_counter()], [True]
+
+    def simulated(i, stats):
+        log(f"frame {i}/{last} simulated ({stats['substeps']} sub-steps, {stats['seconds']:.1f} s)")
+        since[0] = time.perf_counter()
+
+    def edited(stage, rep):
+        now = time.perf_counter()
+        took = f"{now - since[0]:.1f} s" + (" since the edits began" if first[0] else "")
+        if stage == "edit":
+            log(f"edit {rep['edit']} at frame {rep['frame']}: {rep.get('status')}, {rep.get('iterations', 0)} "
+                f"iterations ({took})")
+        else:
+            log(f"frame {rep}/{last} {'re-simulated' if stage == 'resimulate' else stage} ({took})")
+        since[0], first[0] = now, False
+
+    return simulated, edited
+
+
 def reproduce(name: str, out: Path, full: bool = False, resolution: int | None = None, frames: int | None = None,
-              width: int = 640, video: bool = True, gallery: Path | None = None, log=print) -> list[dict]:
-    """Run one reproduction into ``out/NAME``; returns its rows of Table 1 (one per edit)."""
+              width: int = 640, video: bool = True, gallery: Path | None = None, log=print,
+              progress: bool = False) -> list[dict]:
+    """Run one reproduction into ``out/NAME``; returns its rows of Table 1 (one per edit). ``progress``:
+    also a line per frame simulated or edited (:func:`frame_lines`; a paper-grid run takes hours)."""
     from liquidctl.simulate import simulate
     from sim.sequence import Sequence, atomic_write_json
 
@@ -293,7 +318,8 @@ def reproduce(name: str, out: Path, full: bool = False, resolution: int | None =
     log(f"{name}: grid {grid} (dx {scene.dx:g} m), {scene.frames} frames at {scene.fps:g} fps")
     t0 = time.perf_counter()
     _drop_stale_parent(root / "parent", root, scene)
-    seq = simulate(scene, root / "parent", resume=True)          # a finished parent of the same scene is reused
+    lines = frame_lines(lambda msg: log(f"{name} parent: {msg}"), scene.frames - 1)[0] if progress else None
+    seq = simulate(scene, root / "parent", resume=True, progress=lines)   # a finished parent of the same scene is reused
     times = {"simulate_s": time.perf_counter() - t0}
     parent = seq
     rows, effects, keyframes = [], [], []
@@ -314,7 +340,7 @@ def reproduce(name: str, out: Path, full: bool = False, resolution: int | None =
             log(f"{name} pass {p_i}: reused {dest} (finished earlier on the same input; remove it to run it again)")
         else:
             report, times[f"pass{p_i}_s"] = run_pass(scene, seq, sub, ps.frame, dest, root,
-                                                     lambda msg: log(f"{name} pass {p_i}: {msg}"))
+                                                     lambda msg: log(f"{name} pass {p_i}: {msg}"), progress)
         new = Sequence.open(dest)
         x_out = new.read_frame(ps.frame)["x"]
         x_design = designed_keyframe(posed, x_in, dest / "session.json")
@@ -371,8 +397,9 @@ PASS_MARK = "reproduce_pass.json"
 PASS_HEAD = "reproduce_head.json"
 
 
-def run_pass(scene, seq, sub, keyframe: int, dest: Path, root: Path, log) -> tuple[dict, float]:
-    """One pass's edits (all at ``keyframe``) applied in full to ``seq`` into ``dest``: (report, seconds).
+def run_pass(scene, seq, sub, keyframe: int, dest: Path, root: Path, log, progress: bool = False) -> tuple[dict, float]:
+    """One pass's edits (all at ``keyframe``) applied in full to ``seq`` into ``dest``: (report, seconds);
+    ``progress``: a line through ``log`` per frame written (:func:`frame_lines`).
 
     At the paper's grids a pass is hours, longer than a sitting: its edits, blend and guided
     re-simulation write the frames up to the keyframe (``edit_sequence``'s ``until``), then the frames
@@ -385,13 +412,14 @@ def run_pass(scene, seq, sub, keyframe: int, dest: Path, root: Path, log) -> tup
 
     from .edit import edit_sequence
 
+    simulated, edited = frame_lines(log, seq.frames_written - 1) if progress else (None, None)
     key = _pass_key(seq, sub)                 # before the edit: it records its solutions in sub
     split = all(e.params.restore == 0 for e in sub.edits) and keyframe + 1 < seq.frames_written
     head = _started_pass(dest, key) if split else None
     if head is None:
         _remove_own(dest, root)
         t1 = time.perf_counter()
-        report = edit_sequence(seq, sub, dest, "full", None, require_success=True,
+        report = edit_sequence(seq, sub, dest, "full", edited, require_success=True,
                                until=keyframe + 1 if split else None)
         head = dict(key, report=report, seconds=time.perf_counter() - t1)
         if split:
@@ -401,7 +429,7 @@ def run_pass(scene, seq, sub, keyframe: int, dest: Path, root: Path, log) -> tup
             "on the same input)")
     report, seconds = head["report"], head["seconds"]
     if split:
-        done = simulate(scene, dest, resume=True)
+        done = simulate(scene, dest, resume=True, progress=simulated)
         last = done.frames_written - 1
         # the resumed frames changed too; their seconds are in the manifest's stats
         for r in report["edits"]:

@@ -66,8 +66,13 @@ def test_tiny_reproduction(name, tmp_path, capsys, monkeypatch):
     out = tmp_path / "out"
     video = name == "washer"                     # one mp4 is enough to check the side-by-side video
     args = ["reproduce", name, "--resolution", str(res), "--frames", str(frames), "--out", str(out), "--width", "96"]
-    assert main(args + ([] if video else ["--no-video"])) == 0
+    assert main(args + ["--progress"] + ([] if video else ["--no-video"])) == 0
     printed = capsys.readouterr().out
+    # --progress: a line per frame of the parent and of each pass (a paper-grid run's frames take minutes)
+    assert f"{name} parent: frame {frames - 1}/{frames - 1} simulated (" in printed
+    k1 = min(e["frame"] for e in json.loads(rp.SCENES[name].session.read_text())["edits"])
+    assert f"{name} pass 1: frame {k1}/{frames - 1} guided (" in printed
+    assert f"{name} pass 1: edit 0 at frame {k1}: " in printed
     table = json.loads((out / "table.json").read_text())
     assert table["columns"] == list(rp.COLUMNS)
     rows = [r for r in table["rows"] if r["scene"] == name]

@@ -19,7 +19,8 @@ median over ``--repeat``, each checked bit for bit against its baseline:
   8-cell band (an edit's target level set, every guided frame), on the particles' box;
   ``band_whole``, the baseline: the particle level set and its redistancing on every cell.
 
-- session 28's sub-step work against the code it replaced (``PAIRS``; ``K_now`` / ``K_before``):
+- session 28's sub-step work against the code it replaced, or for the extrapolation the eager torch
+  path (session 27's kernel is gone: the README gives a script's comparison) (``PAIRS``; ``K_now`` / ``K_before``):
   ``p2g`` (the face means divided in the splat kernel / by torch.where over its sums), ``levelset``
   (the linear particle level set finished on the cells particles reach / on every cell), ``fill``
   (``fill_enclosed_air`` compiled / eager) and ``extrapolate`` (the 3-layer extrapolation of (3, *face
@@ -123,7 +124,7 @@ def pair(times: dict, repeat: int, key: str, now, before) -> None:
         ms, b = _ms(before)
         times[key + "_before"].append(ms)
         a, b = (a, b) if isinstance(a, list) else ([a], [b])
-        if not all(torch.equal(p, q) for p, q in zip(a, b)):
+        if len(a) != len(b) or not all(torch.equal(p, q) for p, q in zip(a, b)):
             raise SystemExit(f"{key}: the new code's result differs from the code it replaced")
 
 

@@ -278,8 +278,8 @@ def at_grid(session, scale: float, preview: int):
 # ----------------------------------------------------------------------------- running
 def frame_lines(log, last: int):
     """What ``--progress`` prints, through ``log``: a simulation's ``progress(i, stats)`` callback, one
-    line per frame written (its sub-steps and seconds), and an edit's ``progress(stage, j)`` one (the
-    frames it blends, guides, restores or re-simulates, with the seconds since the line before)."""
+    line per frame written (its sub-steps and seconds), and an edit's ``progress(stage, j)`` one (each
+    edit solved, the frames it guides, restores or re-simulates, with the seconds since the line before)."""
     since, first = [time.perf_counter()], [True]
 
     def simulated(i, stats):

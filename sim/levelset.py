@@ -91,7 +91,7 @@ def fill_enclosed_air(phi: torch.Tensor, weights: torch.Tensor, solid: torch.Ten
     the volume lost by 8 s; tests/test_volume.py). Counted as liquid, its pressure pushes back and the
     volume correction spreads the particles out again.
     """
-    if native.usable(phi, weights) and phi.dim() <= 3:
+    if native.usable(phi, weights) and phi.dim() <= 3 and weights.dtype == phi.dtype:
         return native.fill_enclosed_air(phi, weights, solid, full)
     air = (phi >= 0) & ~solid
     touches_air = None

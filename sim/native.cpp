@@ -611,8 +611,6 @@ void check(const torch::Tensor& x, int64_t d) {
 
 }  // namespace
 
-// Sum over particles of w * values and of w per lattice sample: (C + 1, *shape), the weight sums last.
-// x (N, d) metres; values (N, C), C >= 0.
 // The weighted means of splat's sums acc (*shape, C + 1) channels-last: (C + 1, *shape), channel c < C
 // acc_c / max(w, 1e-12) where the weight sum w > 0 and 0 elsewhere, channel C the weight sums; what
 // sim/transfer.py's p2g made of them with torch.where (bit for bit: the same division), in one pass.
@@ -634,6 +632,8 @@ torch::Tensor weighted_means(const torch::Tensor& acc, int64_t C) {
   return res;
 }
 
+// Sum over particles of w * values and of w per lattice sample: (C + 1, *shape), the weight sums last.
+// x (N, d) metres; values (N, C), C >= 0. ``means``: the C channels are weighted_means' (contiguous).
 torch::Tensor splat(torch::Tensor x, torch::Tensor values, double dx, std::vector<double> offset,
                     std::vector<int64_t> shape, bool quadratic, bool means) {
   const int64_t d = static_cast<int64_t>(shape.size());
@@ -729,17 +729,19 @@ std::vector<torch::Tensor> extrapolate(torch::Tensor field, torch::Tensor valid,
   return {f, v};
 }
 
-// sim/levelset.py's fill_enclosed_air: phi (*shape) with the splat's weight sums and the solid cells;
-// an air cell (phi >= 0, not solid) with particles and no air axis neighbour in the lattice, or with
-// weights >= full (full < 0: no such test), takes -max(|phi|, tiny). The same comparisons and values
+// sim/levelset.py's fill_enclosed_air: phi (*shape) with the splat's weight sums (phi's dtype) and the
+// solid cells; an air cell (phi >= 0, not solid) with particles and no air axis neighbour in the
+// lattice, or (``has_full``) with weights >= full, takes -max(|phi|, tiny). The same comparisons and values
 // as the eager path: bit for bit it, in one pass instead of a dozen over the grid.
-torch::Tensor fill_enclosed_air(torch::Tensor phi, torch::Tensor weights, torch::Tensor solid, double full) {
+torch::Tensor fill_enclosed_air(torch::Tensor phi, torch::Tensor weights, torch::Tensor solid, bool has_full,
+                                double full) {
   TORCH_CHECK(phi.device().is_cpu() && weights.device().is_cpu() && solid.device().is_cpu(), "CPU tensors");
   TORCH_CHECK(solid.scalar_type() == torch::kBool, "solid must be bool");
+  TORCH_CHECK(weights.scalar_type() == phi.scalar_type(), "weights in phi's dtype");
   TORCH_CHECK(phi.dim() >= 1 && phi.dim() <= 3 && phi.sizes() == weights.sizes() && phi.sizes() == solid.sizes(),
               "phi, weights and solid: one 1D to 3D shape");
   phi = phi.contiguous();
-  weights = weights.to(phi.scalar_type()).contiguous();
+  weights = weights.contiguous();
   solid = solid.contiguous();
   const Lattice3 L{Lattice(phi)};
   auto out = torch::empty_like(phi);
@@ -749,7 +751,7 @@ torch::Tensor fill_enclosed_air(torch::Tensor phi, torch::Tensor weights, torch:
     const bool* sol = solid.data_ptr<bool>();
     scalar_t* o = out.data_ptr<scalar_t>();
     const scalar_t tiny = std::numeric_limits<scalar_t>::min();
-    const bool test_full = full >= 0;
+    const bool test_full = has_full;
     const scalar_t cap = static_cast<scalar_t>(full);
     auto air = [&](int64_t at) { return p[at] >= 0 && !sol[at]; };
     at::parallel_for(0, L.n[0] * L.n[1], 64, [&](int64_t lo, int64_t hi) {

@@ -113,8 +113,8 @@ def extrapolate(field: torch.Tensor, valid: torch.Tensor, layers: int | None,
 
 
 def fill_enclosed_air(phi: torch.Tensor, weights: torch.Tensor, solid: torch.Tensor, full: float | None) -> torch.Tensor:
-    """:func:`sim.levelset.fill_enclosed_air` (bit for bit): phi, weights (*shape), solid (*shape) bool."""
-    return module().fill_enclosed_air(phi, weights, solid, -1.0 if full is None else float(full))
+    """:func:`sim.levelset.fill_enclosed_air` (bit for bit): phi, weights (*shape, phi's dtype), solid (*shape) bool."""
+    return module().fill_enclosed_air(phi, weights, solid, full is not None, 0.0 if full is None else float(full))
 
 
 def poisson_apply(p: torch.Tensor, diag: torch.Tensor, up: list[torch.Tensor]) -> torch.Tensor:

@@ -6,6 +6,7 @@ import torch
 from sim import native
 from sim.grid import Grid
 from sim.levelset import FAR, dilate, erode, fill_enclosed_air, opening, particle_levelset, redistance, volume
+from sim.transfer import quadratic_stencil, splat, stencil
 
 
 def test_redistance_restores_plane_distance_exactly():
@@ -111,7 +112,7 @@ def test_fill_enclosed_air_makes_a_full_cell_liquid_even_next_to_air():
 
 
 @pytest.mark.parametrize("shape", [(30,), (17, 23), (9, 14, 11)])
-@pytest.mark.parametrize("full", [None, 3.0, 0.0])
+@pytest.mark.parametrize("full", [None, 3.0, 0.0, -1.0])
 def test_fill_enclosed_air_compiled_is_the_eager_one_bit_for_bit(shape, full):
     # random liquid, air, solid and weights, with NaN and signed zeros among phi: every case of the rule
     g = torch.Generator().manual_seed(11)
@@ -126,23 +127,34 @@ def test_fill_enclosed_air_compiled_is_the_eager_one_bit_for_bit(shape, full):
         with native.disabled():
             ref = fill_enclosed_air(phi.to(dtype), w.to(dtype), solid, full)
         assert torch.equal(fast.isnan(), ref.isnan()) and torch.equal(fast.nan_to_num(), ref.nan_to_num())
-        assert torch.equal(fast.signbit(), ref.signbit()) and bool((fast != phi.to(dtype)).any())
+        assert torch.equal(fast.signbit(), ref.signbit())
+        changed = (fast != phi.to(dtype)) & ~phi.isnan()
+        assert bool(changed.any()) and (full != 3.0 or bool((changed & (w.to(dtype) >= 3.0)).any()))
 
 
-def test_particle_levelset_is_the_whole_lattice_formula_bit_for_bit():
+@pytest.mark.parametrize("shape", [(21, 17, 13), (23, 19)])
+@pytest.mark.parametrize("compiled", [True, False])
+def test_particle_levelset_is_the_whole_lattice_formula_bit_for_bit(shape, compiled):
     # the level set takes |c − x̄| − r on the cells particles reach only; the same operations over every cell
-    # (as before session 28) give the same bits
-    g = Grid((21, 17, 13), 0.05)
+    # (as before session 28) give the same bits, on the compiled splat's sums and on the eager one's
+    g = Grid(shape, 0.05)
+    d, off = len(shape), [0.5] * len(shape)
     gen = torch.Generator().manual_seed(4)
     for dtype in (torch.float32, torch.float64):
-        x = (torch.rand(3000, 3, generator=gen, dtype=dtype) * 0.6 + 0.1) * torch.tensor([1.05, 0.85, 0.65], dtype=dtype)
+        x = (torch.rand(3000, d, generator=gen, dtype=dtype) * 0.6 + 0.1) * torch.tensor(shape, dtype=dtype) * g.dx
         for kernel, radius in (("quadratic", 0.5), ("linear", 0.38)):
-            phi, wsum = particle_levelset(g, x, kernel=kernel, return_weights=True)
-            sums = native.splat(x, x, g.dx, [0.5] * 3, g.shape, quadratic=kernel == "quadratic")
-            mean = torch.movedim(sums[:-1], 0, -1) / sums[-1].clamp_min(1e-12)[..., None]
-            whole = (g._lattice(g.shape, [0.5] * 3, x.device, dtype) - mean).norm(dim=-1) - radius * g.dx
-            whole = torch.where(sums[-1] > 0, whole, torch.full_like(whole, FAR * g.dx))
-            assert torch.equal(phi, whole) and torch.equal(wsum, sums[-1])
+            if compiled:
+                sums = native.splat(x, x, g.dx, off, g.shape, quadratic=kernel == "quadratic")
+                wsum, mean = sums[-1], torch.movedim(sums[:-1], 0, -1)
+                phi, w = particle_levelset(g, x, kernel=kernel, return_weights=True)
+            else:
+                st = (quadratic_stencil if kernel == "quadratic" else stencil)(x, g.dx, g.shape, off)
+                wsum, mean = splat(st, None), torch.stack([splat(st, x[:, a]) for a in range(d)], dim=-1)
+                with native.disabled():
+                    phi, w = particle_levelset(g, x, kernel=kernel, return_weights=True)
+            whole = (g._lattice(g.shape, off, x.device, dtype) - mean / wsum.clamp_min(1e-12)[..., None]).norm(dim=-1)
+            whole = torch.where(wsum > 0, whole - radius * g.dx, torch.full_like(whole, FAR * g.dx))
+            assert torch.equal(phi, whole) and torch.equal(w, wsum)
             assert 0 < int((phi < FAR * g.dx).sum()) < phi.numel()
 
 

@@ -154,6 +154,9 @@ def test_extrapolation_is_the_eager_one_bit_for_bit(dtype, shape, layers):
     assert torch.equal(fast, ref) and torch.equal(grown, ref_grown)
     one, one_grown = extrapolate(field[0], valid, layers)
     assert torch.equal(one, ref[0]) and torch.equal(one_grown, ref_grown)
+    single = field[0].clone()                       # one contiguous field in place, through its (1, *shape) view
+    out, _ = extrapolate(single, valid, layers, in_place=True)
+    assert out.data_ptr() == single.data_ptr() and torch.equal(single, ref[0])
 
 
 @pytest.mark.parametrize("shape", [(40,), (23, 31), (14, 19, 26)])

@@ -4,6 +4,8 @@ Fields are cell-centred, shape ``grid.shape``, metres, negative inside the liqui
 """
 from __future__ import annotations
 
+import math
+
 import torch
 
 from . import native
@@ -146,22 +148,49 @@ def redistance(phi: torch.Tensor, dx: float, iterations: int | None = None) -> t
     sign = torch.where(phi < 0, -1.0, 1.0).to(phi.dtype)
     at, d0 = _interface_distance(phi, dx)
     big = FAR * dx
-    d = torch.where(at, d0, torch.full_like(phi, big))
-    dim = phi.dim()
-    # only neighbours on the same side of the interface carry distance
-    other_side = [(shifted(sign, a, -1, fill=0) != sign, shifted(sign, a, 1, fill=0) != sign) for a in range(dim)]
+    d = torch.where(at, d0, torch.full_like(phi, big)).reshape(-1)
+    # Jacobi sweeps on the cells that can change only: a cell whose neighbours kept their values computes
+    # the update it computed before, which it already holds, so each sweep visits the neighbours of the
+    # cells the last one changed (first: of the interface cells), not the whole field. The updates are
+    # the same element-wise operations on those cells: bit for bit the sweeps over every cell.
+    shape, fixed, s_flat = phi.shape, at.reshape(-1), sign.reshape(-1)
+    strides = [math.prod(shape[a + 1:]) for a in range(phi.dim())]
+    changed = fixed.nonzero().squeeze(1)
     for _ in range(iterations):
-        a_list = []
-        for a, (lo_off, hi_off) in enumerate(other_side):
-            lo = shifted(d, a, -1, fill=big).masked_fill_(lo_off, big)
-            hi = shifted(d, a, 1, fill=big).masked_fill_(hi_off, big)
-            a_list.append(torch.minimum(lo, hi))
-        u = godunov_update(a_list, dx)
-        new = torch.where(at, d, torch.minimum(d, u.clamp_max(big)))
-        if torch.equal(new, d):
+        cells = _neighbours_of(changed, shape, strides) & ~fixed
+        idx = cells.nonzero().squeeze(1)
+        if not idx.numel():
             break
-        d = new
-    return sign * d
+        a_list = []
+        for a, st in enumerate(strides):
+            coord = (idx // st) % shape[a]
+            sides = []
+            for step, inside in ((-1, coord > 0), (1, coord < shape[a] - 1)):
+                nb = torch.where(inside, idx + step * st, idx)
+                # outside the lattice or across the interface: no distance from there
+                same = inside & (s_flat[nb] == s_flat[idx])
+                dn = d[nb]
+                sides.append(torch.where(same, dn, torch.full_like(dn, big)))
+            a_list.append(torch.minimum(sides[0], sides[1]))
+        u = godunov_update(a_list, dx)
+        old = d[idx]
+        new = torch.minimum(old, u.clamp_max(big))
+        moved = new != old
+        changed = idx[moved]
+        if not changed.numel():
+            break
+        d[changed] = new[moved]
+    return sign * d.view(shape)
+
+
+def _neighbours_of(cells: torch.Tensor, shape, strides) -> torch.Tensor:
+    """The axis neighbours of the flat cell indices ``cells`` in a lattice of ``shape``: (prod(shape),) bool."""
+    out = torch.zeros(math.prod(shape), dtype=torch.bool, device=cells.device)
+    for a, st in enumerate(strides):
+        coord = (cells // st) % shape[a]
+        out[cells[coord > 0] - st] = True
+        out[cells[coord < shape[a] - 1] + st] = True
+    return out
 
 
 def band_levelset(grid: Grid, x: torch.Tensor, iterations: int, kernel: str = "quadratic") -> torch.Tensor:

@@ -17,6 +17,48 @@ def test_redistance_restores_plane_distance_exactly():
     assert torch.allclose(d, exact, atol=1e-9)
 
 
+def dense_redistance(phi, dx, iterations=None):
+    """The sweeps over every cell (sim.levelset.redistance before session 28), the reference."""
+    from sim.levelset import _interface_distance, godunov_update
+    from sim.grid import shifted
+    if iterations is None:
+        iterations = max(phi.shape) + 2
+    sign = torch.where(phi < 0, -1.0, 1.0).to(phi.dtype)
+    at, d0 = _interface_distance(phi, dx)
+    big = FAR * dx
+    d = torch.where(at, d0, torch.full_like(phi, big))
+    other_side = [(shifted(sign, a, -1, fill=0) != sign, shifted(sign, a, 1, fill=0) != sign) for a in range(phi.dim())]
+    for _ in range(iterations):
+        a_list = []
+        for a, (lo_off, hi_off) in enumerate(other_side):
+            lo = shifted(d, a, -1, fill=big).masked_fill_(lo_off, big)
+            hi = shifted(d, a, 1, fill=big).masked_fill_(hi_off, big)
+            a_list.append(torch.minimum(lo, hi))
+        u = godunov_update(a_list, dx)
+        new = torch.where(at, d, torch.minimum(d, u.clamp_max(big)))
+        if torch.equal(new, d):
+            break
+        d = new
+    return sign * d
+
+
+@pytest.mark.parametrize("shape", [(40,), (31, 27), (19, 23, 17)])
+@pytest.mark.parametrize("iterations", [0, 1, 3, 8, None])
+def test_redistance_visits_the_changing_cells_only_bit_for_bit(shape, iterations):
+    # blobs, a thin sheet and noise: the sweeps on the cells that can change give the sweeps over every cell
+    g = torch.Generator().manual_seed(len(shape) * 10 + (iterations or 0))
+    for dtype in (torch.float32, torch.float64):
+        c = torch.stack(torch.meshgrid(*[torch.linspace(0, 1, n, dtype=dtype) for n in shape], indexing="ij"), -1)
+        phi = (c - 0.3).norm(dim=-1) - 0.2
+        phi = torch.minimum(phi, (c[..., 0] - 0.8).abs() - 0.02)            # a sheet thinner than a cell
+        phi = phi + 0.02 * torch.randn(shape, generator=g, dtype=dtype)
+        phi[tuple(torch.randint(0, n, (3,), generator=g) for n in shape)] = 0.0
+        got, ref = redistance(phi, 0.05, iterations), dense_redistance(phi, 0.05, iterations)
+        assert torch.equal(got, ref) and torch.equal(got.signbit(), ref.signbit())
+        swept = (got.abs() < FAR * 0.05) & (dense_redistance(phi, 0.05, 0).abs() >= FAR * 0.05)
+        assert (iterations == 0) != bool(swept.any())           # the sweeps reached cells off the interface
+
+
 def test_redistance_of_circle_is_within_a_fraction_of_a_cell():
     g = Grid((40, 40), 0.025)
     c = g.cell_centers(dtype=torch.float64)

@@ -23,7 +23,9 @@ median over ``--repeat``, each checked bit for bit against its baseline:
   path (session 27's kernel is gone: the README gives a script's comparison) (``PAIRS``; ``K_now`` / ``K_before``):
   ``p2g`` (the face means divided in the splat kernel / by torch.where over its sums), ``levelset``
   (the linear particle level set finished on the cells particles reach / on every cell), ``fill``
-  (``fill_enclosed_air`` compiled / eager) and ``extrapolate`` (the 3-layer extrapolation of (3, *face
+  (``fill_enclosed_air`` compiled / eager), ``redistance`` (8 Jacobi sweeps of the seeded liquid's level
+  set on the cells that can change / on every cell; bench/baselines.py keeps the code replaced) and
+  ``extrapolate`` (the 3-layer extrapolation of (3, *face
   shape) stacks compiled in place / eager, which copies them and tests every face every layer), all on
   the seeded liquid over the whole grid.
 
@@ -46,16 +48,17 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from baselines import dense_redistance, levelset_whole, p2g_where  # noqa: E402
 from pose_bench import _ms, scene_args, write_result  # noqa: E402
 from sim import native, window  # noqa: E402
 from sim.extrapolate import extrapolate_faces  # noqa: E402
 from sim.flip import _speed, cfl_dt, step  # noqa: E402
 from sim.sources import emit  # noqa: E402
-from sim.levelset import FAR, band_levelset, fill_enclosed_air, redistance, particle_levelset  # noqa: E402
+from sim.levelset import band_levelset, fill_enclosed_air, redistance, particle_levelset  # noqa: E402
 from sim.pressure import _inner_weights, face_weights  # noqa: E402
 from sim.scene import seed_particles  # noqa: E402
 from sim.solids import Solids  # noqa: E402
-from sim.transfer import face_offset, p2g  # noqa: E402
+from sim.transfer import p2g  # noqa: E402
 
 
 def afresh(model, t: float):
@@ -88,6 +91,7 @@ def whole_grid_weights(grid, phi, solid) -> list[torch.Tensor]:
 PAIRS = {"p2g": "p2g's face means, divided in the splat kernel (before: torch.where over the sums)",
          "levelset": "the linear particle level set finished on the cells particles reach (before: every cell)",
          "fill": "fill_enclosed_air compiled (before: eager)",
+         "redistance": "8 sweeps of redistance on the cells that can change (before: every cell, every sweep)",
          "extrapolate": "the 3-layer extrapolation of 3 face stacks (built in both), compiled in place (before: eager)"}
 
 
@@ -95,23 +99,6 @@ def eager(fn, *args):
     """``fn(*args)`` on the torch path (``sim.native.disabled``)."""
     with native.disabled():
         return fn(*args)
-
-
-def p2g_where(grid, x, v) -> list[torch.Tensor]:
-    """The baseline of ``p2g``: the compiled splat's sums divided by torch.where, as p2g did before."""
-    out = []
-    for a in range(grid.dim):
-        num, den = native.splat(x, v[:, a:a + 1], grid.dx, face_offset(grid.dim, a), grid.face_shape(a))
-        out.append(torch.where(den > 0, num / den.clamp_min(1e-12), torch.zeros_like(num)))
-    return out
-
-
-def levelset_whole(grid, x) -> torch.Tensor:
-    """The baseline of ``levelset``: the linear particle level set's |c − x̄| − r over every cell."""
-    sums = native.splat(x, x, grid.dx, [0.5] * grid.dim, grid.shape)
-    mean = torch.movedim(sums[:-1], 0, -1) / sums[-1].clamp_min(1e-12)[..., None]
-    phi = (grid._lattice(grid.shape, [0.5] * grid.dim, x.device, x.dtype) - mean).norm(dim=-1) - 0.38 * grid.dx
-    return torch.where(sums[-1] > 0, phi, torch.full_like(phi, FAR * grid.dx))
 
 
 def pair(times: dict, repeat: int, key: str, now, before) -> None:
@@ -188,6 +175,9 @@ def main(argv=None) -> dict:
     full = model.params.rest_particles_per_cell()
     pair(times, args.repeat, "fill", lambda: fill_enclosed_air(lin, w_cells, model.solid_cells, full),
          lambda: eager(fill_enclosed_air, lin, w_cells, model.solid_cells, full))
+    quad = particle_levelset(model.grid, x)
+    pair(times, args.repeat, "redistance", lambda: redistance(quad, model.grid.dx, 8),
+         lambda: dense_redistance(quad, model.grid.dx, 8))
     pair(times, args.repeat, "extrapolate",
          lambda: extrapolate_faces([torch.stack([ua, 2 * ua, -ua]) for ua in u], valid, 3, in_place=True),
          lambda: eager(extrapolate_faces, [torch.stack([ua, 2 * ua, -ua]) for ua in u], valid, 3))

@@ -1,4 +1,6 @@
 import math
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -8,6 +10,9 @@ from sim.grid import Grid
 from sim.levelset import FAR, dilate, erode, fill_enclosed_air, opening, particle_levelset, redistance, volume
 from sim.transfer import quadratic_stencil, splat, stencil
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from baselines import dense_redistance  # noqa: E402
+
 
 def test_redistance_restores_plane_distance_exactly():
     g = Grid((16, 20), 0.1)
@@ -15,31 +20,6 @@ def test_redistance_restores_plane_distance_exactly():
     exact = c[..., 1] - 0.93
     d = redistance(7.0 * exact, g.dx)                    # same zero set, wrong slope
     assert torch.allclose(d, exact, atol=1e-9)
-
-
-def dense_redistance(phi, dx, iterations=None):
-    """The sweeps over every cell (sim.levelset.redistance before session 28), the reference."""
-    from sim.levelset import _interface_distance, godunov_update
-    from sim.grid import shifted
-    if iterations is None:
-        iterations = max(phi.shape) + 2
-    sign = torch.where(phi < 0, -1.0, 1.0).to(phi.dtype)
-    at, d0 = _interface_distance(phi, dx)
-    big = FAR * dx
-    d = torch.where(at, d0, torch.full_like(phi, big))
-    other_side = [(shifted(sign, a, -1, fill=0) != sign, shifted(sign, a, 1, fill=0) != sign) for a in range(phi.dim())]
-    for _ in range(iterations):
-        a_list = []
-        for a, (lo_off, hi_off) in enumerate(other_side):
-            lo = shifted(d, a, -1, fill=big).masked_fill_(lo_off, big)
-            hi = shifted(d, a, 1, fill=big).masked_fill_(hi_off, big)
-            a_list.append(torch.minimum(lo, hi))
-        u = godunov_update(a_list, dx)
-        new = torch.where(at, d, torch.minimum(d, u.clamp_max(big)))
-        if torch.equal(new, d):
-            break
-        d = new
-    return sign * d
 
 
 @pytest.mark.parametrize("shape", [(40,), (31, 27), (19, 23, 17)])

@@ -16,6 +16,9 @@ from sim.levelset import FAR, particle_levelset
 from sim.scene import load_scene, seed_particles
 from sim.transfer import face_offset, g2p, interpolate, p2g, splat, stencil
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from baselines import p2g_where  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 TOL = {torch.float32: 1e-5, torch.float64: 1e-13}     # relative to the largest value compared (or 1)
 
@@ -208,9 +211,8 @@ def test_p2g_means_are_the_splat_sums_divided_as_before_bit_for_bit(dtype):
     x = seed_particles(scene).x.to(dtype)
     v = torch.randn(x.shape, generator=torch.Generator().manual_seed(2), dtype=dtype)
     u, w = p2g(grid, x, v)
-    for a in range(grid.dim):
-        num, den = native.splat(x, v[:, a:a + 1], grid.dx, face_offset(3, a), grid.face_shape(a))
-        ref = torch.where(den > 0, num / den.clamp_min(1e-12), torch.zeros_like(num))
+    for a, ref in enumerate(p2g_where(grid, x, v)):
+        den = native.splat(x, None, grid.dx, face_offset(3, a), grid.face_shape(a))[0]
         assert torch.equal(u[a], ref) and torch.equal(u[a].signbit(), ref.signbit()) and torch.equal(w[a], den)
         assert u[a].is_contiguous() and bool((den == 0).any()) and bool((den > 0).any())
 

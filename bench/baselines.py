@@ -19,12 +19,18 @@ def p2g_where(grid, x, v) -> list[torch.Tensor]:
     return out
 
 
+def levelset_finish(grid, wsum: torch.Tensor, sums: torch.Tensor, radius: float) -> torch.Tensor:
+    """The particle level set's |c − x̄| − r·dx over every cell from the splat's weight sums wsum
+    (*shape) and position sums (*shape, d), +FAR·dx where no particle reaches."""
+    mean = sums / wsum.clamp_min(1e-12)[..., None]
+    phi = (grid._lattice(grid.shape, [0.5] * grid.dim, sums.device, sums.dtype) - mean).norm(dim=-1) - radius * grid.dx
+    return torch.where(wsum > 0, phi, torch.full_like(phi, FAR * grid.dx))
+
+
 def levelset_whole(grid, x) -> torch.Tensor:
-    """The baseline of ``levelset``: the linear particle level set's |c − x̄| − r over every cell."""
+    """The baseline of ``levelset``: the linear particle level set finished over every cell."""
     sums = native.splat(x, x, grid.dx, [0.5] * grid.dim, grid.shape)
-    mean = torch.movedim(sums[:-1], 0, -1) / sums[-1].clamp_min(1e-12)[..., None]
-    phi = (grid._lattice(grid.shape, [0.5] * grid.dim, x.device, x.dtype) - mean).norm(dim=-1) - 0.38 * grid.dx
-    return torch.where(sums[-1] > 0, phi, torch.full_like(phi, FAR * grid.dx))
+    return levelset_finish(grid, sums[-1], torch.movedim(sums[:-1], 0, -1), 0.38)
 
 
 def dense_redistance(phi, dx, iterations=None):

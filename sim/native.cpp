@@ -320,9 +320,9 @@ struct Extrapolation : Lattice3 {
   }
 
   // The first layer (none when not ``add``), which also writes the field f from ``src`` (B, size; f
-  // itself when in place): valid samples copied, the others 0 until a layer reaches them. Rows (i, j) in parallel, their lists
-  // joined in order. A row with no valid sample in it or in its four neighbour rows has nothing to add
-  // and is zeroed whole: at the paper's grids the liquid's shell is a few per cent of the rows, and
+  // itself when in place): valid samples copied, the others 0 until a layer reaches them. Rows (i, j)
+  // in parallel, their lists joined in order. A row with no valid sample in it or in its four
+  // neighbour rows has nothing to add and is zeroed whole: at the paper's grids the liquid's shell is a few per cent of the rows, and
   // testing every sample's six neighbours was most of the extrapolation's time.
   std::vector<int64_t> first_layer(const T* src, bool add) {
     const int64_t rows = n[0] * n[1];
@@ -751,7 +751,6 @@ torch::Tensor fill_enclosed_air(torch::Tensor phi, torch::Tensor weights, torch:
     const bool* sol = solid.data_ptr<bool>();
     scalar_t* o = out.data_ptr<scalar_t>();
     const scalar_t tiny = std::numeric_limits<scalar_t>::min();
-    const bool test_full = has_full;
     const scalar_t cap = static_cast<scalar_t>(full);
     auto air = [&](int64_t at) { return p[at] >= 0 && !sol[at]; };
     at::parallel_for(0, L.n[0] * L.n[1], 64, [&](int64_t lo, int64_t hi) {
@@ -761,7 +760,7 @@ torch::Tensor fill_enclosed_air(torch::Tensor phi, torch::Tensor weights, torch:
           const int64_t at = row * L.n[2] + k;
           bool hole = false;
           if (air(at)) {
-            hole = test_full && w[at] >= cap;
+            hole = has_full && w[at] >= cap;
             if (!hole && w[at] > 0) {
               const int64_t c[3] = {c0[0], c0[1], k};
               bool touches = false;

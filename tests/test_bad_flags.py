@@ -31,6 +31,12 @@ SIMULATE = {
 }
 
 
+def test_reproduce_progress_takes_no_value(tmp_path):
+    rc, _, err = run("reproduce", "washer", "--progress=yes", "--out", tmp_path / "o")
+    refused(rc, err, "--progress")
+    assert not (tmp_path / "o").exists()
+
+
 @pytest.mark.parametrize("case", sorted(SIMULATE))
 def test_bad_simulate_flags(tmp_path, case):
     flags, where = SIMULATE[case]

@@ -11,7 +11,7 @@ from sim.levelset import FAR, dilate, erode, fill_enclosed_air, opening, particl
 from sim.transfer import quadratic_stencil, splat, stencil
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-from baselines import dense_redistance  # noqa: E402
+from baselines import dense_redistance, levelset_finish  # noqa: E402
 
 
 def test_redistance_restores_plane_distance_exactly():
@@ -174,9 +174,7 @@ def test_particle_levelset_is_the_whole_lattice_formula_bit_for_bit(shape, compi
                 wsum, mean = splat(st, None), torch.stack([splat(st, x[:, a]) for a in range(d)], dim=-1)
                 with native.disabled():
                     phi, w = particle_levelset(g, x, kernel=kernel, return_weights=True)
-            whole = (g._lattice(g.shape, off, x.device, dtype) - mean / wsum.clamp_min(1e-12)[..., None]).norm(dim=-1)
-            whole = torch.where(wsum > 0, whole - radius * g.dx, torch.full_like(whole, FAR * g.dx))
-            assert torch.equal(phi, whole) and torch.equal(w, wsum)
+            assert torch.equal(phi, levelset_finish(g, wsum, mean, radius)) and torch.equal(w, wsum)
             assert 0 < int((phi < FAR * g.dx).sum()) < phi.numel()
 
 

@@ -150,18 +150,31 @@ def planned_frames(session: Session, n_frames: int, mode: str) -> int:
 class Frames:
     """The frames of the sequence being written: edited ones in the partial directory, the rest the parent's.
 
+    The edit being applied writes to ``pending/frames`` (:mod:`liquidctl.journal`), read back from there by
+    that edit; :meth:`commit` moves them into ``frames/`` when it ends, so until then the frames it started
+    from are kept. With a ``journal`` every write is recorded (a resumable run).
+
     With sources or sinks, frames carry particle ids (``id``, ``next_id``): a frame warped in place keeps
     its own, a re-simulated one gets the run's (:func:`ids`, :meth:`write`)."""
 
-    def __init__(self, parent: Sequence, new: Sequence):
-        self.parent, self.new = parent, new
-        self.replaced: set[int] = set()
+    def __init__(self, parent: Sequence, new: Sequence, journal=None):
+        from .journal import PENDING
+
+        self.parent, self.new, self.journal = parent, new, journal
+        self.replaced: set[int] = set()          # in new/frames: written by the edits finished so far
+        self.pending: set[int] = set()           # in new/pending/frames: written by the edit being applied
+        # shares the manifest: a frame read back is checked against the counts it records
+        self.staged = Sequence(new.path / PENDING, new.manifest)
+        (self.staged.path / "frames").mkdir(parents=True, exist_ok=True)
+        self.clock = None                        # () -> ms spent on the current edit, for the journal
         # the new sequence checks each frame read back against its own per-frame counts: its own copy of
         # the parent's stats, kept current as frames are written (a re-simulated frame of a scene with
         # sources or sinks may hold another count, and a later edit reads it)
         new.manifest["stats"] = [dict(st) if isinstance(st, dict) else st for st in parent.manifest.get("stats", [])]
 
     def _file(self, k: int) -> dict:
+        if k in self.pending:
+            return self.staged.read_frame_file(k)
         return self.new.read_frame_file(k) if k in self.replaced else self.parent.read_frame(k)
 
     def read(self, k: int):
@@ -181,15 +194,29 @@ class Frames:
         """Write frame k; ``ids``/``next_id``: its particle ids (a State's), if the sequence has them;
         ``stats``: a re-simulated frame's own (:func:`sim.flip.frame_stats`), in place of its parent's."""
         extra = {} if ids is None else id_arrays(State(x, v, 0.0, ids, next_id))
-        self.new.write_frame(k, x.cpu().numpy(), v.cpu().numpy(), **extra)
-        self.replaced.add(k)
+        self.staged.write_frame(k, x.cpu().numpy(), v.cpu().numpy(), **extra)
+        self._record(k, int(x.shape[0]), stats)
+        if self.journal is not None:
+            self.journal.wrote(k, int(x.shape[0]), stats, self.clock() if self.clock else None)
+
+    def _record(self, k: int, particles: int, stats: dict | None) -> None:
+        self.pending.add(k)
         st = self.new.manifest["stats"]
         if stats is not None:
             # a parent's list may stop short (a hand-made sequence): the frames between have no record
             st.extend([None] * (k + 1 - len(st)))
             st[k] = dict(stats)
         elif k < len(st) and isinstance(st[k], dict):
-            st[k] = dict(st[k], particles=int(x.shape[0]))
+            st[k] = dict(st[k], particles=particles)
+
+    def written(self, k: int, t: float) -> State | None:
+        """Frame k as the edit being applied wrote it in an earlier, interrupted run (its state at time
+        t s, now read back as written in this run), else None."""
+        got = None if self.journal is None else self.journal.written(k)
+        if got is None:
+            return None
+        self._record(k, *got)
+        return state_from_frame(self.staged.read_frame_file(k), t)
 
     def write_warped(self, k: int, x: torch.Tensor) -> None:
         """Frame k's own particles moved to x (same order): its velocities and ids are kept."""
@@ -198,6 +225,17 @@ class Frames:
 
     def write_state(self, k: int, state: State, stats: dict | None = None) -> None:
         self.write(k, state.x, state.v, state.id, state.next_id, stats)
+
+    def commit(self, entry: dict | None = None) -> None:
+        """The edit being applied ended: its frames join the replaced ones (``entry``: its journal record)."""
+        from .journal import move_pending
+
+        self.replaced |= self.pending
+        self.pending = set()
+        if self.journal is not None:
+            self.journal.finish(entry, self.replaced, self.new.manifest["stats"])
+        else:
+            move_pending(self.new.path)
 
 
 def _propagate(model, scene, frames: Frames, edit: Edit, theta: torch.Tensor, x_key: torch.Tensor,
@@ -220,11 +258,15 @@ def _propagate(model, scene, frames: Frames, edit: Edit, theta: torch.Tensor, x_
             frames.write_warped(k, xk)
         return info
     x_in_K, v_in_K = frames.read(K)          # the frame K this edit was made on (the restore's first target)
+    # frames an interrupted run of this edit wrote (a resumable run): taken up, not simulated again
+    adopted = [j for j in range(start + 1, K + 1) if frames.journal is not None and frames.journal.written(j)]
     t1 = time.perf_counter()
     state = resimulate_window(model, frames.read, targets, start, K, fps,
                               write=frames.write_state, progress=progress, open_cells=p.open_cells,
-                              read_ids=frames.ids if scene.has_ids else None)
+                              read_ids=frames.ids if scene.has_ids else None, written=frames.written)
     guided_ms = (time.perf_counter() - t1) * 1e3
+    if adopted:
+        info["resumed_after_frame"] = adopted[-1]     # guided_ms is this run's: the targets rebuilt, the rest
     h = model.grid.dx
     phi_key, phi_got = levelset(model, x_key), levelset(model, state.x)
     parent_K = levelset(model, x_in_K)
@@ -337,8 +379,13 @@ def _link_or_copy(src: Path, dst: Path) -> None:
 
 
 def edit_sequence(seq: Sequence, session: Session, out: Path, mode: str = "full", progress=None,
-                  require_success: bool = False, until: int | None = None) -> dict:
+                  require_success: bool = False, until: int | None = None, resume: bool = False) -> dict:
     """Apply ``session`` to ``seq`` into the new sequence ``out``; returns the report.
+
+    ``resume``: the run keeps a journal (:mod:`liquidctl.journal`) and, interrupted, leaves its partial
+    directory; a later resumable run with the same input, edits, mode and ``until`` takes it up where it
+    stopped (at the edit being applied, in a guided window at its last written frame), giving the frames
+    of a run never interrupted.
 
     ``until``: write frames 0 … until − 1 only (every edit's keyframe below it): the edits' own
     frames, and no frame re-simulated after that; the output is then incomplete and ``simulate
@@ -354,7 +401,8 @@ def edit_sequence(seq: Sequence, session: Session, out: Path, mode: str = "full"
     frames without it. With ``require_success`` a run in which every edit failed writes nothing and
     raises :class:`SessionError` naming the failed edits.
     """
-    from .outputs import check_out, clean_stale, mark_partial, unmark
+    from .journal import DESIGN, JOURNAL, PENDING, Journal, run_key
+    from .outputs import adopt_stale, check_out, clean_stale, mark_partial, unmark
 
     out = Path(out)
     if mode not in MODES:
@@ -363,23 +411,50 @@ def edit_sequence(seq: Sequence, session: Session, out: Path, mode: str = "full"
         raise SequenceError(out, "out", "exists (an edit never overwrites; choose a new --out)")
     check_out(out, inputs=[seq.path])
     scene, model = sequence_model(seq)
-    clean_stale(out)                    # only partial directories this program marked, whose process is gone
-    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+    key = run_key(seq, session, mode, until) if resume else None
+    # only partial directories this program marked, whose process is gone, are taken up or removed
+    tmp = None
+    if resume:
+        tmp = adopt_stale(out, lambda path: Journal.read(path, key) is not None)
+    else:
+        clean_stale(out)
+    journal = Journal.read(tmp, key) if tmp is not None else None
     manifest = dict(seq.manifest)
     manifest.update(parent=str(seq.path.resolve()), session="session.json", complete=False, frames_written=0,
                     edit_mode=mode)
-    new = Sequence.create(tmp, manifest)
-    mark_partial(tmp)
+    if journal is None:
+        tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+        new = Sequence.create(tmp, manifest)
+        mark_partial(tmp)
+    else:
+        new = Sequence(tmp, manifest)
     frames = Frames(seq, new)
+    if journal is not None:
+        # taken up from an interrupted run: the frames and stats of the edits it finished
+        frames.replaced, new.manifest["stats"] = set(journal.data["replaced"]), journal.data["stats"]
+    elif resume:
+        journal = Journal.new(tmp, key, new.manifest["stats"])
+    frames.journal = journal
     n = seq.frames_written if until is None else min(seq.frames_written, until)
     if any(e.frame >= n for e in session.edits):
         raise ValueError(f"edit_sequence: until={until} leaves out an edit's keyframe")
     reports = []
     # (index, K, last frame it re-simulated, restores) of the full-mode edits applied so far
     resimulated = []
+    for (i, e), d in zip(session.in_frame_order(), journal.done if journal is not None else []):
+        reports.append(d["report"])
+        e.solution = d["solution"]
+        if d["resimulated"] is not None:
+            resimulated.append(tuple(d["resimulated"]))
     try:
-        for i, e in session.in_frame_order():
-            t0 = time.perf_counter()
+        for pos, (i, e) in enumerate(session.in_frame_order()):
+            if pos < len(reports):
+                continue
+            cur = journal.current(pos) if journal is not None else None
+            t0 = time.perf_counter() - (cur.get("ms", 0.0) if cur else 0.0) / 1e3
+            if journal is not None and cur is None:
+                journal.begin(pos)
+            frames.clock = lambda: (time.perf_counter() - t0) * 1e3
             x, v = frames.read(e.frame)
             # a keyframe that an edit applied before it re-simulated, where that edit restores or was made
             # after this one (so this one's stored solution was made on other frames): solve it again from
@@ -389,25 +464,31 @@ def edit_sequence(seq: Sequence, session: Session, out: Path, mode: str = "full"
             if e.kind == "velocity":
                 rep = _velocity(model, scene, frames, e, i, session.source, x, v, mode, n, progress)
                 rep.update(resolved_on_new_frames=resolve, total_ms=(time.perf_counter() - t0) * 1e3)
-                if mode == "full":
-                    resimulated.append((i, e.frame, rep["changed_frames"][1], e.params.restore > 0))
-                reports.append(rep)
-                if progress:
-                    progress("edit", rep)
-                continue
-            # the keyframe designer sees the solids at the keyframe's pose (ramp eq. 4, no-penetration, B)
-            x_new, rep, sol = apply_edit(model.at(e.frame / float(scene.fps)), x, todo, i, session.source)
-            rep = dict(rep, edit=i, frame=e.frame, kind=e.kind, resolved_on_new_frames=resolve)
-            if sol is not None:
-                e.solution = sol
-                if mode == "keyframe":
-                    frames.write_warped(e.frame, x_new)
+                done = (i, e.frame, rep["changed_frames"][1], e.params.restore > 0) if mode == "full" else None
+            else:
+                if cur is not None and "solution" in cur:
+                    # designed by the interrupted run: its keyframe as it was, not a replay of θ
+                    x_new, rep, sol = torch.from_numpy(journal.design()), cur["report"], cur["solution"]
                 else:
-                    theta = torch.tensor(sol["theta"], dtype=torch.float64)
-                    rep.update(_propagate(model, scene, frames, e, theta, x_new, mode, n, progress))
-                    if mode == "full":
-                        resimulated.append((i, e.frame, rep["changed_frames"][1], e.params.restore > 0))
-            rep["total_ms"] = (time.perf_counter() - t0) * 1e3
+                    # the keyframe designer sees the solids at the keyframe's pose (ramp eq. 4, no-penetration, B)
+                    x_new, rep, sol = apply_edit(model.at(e.frame / float(scene.fps)), x, todo, i, session.source)
+                    rep = dict(rep, edit=i, frame=e.frame, kind=e.kind, resolved_on_new_frames=resolve)
+                    if journal is not None and sol is not None:
+                        journal.designed(rep, sol, x_new.cpu().numpy(), frames.clock())
+                done = None
+                if sol is not None:
+                    e.solution = sol
+                    if mode == "keyframe":
+                        frames.write_warped(e.frame, x_new)
+                    else:
+                        theta = torch.tensor(sol["theta"], dtype=torch.float64)
+                        rep = dict(rep, **_propagate(model, scene, frames, e, theta, x_new, mode, n, progress))
+                        if mode == "full":
+                            done = (i, e.frame, rep["changed_frames"][1], e.params.restore > 0)
+                rep["total_ms"] = (time.perf_counter() - t0) * 1e3
+            if done is not None:
+                resimulated.append(done)
+            frames.commit({"report": rep, "solution": e.solution, "resimulated": done})
             reports.append(rep)
             if progress:
                 progress("edit", rep)
@@ -427,9 +508,15 @@ def edit_sequence(seq: Sequence, session: Session, out: Path, mode: str = "full"
         # re-simulated frame's own (Frames.write keeps them)
         new.manifest["stats"] = new.manifest["stats"][:n]
         new.finish_frame(n - 1)
+        for name in (JOURNAL, DESIGN):
+            (tmp / name).unlink(missing_ok=True)
+        shutil.rmtree(tmp / PENDING)
         unmark(tmp)
         os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+    except BaseException as exc:
+        # an interrupted resumable run (a signal, Ctrl+C) leaves its work for the next one
+        # (:func:`liquidctl.outputs.adopt_stale`); an error would only come again
+        if journal is None or isinstance(exc, Exception):
+            shutil.rmtree(tmp, ignore_errors=True)
         raise
     return report

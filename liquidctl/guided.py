@@ -292,7 +292,7 @@ def match_by_id(ids_prev: torch.Tensor, values: torch.Tensor, ids: torch.Tensor)
 
 def resimulate_window(model: Model, read_parent, targets: dict, start: int, K: int, fps: float,
                       write=None, progress=None, moved: float = 0.1, open_cells: float = 3.0,
-                      read_ids=None) -> State:
+                      read_ids=None, written=None) -> State:
     """Re-simulate frames start < j ≤ K under the ghost forces toward ``targets[j]`` (N, d) m.
 
     ``read_parent(j) -> (x, v)`` gives the input sequence's frame j; the run
@@ -305,6 +305,10 @@ def resimulate_window(model: Model, read_parent, targets: dict, start: int, K: i
     sources or sinks. The run then carries them (so its sources go on numbering after the parent's
     frame ``start``), and the blend's displacement of one frame is matched to the next by id. The
     model's solids move and its sources and sinks run as the scene says (``sim.flip.step``).
+
+    ``written(j, t) -> State | None``: frame j (at t s) as an interrupted run of the same window wrote it,
+    or None: such frames' targets are built again (each frame's guidance takes the one before it) and
+    their simulation is skipped, so a resumed window gives the frames of one never interrupted.
     """
     x0, v0 = read_parent(start)
     ids, next_id = read_ids(start) if read_ids is not None else (None, 0)
@@ -317,12 +321,16 @@ def resimulate_window(model: Model, read_parent, targets: dict, start: int, K: i
             disp = match_by_id(ids, disp, ids_j)
             ids = ids_j
         target, disp = make_target(model, xp, vp, targets[j], disp, fps, moved)
-        force = GhostForce(prev, target, (j - 1) / fps, 1.0 / fps, before=before, open_cells=open_cells)
-        state, stats = advance_frame(state, model, j / fps, forces=[force])
-        if write:
-            write(j, state, stats)
+        kept = written(j, j / fps) if written is not None else None
+        if kept is not None:
+            state = kept
+        else:
+            force = GhostForce(prev, target, (j - 1) / fps, 1.0 / fps, before=before, open_cells=open_cells)
+            state, stats = advance_frame(state, model, j / fps, forces=[force])
+            if write:
+                write(j, state, stats)
         before, prev = prev, target
-        if progress:
+        if progress and kept is None:
             progress("guided", j)
     return state
 

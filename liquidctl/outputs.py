@@ -65,16 +65,16 @@ def _alive(pid: int) -> bool:
     return True
 
 
-def clean_stale(out) -> list[Path]:
-    """Remove ``.NAME.partial-PID`` directories of ``out`` that this program left (marker file present)
-    and whose process is gone. Nothing else is touched, whatever characters NAME holds."""
+def _stale(out) -> list[Path]:
+    """``.NAME.partial-PID`` directories of ``out`` that this program left (marker file present) and whose
+    process is gone."""
     out = Path(out)
     pattern = re.compile(r"\." + re.escape(out.name) + r"\.partial-(\d+)")
-    removed = []
+    found = []
     try:
         entries = list(os.scandir(out.parent))
     except OSError:
-        return removed
+        return found
     for ent in entries:
         m = pattern.fullmatch(ent.name)
         if not m or not ent.is_dir(follow_symlinks=False):
@@ -86,9 +86,35 @@ def clean_stale(out) -> list[Path]:
             continue                                  # not ours: leave it
         if not isinstance(info, dict) or info.get("pid") != int(m.group(1)) or _alive(int(m.group(1))):
             continue
-        shutil.rmtree(ent.path, ignore_errors=True)
-        removed.append(Path(ent.path))
+        found.append(Path(ent.path))
+    return found
+
+
+def clean_stale(out) -> list[Path]:
+    """Remove ``.NAME.partial-PID`` directories of ``out`` that this program left (marker file present)
+    and whose process is gone. Nothing else is touched, whatever characters NAME holds."""
+    removed = _stale(out)
+    for path in removed:
+        shutil.rmtree(path, ignore_errors=True)
     return removed
+
+
+def adopt_stale(out, accept) -> Path | None:
+    """Take up the first stale partial directory of ``out`` (as :func:`clean_stale` finds them) for which
+    ``accept(path)`` is true: renamed to this process's ``.NAME.partial-PID`` and marked as its own (an
+    interrupted run taken up by a resumed one); the other stale ones are removed. None if none is taken."""
+    out = Path(out)
+    taken = None
+    for path in sorted(_stale(out)):
+        if taken is None and accept(path):
+            taken = out.parent / f".{out.name}.partial-{os.getpid()}"
+            if path != taken:
+                shutil.rmtree(taken, ignore_errors=True)
+                os.replace(path, taken)
+            mark_partial(taken)
+        elif path != taken:
+            shutil.rmtree(path, ignore_errors=True)
+    return taken
 
 
 def make_partial(out) -> Path:

@@ -406,7 +406,9 @@ def run_pass(scene, seq, sub, keyframe: int, dest: Path, root: Path, log, progre
     after it are a resumed simulation: the frames of the edit applied in one go, bit for bit
     (tests/test_reproduce.py, tests/test_gui_simulating.py).
     A run that finds the first part done (:data:`PASS_HEAD`, same input and edits) resumes the second
-    where it stopped. Edits that restore (splicing parent frames back after K) run in one go."""
+    where it stopped; an interrupted first part is taken up at its last written frame
+    (``edit_sequence``'s ``resume``). Edits that restore (splicing parent frames back after K) are
+    applied whole in the first part."""
     from liquidctl.simulate import simulate
     from sim.sequence import Sequence, atomic_write_json
 
@@ -420,8 +422,10 @@ def run_pass(scene, seq, sub, keyframe: int, dest: Path, root: Path, log, progre
         _remove_own(dest, root)
         t1 = time.perf_counter()
         report = edit_sequence(seq, sub, dest, "full", edited, require_success=True,
-                               until=keyframe + 1 if split else None)
-        head = dict(key, report=report, seconds=time.perf_counter() - t1)
+                               until=keyframe + 1 if split else None, resume=True)
+        # an edit taken up from an interrupted run counts that run's time too (its total_ms)
+        seconds = max(time.perf_counter() - t1, sum(r.get("total_ms", 0.0) for r in report["edits"]) / 1e3)
+        head = dict(key, report=report, seconds=seconds)
         if split:
             atomic_write_json(dest / PASS_HEAD, head)
     else:

@@ -431,7 +431,7 @@ def cmd_edit(args) -> int:
     done = [0]
 
     def progress(stage, rep):
-        if stage in ("guided", "restore", "resimulate"):
+        if stage in ("guided", "kept", "restore", "resimulate"):
             bar.update(1)
             return
         if mode != "full":
@@ -474,7 +474,7 @@ def cmd_edit(args) -> int:
         print(f"edit {rep['edit']} (frame {rep['frame']}, {rep['kind']}): {solve}, "
               f"warp {rep['warp_ms']:.0f} ms, volume change {100 * rep['volume_change']:+.2f}%{extra}", flush=True)
 
-    report = edit_sequence(seq, session, Path(args.out), mode, progress, require_success=True)
+    report = edit_sequence(seq, session, Path(args.out), mode, progress, require_success=True, resume=args.resume)
     bar.close()
     failed = [r["edit"] for r in report["edits"] if str(r.get("status", "")).startswith("failed")]
     n = len(report["edits"])
@@ -607,6 +607,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("seq")
     s.add_argument("session", help="edit session JSON (docs/formats.md)")
     s.add_argument("--out", required=True, help="new sequence directory (never the input)")
+    s.add_argument("--resume", action="store_true",
+                   help="keep the run's work when it is interrupted, and take up an interrupted --resume run "
+                        "of the same input, session and mode into --out where it stopped")
     g = s.add_mutually_exclusive_group()
     g.add_argument("--keyframe-only", action="store_true", help="edit the keyframes only (no propagation)")
     g.add_argument("--no-resimulate", action="store_true",

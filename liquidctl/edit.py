@@ -446,6 +446,8 @@ def edit_sequence(seq: Sequence, session: Session, out: Path, mode: str = "full"
         e.solution = d["solution"]
         if d["resimulated"] is not None:
             resimulated.append(tuple(d["resimulated"]))
+        if progress:
+            progress("edit", d["report"])        # finished by the interrupted run
     try:
         for pos, (i, e) in enumerate(session.in_frame_order()):
             if pos < len(reports):

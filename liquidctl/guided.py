@@ -308,7 +308,8 @@ def resimulate_window(model: Model, read_parent, targets: dict, start: int, K: i
 
     ``written(j, t) -> State | None``: frame j (at t s) as an interrupted run of the same window wrote it,
     or None: such frames' targets are built again (each frame's guidance takes the one before it) and
-    their simulation is skipped, so a resumed window gives the frames of one never interrupted.
+    their simulation is skipped (``progress("kept", j)``), so a resumed window gives the frames of one
+    never interrupted.
     """
     x0, v0 = read_parent(start)
     ids, next_id = read_ids(start) if read_ids is not None else (None, 0)
@@ -330,8 +331,8 @@ def resimulate_window(model: Model, read_parent, targets: dict, start: int, K: i
             if write:
                 write(j, state, stats)
         before, prev = prev, target
-        if progress and kept is None:
-            progress("guided", j)
+        if progress:
+            progress("guided" if kept is None else "kept", j)
     return state
 
 

@@ -293,7 +293,8 @@ def frame_lines(log, last: int):
             log(f"edit {rep['edit']} at frame {rep['frame']}: {rep.get('status')}, {rep.get('iterations', 0)} "
                 f"iterations ({took})")
         else:
-            log(f"frame {rep}/{last} {'re-simulated' if stage == 'resimulate' else stage} ({took})")
+            what = {"resimulate": "re-simulated", "kept": "kept from the interrupted run"}.get(stage, stage)
+            log(f"frame {rep}/{last} {what} ({took})")
         since[0], first[0] = now, False
 
     return simulated, edited

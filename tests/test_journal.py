@@ -77,13 +77,12 @@ def test_an_interrupted_run_resumes_to_the_frames_of_one_never_interrupted(paren
         edit_sequence(seq, session(parent, tmp_path, [FIRST, SECOND]), out, "full",
                       progress=stop_at("guided", 6, seen), resume=True)
     # the first edit's window was not simulated again; its resumed frames were, from its keyframe
-    assert ("guided", 3) not in seen and ("guided", 4) not in seen and seen[0] == ("resimulate", 5)
-    assert seen[-1] == ("guided", 6)
+    assert seen[:3] == [("kept", 3), ("kept", 4), ("resimulate", 5)] and seen[-1] == ("guided", 6)
 
     seen = []
     rep = edit_sequence(seq, session(parent, tmp_path, [FIRST, SECOND]), out, "full",
                         progress=stop_at(None, None, seen), resume=True)
-    assert seen[0] == ("guided", 7)                     # frames 5 and 6 of the window were taken up
+    assert seen == [("kept", 5), ("kept", 6), ("guided", 7), ("resimulate", 8)]     # the first edit was done
     # the report of an edit taken up says after which frame (the first edit's from the second run)
     assert [e.get("resumed_after_frame") for e in rep["edits"]] == [4, 6]
     assert not any("resumed_after_frame" in e for e in whole["edits"])

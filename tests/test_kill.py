@@ -101,6 +101,42 @@ def test_edit_killed_leaves_input_intact_and_is_not_in_the_way(small, tmp_path):
     Sequence.open(tmp_path / "ed", require_complete=True)
 
 
+def journal_frames(root, name):
+    """How many frames the edit being applied has recorded in a resumable run's journal (0 before)."""
+    def count():
+        for j in root.glob(f".{name}.partial-*/journal.json"):
+            try:
+                cur = json.loads(j.read_text())["current"]
+            except (OSError, ValueError, KeyError):
+                continue
+            return len(cur["frames"]) if cur else 0
+        return 0
+    return count
+
+
+def test_edit_resume_takes_up_a_terminated_full_edit_byte_exact(tmp_path):
+    parent = tmp_path / "parent"
+    simulate(load_scene("tank2d").with_resolution(16).with_frames(40), parent)
+    sess = write_json(tmp_path / "s.json", {"version": 1, "edits": [
+        {"frame": 30, "kind": "drag", "from": [0.3, 0.3], "to": [0.34, 0.4], "params": {"window": 20}}]})
+    rc, _, err = run("edit", parent, sess, "--out", tmp_path / "whole")
+    assert rc == 0, err
+    p = start("edit", parent, sess, "--out", tmp_path / "ed", "--resume")
+    wait_for(p, lambda: journal_frames(tmp_path, "ed")() >= 2, "two guided frames")
+    rc, _, err = stop(p, signal.SIGTERM)
+    assert rc == 143 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "ed").exists() and len(list(tmp_path.glob(".ed.partial-*"))) == 1
+    kept = journal_frames(tmp_path, "ed")()
+    assert 2 <= kept < 20, "the window was done before the signal: the test proved nothing"
+    rc, out, err = run("edit", parent, sess, "--out", tmp_path / "ed", "--resume")
+    assert rc == 0, err
+    assert leftovers(tmp_path) == []
+    names = sorted(f.name for f in (tmp_path / "whole" / "frames").iterdir())
+    assert names == sorted(f.name for f in (tmp_path / "ed" / "frames").iterdir())
+    for name in names:
+        assert (tmp_path / "ed" / "frames" / name).read_bytes() == (tmp_path / "whole" / "frames" / name).read_bytes()
+
+
 def test_simulate_killed_resumes_byte_exact(tmp_path):
     scene = load_scene("dam2d").with_resolution(16).with_frames(40)
     simulate(scene, tmp_path / "full")

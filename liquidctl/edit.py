@@ -29,6 +29,7 @@ from .keyframe import design_frame, edit_keyframe
 from .simulate import id_arrays, state_from_frame
 from .propagate import blend_window, window_start
 from .preprocess import preprocess
+from .errors import Terminated
 from .session import Edit, Session, SessionError
 from .simulate import sequence_model
 
@@ -166,7 +167,7 @@ class Frames:
         # shares the manifest: a frame read back is checked against the counts it records
         self.staged = Sequence(new.path / PENDING, new.manifest)
         (self.staged.path / "frames").mkdir(parents=True, exist_ok=True)
-        self.clock = None                        # () -> ms spent on the current edit, for the journal
+        self.clock = lambda: 0.0                 # ms spent on the edit being applied, for the journal
         # the new sequence checks each frame read back against its own per-frame counts: its own copy of
         # the parent's stats, kept current as frames are written (a re-simulated frame of a scene with
         # sources or sinks may hold another count, and a later edit reads it)
@@ -197,7 +198,7 @@ class Frames:
         self.staged.write_frame(k, x.cpu().numpy(), v.cpu().numpy(), **extra)
         self._record(k, int(x.shape[0]), stats)
         if self.journal is not None:
-            self.journal.wrote(k, int(x.shape[0]), stats, self.clock() if self.clock else None)
+            self.journal.wrote(k, int(x.shape[0]), stats, self.clock())
 
     def _record(self, k: int, particles: int, stats: dict | None) -> None:
         self.pending.add(k)
@@ -210,13 +211,21 @@ class Frames:
             st[k] = dict(st[k], particles=particles)
 
     def written(self, k: int, t: float) -> State | None:
-        """Frame k as the edit being applied wrote it in an earlier, interrupted run (its state at time
-        t s, now read back as written in this run), else None."""
+        """Frame k as the edit being applied wrote it in an interrupted run (its state at time t s), now
+        counted as written by this run too; None if that run did not write it."""
         got = None if self.journal is None else self.journal.written(k)
         if got is None:
             return None
         self._record(k, *got)
         return state_from_frame(self.staged.read_frame_file(k), t)
+
+    def take_up(self, written: dict) -> None:
+        """An edit that an interrupted run finished: its frames ({frame: [particles, stats]}, in
+        ``frames/``) and their stats, as when it wrote them."""
+        for k, (particles, stats) in written.items():
+            self._record(int(k), particles, stats)
+        self.replaced |= self.pending
+        self.pending = set()
 
     def write_warped(self, k: int, x: torch.Tensor) -> None:
         """Frame k's own particles moved to x (same order): its velocities and ids are kept."""
@@ -233,7 +242,7 @@ class Frames:
         self.replaced |= self.pending
         self.pending = set()
         if self.journal is not None:
-            self.journal.finish(entry, self.replaced, self.new.manifest["stats"])
+            self.journal.finish(entry)
         else:
             move_pending(self.new.path)
 
@@ -258,20 +267,21 @@ def _propagate(model, scene, frames: Frames, edit: Edit, theta: torch.Tensor, x_
             frames.write_warped(k, xk)
         return info
     x_in_K, v_in_K = frames.read(K)          # the frame K this edit was made on (the restore's first target)
-    # frames an interrupted run of this edit wrote (a resumable run): taken up, not simulated again
-    adopted = [j for j in range(start + 1, K + 1) if frames.journal is not None and frames.journal.written(j)]
+    # frames an interrupted run of this edit wrote (a resumable run) are taken up, not simulated again
+    kept = [j for j in range(start + 1, K + 1) if frames.journal is not None and frames.journal.written(j)]
     t1 = time.perf_counter()
     state = resimulate_window(model, frames.read, targets, start, K, fps,
                               write=frames.write_state, progress=progress, open_cells=p.open_cells,
                               read_ids=frames.ids if scene.has_ids else None, written=frames.written)
+    # with frames kept, guided_ms is this run's (their targets rebuilt, the other frames simulated)
     guided_ms = (time.perf_counter() - t1) * 1e3
-    if adopted:
-        info["resumed_after_frame"] = adopted[-1]     # guided_ms is this run's: the targets rebuilt, the rest
+    if kept:
+        info["resumed_after_frame"] = kept[-1]
     h = model.grid.dx
     phi_key, phi_got = levelset(model, x_key), levelset(model, state.x)
     parent_K = levelset(model, x_in_K)
     real = realised_change(parent_K, phi_key, phi_got, h)
-    info.update(guided_ms=guided_ms, guided_ms_per_frame=guided_ms / max(1, K - start),
+    info.update(guided_ms=guided_ms, guided_ms_per_frame=guided_ms / max(1, K - start - len(kept)),
                 guided_distance_to_keyframe=surface_distance(phi_got, phi_key, h),
                 parent_distance_to_keyframe=surface_distance(parent_K, phi_key, h),
                 realised_fraction=real["fraction"])
@@ -372,6 +382,8 @@ def _velocity(model, scene, frames: Frames, e: Edit, i: int, source: str, x: tor
 
 
 def _link_or_copy(src: Path, dst: Path) -> None:
+    # a resumed run may find the link, or a copy torn by the kill, there already
+    dst.unlink(missing_ok=True)
     try:
         os.link(src, dst)
     except OSError:
@@ -411,6 +423,9 @@ def edit_sequence(seq: Sequence, session: Session, out: Path, mode: str = "full"
         raise SequenceError(out, "out", "exists (an edit never overwrites; choose a new --out)")
     check_out(out, inputs=[seq.path])
     scene, model = sequence_model(seq)
+    n = seq.frames_written if until is None else min(seq.frames_written, until)
+    if any(e.frame >= n for e in session.edits):
+        raise ValueError(f"edit_sequence: until={until} leaves out an edit's keyframe")
     key = run_key(seq, session, mode, until) if resume else None
     # only partial directories this program marked, whose process is gone, are taken up or removed
     tmp = None
@@ -427,32 +442,28 @@ def edit_sequence(seq: Sequence, session: Session, out: Path, mode: str = "full"
         new = Sequence.create(tmp, manifest)
         mark_partial(tmp)
     else:
+        journal.recover()
         new = Sequence(tmp, manifest)
-    frames = Frames(seq, new)
-    if journal is not None:
-        # taken up from an interrupted run: the frames and stats of the edits it finished
-        frames.replaced, new.manifest["stats"] = set(journal.data["replaced"]), journal.data["stats"]
-    elif resume:
-        journal = Journal.new(tmp, key, new.manifest["stats"])
-    frames.journal = journal
-    n = seq.frames_written if until is None else min(seq.frames_written, until)
-    if any(e.frame >= n for e in session.edits):
-        raise ValueError(f"edit_sequence: until={until} leaves out an edit's keyframe")
     reports = []
     # (index, K, last frame it re-simulated, restores) of the full-mode edits applied so far
     resimulated = []
-    for (i, e), d in zip(session.in_frame_order(), journal.done if journal is not None else []):
-        reports.append(d["report"])
-        e.solution = d["solution"]
-        if d["resimulated"] is not None:
-            resimulated.append(tuple(d["resimulated"]))
-        if progress:
-            progress("edit", d["report"])        # finished by the interrupted run
     try:
+        if resume and journal is None:
+            journal = Journal.new(tmp, key)
+        frames = Frames(seq, new, journal)
+        for (i, e), d in zip(session.in_frame_order(), journal.done if journal is not None else []):
+            # finished by the interrupted run: its report, solution and frames (with their stats) are kept
+            frames.take_up(d["frames"])
+            reports.append(d["report"])
+            e.solution = d["solution"]
+            if d["resimulated"] is not None:
+                resimulated.append(tuple(d["resimulated"]))
+            if progress:
+                progress("edit", d["report"])
         for pos, (i, e) in enumerate(session.in_frame_order()):
             if pos < len(reports):
                 continue
-            cur = journal.current(pos) if journal is not None else None
+            cur = journal.current if journal is not None else None
             t0 = time.perf_counter() - (cur.get("ms", 0.0) if cur else 0.0) / 1e3
             if journal is not None and cur is None:
                 journal.begin(pos)
@@ -516,9 +527,11 @@ def edit_sequence(seq: Sequence, session: Session, out: Path, mode: str = "full"
         unmark(tmp)
         os.replace(tmp, out)
     except BaseException as exc:
-        # an interrupted resumable run (a signal, Ctrl+C) leaves its work for the next one
-        # (:func:`liquidctl.outputs.adopt_stale`); an error would only come again
-        if journal is None or isinstance(exc, Exception):
+        # a resumable run stopped by a signal or Ctrl+C, or by what a rerun may not meet again (a full
+        # disk, memory), leaves its work for the next one (:func:`liquidctl.outputs.adopt_stale`); an
+        # error in the input or the program would only come again
+        if journal is None or not isinstance(exc, (KeyboardInterrupt, Terminated, OSError, MemoryError,
+                                                   torch.OutOfMemoryError)):
             shutil.rmtree(tmp, ignore_errors=True)
         raise
     return report

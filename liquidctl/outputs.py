@@ -84,7 +84,9 @@ def _stale(out) -> list[Path]:
             info = json.loads(marker.read_text())
         except (OSError, ValueError):
             continue                                  # not ours: leave it
-        if not isinstance(info, dict) or info.get("pid") != int(m.group(1)) or _alive(int(m.group(1))):
+        # the marker's process, and the name's (another until a run taking it up renames it), must be gone
+        pids = {int(m.group(1)), info.get("pid") if isinstance(info, dict) else None}
+        if None in pids or not all(isinstance(p, int) for p in pids) or any(_alive(p) for p in pids):
             continue
         found.append(Path(ent.path))
     return found
@@ -130,7 +132,9 @@ def make_partial(out) -> Path:
 
 
 def mark_partial(tmp) -> None:
-    (Path(tmp) / MARKER).write_text(json.dumps({"pid": os.getpid()}) + "\n")
+    from sim.sequence import atomic_write_json
+
+    atomic_write_json(Path(tmp) / MARKER, {"pid": os.getpid()})
 
 
 def unmark(tmp) -> None:

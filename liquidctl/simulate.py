@@ -9,7 +9,7 @@ import torch
 
 from sim.flip import State, advance_to, frame_stats
 from sim.scene import Scene, parse_scene, seed_particles
-from sim.sequence import Sequence, SequenceError
+from sim.sequence import Sequence, SequenceError, remove_torn_temporaries
 
 
 def scene_manifest(scene: Scene, device: str) -> dict:
@@ -64,7 +64,7 @@ def simulate(scene: Scene, out: Path, device: str = "cpu", resume: bool = False,
     out = Path(out)
     model = scene.model(device)
     if resume and (out / "manifest.json").exists():
-        _remove_torn_temporaries(out)
+        remove_torn_temporaries([out, out / "frames"])
         seq = check_resume(scene, out)
         m = seq.manifest
         start = seq.frames_written
@@ -97,17 +97,6 @@ def simulate(scene: Scene, out: Path, device: str = "cpu", resume: bool = False,
 
 def _without_frames(raw: dict) -> dict:
     return {k: v for k, v in raw.items() if k != "frames"}
-
-
-def _remove_torn_temporaries(out: Path) -> None:
-    """The temporary files of atomic writes (``.NAME.PID.XXXX.tmp``) a killed run left in its sequence."""
-    import re
-
-    pat = re.compile(r"\.(\d{6}\.npz|manifest\.json)\.(\d+\.)?[A-Za-z0-9_]+\.tmp")
-    for d in (out, out / "frames"):
-        for f in d.iterdir() if d.is_dir() else ():
-            if pat.fullmatch(f.name) and f.is_file():
-                f.unlink()
 
 
 def id_arrays(state: State) -> dict:

@@ -62,6 +62,18 @@ def atomic_file(path, suffix: str = ".tmp"):
         raise
 
 
+def remove_torn_temporaries(dirs) -> None:
+    """The temporary files of atomic writes (:func:`atomic_file`'s ``.NAME.PID.XXXX.tmp``) that a killed
+    run left in the directories ``dirs``."""
+    import re
+
+    pat = re.compile(r"\..+\.(\d+\.)?[A-Za-z0-9_]+\.tmp")
+    for d in map(Path, dirs):
+        for f in d.iterdir() if d.is_dir() else ():
+            if pat.fullmatch(f.name) and f.is_file():
+                f.unlink()
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     with atomic_file(path) as tmp, open(tmp, "wb") as f:
         f.write(data)

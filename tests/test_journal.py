@@ -4,6 +4,8 @@ interrupted, byte for byte, on a scene whose particles are matched by id (a sour
 paddle). The second edit re-simulates frames the first one wrote, so the frames it starts from must
 survive its interruption."""
 import json
+import subprocess
+import sys
 
 import pytest
 
@@ -20,6 +22,9 @@ FIRST = {"frame": 4, "kind": "drag", "from": [0.3, 0.27], "to": [0.3, 0.35],
          "params": {"window": 2, "max_iter": 20}}
 SECOND = {"frame": 7, "kind": "drag", "from": [0.25, 0.27], "to": [0.2, 0.34],
           "params": {"window": 3, "max_iter": 20}}
+# by the sink: its window's frames hold other particle counts than the first edit's (the review's case)
+BY_SINK = {"frame": 7, "kind": "drag", "from": [0.85, 0.2], "to": [0.95, 0.05],
+           "params": {"window": 3, "max_iter": 20}}
 
 
 @pytest.fixture(autouse=True)
@@ -59,14 +64,23 @@ def frame_bytes(seq):
     return [f.read_bytes() for f in sorted((seq / "frames").iterdir())]
 
 
-def test_an_interrupted_run_resumes_to_the_frames_of_one_never_interrupted(parent, tmp_path):
+def dead_pid():
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
+
+
+@pytest.mark.parametrize("second", [SECOND, BY_SINK], ids=["second", "by-sink"])
+def test_an_interrupted_run_resumes_to_the_frames_of_one_never_interrupted(parent, tmp_path, second):
     seq = Sequence.open(parent)
-    whole = edit_sequence(seq, session(parent, tmp_path, [FIRST, SECOND]), tmp_path / "whole", "full")
+    whole = edit_sequence(seq, session(parent, tmp_path, [FIRST, second]), tmp_path / "whole", "full")
+    edit_sequence(seq, session(parent, tmp_path, [FIRST]), tmp_path / "first", "full")
+    counts = [s["particles"] for s in Sequence.open(tmp_path / "whole").manifest["stats"]]
     out = tmp_path / "out"
 
     seen = []
     with pytest.raises(Stop):        # in the frames resumed after the first edit's window
-        edit_sequence(seq, session(parent, tmp_path, [FIRST, SECOND]), out, "full",
+        edit_sequence(seq, session(parent, tmp_path, [FIRST, second]), out, "full",
                       progress=stop_at("resimulate", 6, seen), resume=True)
     assert seen[-1] == ("resimulate", 6) and not out.exists()
     left = list(tmp_path.glob(".out.partial-*"))
@@ -74,15 +88,24 @@ def test_an_interrupted_run_resumes_to_the_frames_of_one_never_interrupted(paren
 
     seen = []
     with pytest.raises(Stop):        # in the second edit's window, over frames the first edit wrote
-        edit_sequence(seq, session(parent, tmp_path, [FIRST, SECOND]), out, "full",
+        edit_sequence(seq, session(parent, tmp_path, [FIRST, second]), out, "full",
                       progress=stop_at("guided", 6, seen), resume=True)
     # the first edit's window was not simulated again; its resumed frames were, from its keyframe
     assert seen[:3] == [("kept", 3), ("kept", 4), ("resimulate", 5)] and seen[-1] == ("guided", 6)
 
+    # what a kill can leave: a torn temporary, a torn copy of a parent frame in the final linking, and a
+    # partial directory renamed by a run taking it up that was killed before it marked it as its own
+    left = next(tmp_path.glob(".out.partial-*"))
+    (left / ".journal.json.12345.abcd.tmp").write_text("{")
+    (left / "frames" / "000000.npz").write_bytes(b"torn")
+    left.rename(tmp_path / f".out.partial-{dead_pid()}")
     seen = []
-    rep = edit_sequence(seq, session(parent, tmp_path, [FIRST, SECOND]), out, "full",
+    rep = edit_sequence(seq, session(parent, tmp_path, [FIRST, second]), out, "full",
                         progress=stop_at(None, None, seen), resume=True)
     assert seen == [("kept", 5), ("kept", 6), ("guided", 7), ("resimulate", 8)]     # the first edit was done
+    if second is BY_SINK:        # the case where each edit's frames hold their own particle counts
+        first = [s["particles"] for s in Sequence.open(tmp_path / "first").manifest["stats"]]
+        assert counts[5:8] != first[5:8]
     # the report of an edit taken up says after which frame (the first edit's from the second run)
     assert [e.get("resumed_after_frame") for e in rep["edits"]] == [4, 6]
     assert not any("resumed_after_frame" in e for e in whole["edits"])

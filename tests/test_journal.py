@@ -12,11 +12,10 @@ import pytest
 from liquidctl.edit import edit_sequence
 from liquidctl.journal import JOURNAL
 from liquidctl.session import load_session
-from liquidctl.simulate import sequence_model, simulate
-from sim.scene import parse_scene
+from liquidctl.simulate import sequence_model
 from sim.sequence import Sequence
 
-from test_edit_motion import SCENE
+from test_edit_motion import _one_thread, parent  # noqa: F401 (fixtures: one thread, the motion scene's sequence)
 
 FIRST = {"frame": 4, "kind": "drag", "from": [0.3, 0.27], "to": [0.3, 0.35],
          "params": {"window": 2, "max_iter": 20}}
@@ -25,18 +24,6 @@ SECOND = {"frame": 7, "kind": "drag", "from": [0.25, 0.27], "to": [0.2, 0.34],
 # by the sink: its window's frames hold other particle counts than the first edit's (the review's case)
 BY_SINK = {"frame": 7, "kind": "drag", "from": [0.85, 0.2], "to": [0.95, 0.05],
            "params": {"window": 3, "max_iter": 20}}
-
-
-@pytest.fixture(autouse=True)
-def _one_thread(one_thread):
-    yield
-
-
-@pytest.fixture(scope="module")
-def parent(tmp_path_factory):
-    out = tmp_path_factory.mktemp("journal") / "parent"
-    simulate(parse_scene(SCENE, "motion"), out)
-    return out
 
 
 def session(parent, tmp_path, edits):

@@ -281,7 +281,9 @@ def _propagate(model, scene, frames: Frames, edit: Edit, theta: torch.Tensor, x_
     phi_key, phi_got = levelset(model, x_key), levelset(model, state.x)
     parent_K = levelset(model, x_in_K)
     real = realised_change(parent_K, phi_key, phi_got, h)
-    info.update(guided_ms=guided_ms, guided_ms_per_frame=guided_ms / max(1, K - start - len(kept)),
+    simulated = K - start - len(kept)       # none: the interrupted run had written the whole window
+    info.update(guided_ms=guided_ms,
+                guided_ms_per_frame=None if kept and not simulated else guided_ms / max(1, simulated),
                 guided_distance_to_keyframe=surface_distance(phi_got, phi_key, h),
                 parent_distance_to_keyframe=surface_distance(parent_K, phi_key, h),
                 realised_fraction=real["fraction"])
@@ -521,9 +523,9 @@ def edit_sequence(seq: Sequence, session: Session, out: Path, mode: str = "full"
         # re-simulated frame's own (Frames.write keeps them)
         new.manifest["stats"] = new.manifest["stats"][:n]
         new.finish_frame(n - 1)
-        for name in (JOURNAL, DESIGN):
-            (tmp / name).unlink(missing_ok=True)
         shutil.rmtree(tmp / PENDING)
+        (tmp / DESIGN).unlink(missing_ok=True)
+        (tmp / JOURNAL).unlink(missing_ok=True)     # last: a kill before it leaves a run to take up
         unmark(tmp)
         os.replace(tmp, out)
     except BaseException as exc:

@@ -76,7 +76,8 @@ class Journal:
         as finished but not yet moved into ``frames/``, and a pending frame written just before the kill
         with no record yet (written again)."""
         pending = self.tmp / PENDING / "frames"
-        remove_torn_temporaries([self.tmp, self.tmp / "frames", pending])
+        # the directory is this run's now: any temporary in it is a dead run's
+        remove_torn_temporaries([self.tmp, self.tmp / "frames", pending], names=".+")
         if self.current is None:
             move_pending(self.tmp)
             return

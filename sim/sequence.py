@@ -62,12 +62,13 @@ def atomic_file(path, suffix: str = ".tmp"):
         raise
 
 
-def remove_torn_temporaries(dirs) -> None:
-    """The temporary files of atomic writes (:func:`atomic_file`'s ``.NAME.PID.XXXX.tmp``) that a killed
-    run left in the directories ``dirs``."""
+def remove_torn_temporaries(dirs, names: str = r"\d{6}\.npz|manifest\.json") -> None:
+    """The temporary files of atomic writes (:func:`atomic_file`'s ``.NAME.PID.XXXX.tmp``) of the files
+    NAME matching ``names`` (a regular expression; by default a sequence's frames and manifest) that a
+    killed run left in the directories ``dirs``."""
     import re
 
-    pat = re.compile(r"\..+\.(\d+\.)?[A-Za-z0-9_]+\.tmp")
+    pat = re.compile(r"\.(" + names + r")\.(\d+\.)?[A-Za-z0-9_]+\.tmp")
     for d in map(Path, dirs):
         for f in d.iterdir() if d.is_dir() else ():
             if pat.fullmatch(f.name) and f.is_file():

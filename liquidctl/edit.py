@@ -461,6 +461,8 @@ def edit_sequence(seq: Sequence, session: Session, out: Path, mode: str = "full"
             if d["resimulated"] is not None:
                 resimulated.append(tuple(d["resimulated"]))
             if progress:
+                for k in d["frames"] if mode == "full" else ():
+                    progress("kept", int(k))        # (the other modes count an edit's frames with it)
                 progress("edit", d["report"])
         for pos, (i, e) in enumerate(session.in_frame_order()):
             if pos < len(reports):

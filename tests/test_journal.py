@@ -89,7 +89,8 @@ def test_an_interrupted_run_resumes_to_the_frames_of_one_never_interrupted(paren
     seen = []
     rep = edit_sequence(seq, session(parent, tmp_path, [FIRST, second]), out, "full",
                         progress=stop_at(None, None, seen), resume=True)
-    assert seen == [("kept", 5), ("kept", 6), ("guided", 7), ("resimulate", 8)]     # the first edit was done
+    # the first edit was done: its frames are counted as kept, then the second's window goes on
+    assert seen == [("kept", k) for k in (3, 4, 5, 6, 7, 8, 5, 6)] + [("guided", 7), ("resimulate", 8)]
     if second is BY_SINK:        # the case where each edit's frames hold their own particle counts
         first = [s["particles"] for s in Sequence.open(tmp_path / "first").manifest["stats"]]
         assert counts[5:8] != first[5:8]

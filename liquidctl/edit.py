@@ -235,7 +235,7 @@ class Frames:
     def write_state(self, k: int, state: State, stats: dict | None = None) -> None:
         self.write(k, state.x, state.v, state.id, state.next_id, stats)
 
-    def commit(self, entry: dict | None = None) -> None:
+    def commit(self, entry: dict) -> None:
         """The edit being applied ended: its frames join the replaced ones (``entry``: its journal record)."""
         from .journal import move_pending
 
@@ -268,7 +268,7 @@ def _propagate(model, scene, frames: Frames, edit: Edit, theta: torch.Tensor, x_
         return info
     x_in_K, v_in_K = frames.read(K)          # the frame K this edit was made on (the restore's first target)
     # frames an interrupted run of this edit wrote (a resumable run) are taken up, not simulated again
-    kept = [j for j in range(start + 1, K + 1) if frames.journal is not None and frames.journal.written(j)]
+    kept = [j for j in range(start + 1, K + 1) if frames.journal and frames.journal.written(j)]
     t1 = time.perf_counter()
     state = resimulate_window(model, frames.read, targets, start, K, fps,
                               write=frames.write_state, progress=progress, open_cells=p.open_cells,

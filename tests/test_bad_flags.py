@@ -37,6 +37,14 @@ def test_reproduce_progress_takes_no_value(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+def test_edit_resume_takes_no_value(tmp_path):
+    session = tmp_path / "s.json"
+    session.write_text('{"version": 1, "edits": []}')
+    rc, _, err = run("edit", tmp_path / "seq", session, "--out", tmp_path / "o", "--resume=yes")
+    refused(rc, err, "--resume")
+    assert not (tmp_path / "o").exists()
+
+
 @pytest.mark.parametrize("case", sorted(SIMULATE))
 def test_bad_simulate_flags(tmp_path, case):
     flags, where = SIMULATE[case]
